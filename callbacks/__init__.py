@@ -1,0 +1,6 @@
+"""Stable-Baselines3 callbacks of hwattack (installed as ``hwattack.callbacks``)."""
+
+from hwattack.callbacks.game_metrics import GameMetricsCallback
+from hwattack.callbacks.progress import ScheduleProgressCallback
+
+__all__ = ["GameMetricsCallback", "ScheduleProgressCallback"]

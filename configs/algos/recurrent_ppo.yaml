@@ -1,0 +1,26 @@
+# RecurrentPPO (sb3-contrib), one section per role. n_envs is a meta-key taken out before the
+# rest goes to the constructor (as rl-baselines3-zoo does).
+defender:
+  n_envs: 16
+  hyperparams:
+    policy: MlpLstmPolicy
+    n_steps: 128
+    batch_size: 1024
+    n_epochs: 10
+    learning_rate: 1.0e-3
+    gamma: 0.9
+    gae_lambda: 0.95
+    ent_coef: 0.0
+    policy_kwargs: {lstm_hidden_size: 64, net_arch: [64], enable_critic_lstm: false}
+attacker:
+  n_envs: 8
+  hyperparams:
+    policy: MlpLstmPolicy
+    n_steps: 128
+    batch_size: 512
+    n_epochs: 10
+    learning_rate: 1.0e-3
+    gamma: 0.99
+    gae_lambda: 0.95
+    ent_coef: 0.0
+    policy_kwargs: {lstm_hidden_size: 64, net_arch: [64], enable_critic_lstm: false}

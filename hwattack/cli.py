@@ -1,0 +1,281 @@
+"""The ``hwattack`` command line."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import typer
+import yaml
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from hwattack.config import ConfigError, TrainConfig, format_validation_error, load_yaml, resolve_train_config
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Attacks on AV car following, and defenders that stay safe.")
+console = Console(stderr=True)
+out = Console()
+
+PICKLE_WARNING = "SB3 model files are pickles: load only files you trust."
+
+
+def fail(message: str) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code=2)
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+@app.command()
+def train(
+    scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario: a YAML in configs/."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML merged over the scenario's."),
+    set_: list[str] = typer.Option([], "--set", help="Override a dotted key, e.g. schedule.rounds=3 (repeatable)."),
+    timesteps: Optional[int] = typer.Option(None, "--timesteps", "-n", min=1, help="Total env steps; the schedule is scaled to it."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Seed; drawn and printed when not given."),
+    out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
+    algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm (default recurrent_ppo)."),
+) -> None:
+    """Train a defender against a scheduled learning attacker, then evaluate it against every baseline."""
+    from hwattack import evaluation, runs
+
+    extra = {"defender": {"algo": algo}} if algo else {}
+    try:
+        cfg = resolve_train_config(scenario, config, set_, extra)
+        if timesteps is not None:
+            cfg = _scale_schedule(cfg, timesteps)
+        from hwattack.training import check_hyperparams
+
+        for role in ("defender", "attacker"):
+            check_hyperparams(getattr(cfg, role).algo, getattr(cfg, role).hyperparams, role)
+    except ConfigError as e:
+        fail(str(e))
+    if seed is None:
+        seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
+    cfg.seed = seed
+    run = runs.new_run_dir(out_dir, scenario)
+    resolved = cfg.model_dump(mode="json")
+    runs.write_bundle(run, resolved, seed)
+    console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]  (warning: {PICKLE_WARNING})")
+    for role in ("defender", "attacker"):
+        a = getattr(cfg, role)
+        console.print(f"{role}: {a.algo}, n_envs={a.n_envs}, {a.hyperparams}", highlight=False)
+    s = cfg.schedule
+    console.print(
+        f"schedule: warm-up {s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender "
+        f"{s.defender_steps} steps; total {s.total_steps}",
+        highlight=False,
+    )
+
+    from hwattack.training import train as run_training
+
+    started = time.perf_counter()
+    with _progress() as bar:
+        task = bar.add_task("training", total=max(1, s.total_steps))
+        try:
+            result = run_training(
+                cfg,
+                run,
+                seed,
+                advance=lambda n: bar.advance(task, n),
+                log=bar.console.print,
+                set_total=lambda n: bar.update(task, total=max(1, n)),
+            )
+        except ConfigError as e:
+            fail(str(e))
+    train_seconds = time.perf_counter() - started
+    runs.atomic_save_model(result.defender, run / "defender.zip")
+    runs.atomic_save_model(result.attacker, run / "attacker.zip")
+
+    rows, episodes, eval_seconds = _evaluate(cfg, result.defender, result.attacker if result.attacker_steps else None)
+    metrics = {
+        "seed": seed,
+        "total_steps": sum(p.steps for p in result.phases),
+        "train_seconds": round(train_seconds, 2),
+        "eval_seconds": round(eval_seconds, 2),
+        "attacker_trained_steps": result.attacker_steps,
+        "phases": [p.summary() for p in result.phases],
+        "evaluation": evaluation.as_dicts(rows),
+        "evaluation_episodes": evaluation.as_dicts(episodes),
+    }
+    _write_tables(run, cfg, rows)
+    runs.atomic_write_json(run / "metrics.json", metrics)
+    out.print(evaluation.to_rich_table(rows, title=_caption(cfg)))
+    console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
+
+
+def _scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
+    s = cfg.schedule
+    total = s.total_steps
+    if total == 0:
+        raise ConfigError("--timesteps: the schedule has no steps to scale (all step counts are 0)")
+    f = timesteps / total
+    update = {k: int(round(getattr(s, k) * f)) for k in ("warmup_steps", "defender_steps", "attacker_steps")}
+    return cfg.model_copy(update={"schedule": s.model_copy(update=update)})
+
+
+def _caption(cfg: TrainConfig) -> str:
+    e = cfg.evaluation
+    return (
+        f"{e.episodes} episode(s) of {cfg.scenario.duration:g} s per cell, seeds {e.seed}..{e.seed + e.episodes - 1}; "
+        f"training seed {cfg.seed}, {cfg.schedule.total_steps} env steps"
+    )
+
+
+def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defenders=None, attackers=None):
+    from hwattack import evaluation
+    from hwattack.players import ModelPlayer, make_player
+
+    e = cfg.evaluation
+    defender_factories: dict[str, Callable] = {}
+    if defender_model is not None:
+        defender_factories["learned"] = lambda: ModelPlayer(defender_model, "defender", name="learned")
+    for spec in defenders if defenders is not None else e.defenders:
+        defender_factories[spec] = lambda spec=spec: make_player(spec, "defender")
+    attacker_factories: dict[str, Callable] = {}
+    for spec in attackers if attackers is not None else e.attacks:
+        attacker_factories[spec] = lambda spec=spec: make_player(spec, "attacker")
+    if attacker_model is not None:
+        attacker_factories["learned"] = lambda: ModelPlayer(attacker_model, "attacker", name="learned")
+    total = len(defender_factories) * len(attacker_factories) * e.episodes
+    start = time.perf_counter()
+    with _progress() as bar:
+        task = bar.add_task("evaluation", total=total)
+        try:
+            episodes = evaluation.evaluate(
+                cfg.scenario, defender_factories, attacker_factories, e.episodes, e.seed, lambda n: bar.advance(task, n)
+            )
+        except ValueError as err:
+            fail(str(err))
+    return evaluation.summarize(episodes), episodes, time.perf_counter() - start
+
+
+def _write_tables(run: Path, cfg: TrainConfig, rows) -> None:
+    from hwattack import evaluation, runs
+
+    runs.atomic_write_text(run / "evaluation.md", evaluation.to_markdown(rows, caption=_caption(cfg)))
+    runs.atomic_write_text(run / "evaluation.csv", evaluation.to_csv(rows))
+
+
+def _load_run_config(run: Path) -> TrainConfig:
+    if not run.is_dir():
+        fail(f"run folder {str(run)!r} does not exist")
+    path = run / "config.yaml"
+    if not path.is_file():
+        fail(f"{str(run)!r} is not a run folder: it has no config.yaml")
+    try:
+        return TrainConfig.model_validate(load_yaml(path))
+    except ConfigError as e:
+        fail(str(e))
+    except Exception as e:  # pydantic ValidationError
+        msg = format_validation_error(e) if hasattr(e, "errors") else str(e)
+        fail(f"{path}: {msg}")
+    raise AssertionError
+
+
+@app.command()
+def evaluate(
+    run_dir: Optional[Path] = typer.Argument(None, help="A run folder written by `hwattack train`."),
+    scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario, when no run folder is given."),
+    defender: list[str] = typer.Option([], "--defender", help="Baseline spec or a model .zip (repeatable)."),
+    attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec or a model .zip (repeatable)."),
+    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="Episodes per cell."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="First evaluation seed."),
+    set_: list[str] = typer.Option([], "--set", help="Override a dotted key (repeatable)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the table as JSON."),
+) -> None:
+    """Print the evaluation table of a run folder, or of named defenders and attackers."""
+    from hwattack import evaluation
+    from hwattack.players import validate_spec
+
+    try:
+        if run_dir is not None:
+            cfg = _override(_load_run_config(run_dir), set_)
+        else:
+            cfg = resolve_train_config(scenario, None, set_)
+    except ConfigError as e:
+        fail(str(e))
+    updates = {k: v for k, v in (("episodes", episodes), ("seed", seed)) if v is not None}
+    if updates:
+        cfg.evaluation = cfg.evaluation.model_copy(update=updates)
+
+    models: dict[str, object] = {}
+    named: dict[str, list[str] | None] = {"defender": None, "attacker": None}
+    for role, specs in (("defender", defender), ("attacker", attacker)):
+        if not specs:
+            continue
+        named[role] = []
+        for spec in specs:
+            if spec.endswith(".zip"):
+                console.print(f"loading {spec} ({PICKLE_WARNING})")
+                models[role] = _load_or_fail(algo, Path(spec))
+                continue
+            try:
+                validate_spec(spec, role)
+            except ValueError as e:
+                fail(str(e))
+            named[role].append(spec)
+    if run_dir is not None and not defender and not attacker:
+        console.print(f"loading the run's defender.zip and attacker.zip ({PICKLE_WARNING})")
+        models["defender"] = _load_or_fail(cfg.defender.algo, run_dir / "defender.zip")
+        models["attacker"] = _load_or_fail(cfg.attacker.algo, run_dir / "attacker.zip")
+    rows, _, _ = _evaluate(cfg, models.get("defender"), models.get("attacker"), named["defender"], named["attacker"])
+    if as_json:
+        sys.stdout.write(json.dumps(evaluation.as_dicts(rows), indent=2) + "\n")
+    else:
+        out.print(evaluation.to_rich_table(rows, title=_caption(cfg)))
+
+
+def _override(cfg: TrainConfig, items: list[str]) -> TrainConfig:
+    from hwattack.config import deep_merge, parse_override
+
+    if not items:
+        return cfg
+    data = cfg.model_dump(mode="json")
+    for item in items:
+        data = deep_merge(data, parse_override(item))
+    try:
+        return TrainConfig.model_validate(data)
+    except Exception as e:
+        raise ConfigError(format_validation_error(e)) from None
+
+
+def _load_or_fail(algo: str, path: Path):
+    from hwattack.training import load_model
+
+    try:
+        return load_model(algo, path)
+    except ConfigError as e:
+        fail(str(e))
+
+
+@app.command()
+def scenarios() -> None:
+    """List the scenarios (YAML files in configs/)."""
+    from hwattack.config import scenario_names
+
+    for name in scenario_names():
+        out.print(name)
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,431 @@
+"""Validated configuration: the scenario (environment) and the training run.
+
+Configs are YAML read with ``yaml.safe_load`` only. Every model forbids unknown keys, and
+:func:`format_validation_error` turns pydantic's report into one line that names the key, the
+value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+
+from hwattack.game import SENSORS
+
+
+class ConfigError(ValueError):
+    """A configuration problem, stated in one line."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+def _per_sensor(default: dict[str, float]):
+    return Field(default_factory=lambda: dict(default))
+
+
+def _check_per_sensor(value: dict[str, float], what: str, strictly_positive: bool) -> dict[str, float]:
+    missing = [s for s in SENSORS if s not in value]
+    unknown = [s for s in value if s not in SENSORS]
+    if unknown:
+        raise ValueError(f"unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
+    if missing:
+        raise ValueError(f"missing sensor(s) {missing}; give all of {list(SENSORS)}")
+    for name, v in value.items():
+        if not math.isfinite(v) or v < 0 or (strictly_positive and v == 0):
+            bound = "> 0" if strictly_positive else ">= 0"
+            raise ValueError(f"{what} of {name} is {v}; it must be finite and {bound}")
+    return {s: float(value[s]) for s in SENSORS}
+
+
+class LeaderConfig(_Strict):
+    mean_speed: float = Field(25.0, gt=0, allow_inf_nan=False)  # nu [m/s]
+    process: Literal["ou", "constant"] = "ou"  # leader speed: Ornstein-Uhlenbeck or constant
+    ou_theta: float = Field(0.1, ge=0, allow_inf_nan=False)  # mean reversion [1/s]
+    ou_sigma: float = Field(0.3, ge=0, allow_inf_nan=False)  # diffusion [m/s/sqrt(s)]
+    braking_rate: float = Field(0.0, ge=0, allow_inf_nan=False)  # braking events [1/s]
+    braking_decel: float = Field(3.0, ge=0, allow_inf_nan=False)  # [m/s^2]
+    braking_duration: float = Field(2.0, ge=0, allow_inf_nan=False)  # [s]
+
+
+class FollowerConfig(_Strict):
+    accel_min: float = Field(-6.0, le=0, allow_inf_nan=False)  # [m/s^2]
+    accel_max: float = Field(3.0, ge=0, allow_inf_nan=False)  # [m/s^2]
+    # optimal: start at o(nu), at speed nu. proposition1: start from rest at the paper's d*(nu).
+    # convergent: start from rest at the spacing that the GM model really converges from to o(nu).
+    initial_spacing: Literal["optimal", "proposition1", "convergent"] = "optimal"
+
+
+class SensorConfig(_Strict):
+    # Noise powers descend roadside > radar > camera > beacon (paper, Section V) [m/s].
+    noise_std: dict[str, float] = _per_sensor({"camera": 0.3, "radar": 0.5, "beacon": 0.1, "roadside": 1.0})
+
+    @field_validator("noise_std")
+    @classmethod
+    def _noise(cls, v):
+        return _check_per_sensor(v, "noise std", strictly_positive=True)
+
+
+class AttackConfig(_Strict):
+    surface: list[str] = Field(default_factory=lambda: list(SENSORS))  # sensors the attacker can reach
+    # Thresholds of the paper's simulation section [m/s].
+    tau: dict[str, float] = _per_sensor({"camera": 0.5, "radar": 1.0, "beacon": 1.0, "roadside": 1.5})
+    switch_period: float = Field(25.0, gt=0, allow_inf_nan=False)  # switching attacker [s]
+    ramp_duration: float = Field(50.0, gt=0, allow_inf_nan=False)  # ramp attacker reaches tau [s]
+    sign: Literal[1, -1] = 1  # +1: the follower over-estimates the leader speed and closes in
+
+    @field_validator("surface")
+    @classmethod
+    def _surface(cls, v):
+        if not v:
+            raise ValueError(f"the attack surface is empty; give a non-empty subset of {list(SENSORS)}")
+        unknown = [s for s in v if s not in SENSORS]
+        if unknown:
+            raise ValueError(f"unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
+        return [s for s in SENSORS if s in v]
+
+    @field_validator("tau")
+    @classmethod
+    def _tau(cls, v):
+        return _check_per_sensor(v, "tau", strictly_positive=True)
+
+
+class SpacingConfig(_Strict):
+    standstill: float = Field(2.0, ge=0, allow_inf_nan=False)  # s0 [m]
+    # h [s]; 0.9 s = (1 - lambda T)/lambda is the headway the GM model holds by itself.
+    headway: float = Field(0.9, ge=0, allow_inf_nan=False)
+
+
+class ObservationConfig(_Strict):
+    history: int = Field(1, ge=1, le=1000)  # steps stacked; Theorem 1's n_hat (66) for MLP policies
+    # Defender only: its readings relative to the median reading or to its last fused estimate.
+    readings: Literal["none", "residual_to_median", "residual_to_fused"] = "residual_to_median"
+    deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m] deviation / scale
+    readings_scale: float = Field(1.0, gt=0, allow_inf_nan=False)  # [m/s]
+
+
+class RewardWeights(_Strict):
+    regret: float = Field(0.0, allow_inf_nan=False)  # (deviation / scale)^2
+    estimation_error: float = Field(0.0, allow_inf_nan=False)  # (v_hat - v_leader)^2, privileged
+    collision: float = Field(0.0, allow_inf_nan=False)  # 1 on the crash step
+
+
+class RewardConfig(_Strict):
+    deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m]
+    # Costs; the defender receives -sum(w * cost), the attacker +sum(w * cost).
+    defender: RewardWeights = Field(default_factory=lambda: RewardWeights(estimation_error=1.0, collision=10.0))
+    attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))
+
+
+class BaselineConfig(_Strict):
+    kalman_gate: float = Field(6.635, gt=0, allow_inf_nan=False)  # chi2(1 dof) 99% quantile
+
+
+class ScenarioConfig(_Strict):
+    """The ``follow`` scenario: every parameter of the game and the picture."""
+
+    duration: float = Field(100.0, gt=0, allow_inf_nan=False)  # episode length [s]
+    dt: float = Field(0.1, gt=0, allow_inf_nan=False)  # sampling period T [s] (policy frequency 1/T)
+    lam: float = Field(1.0, gt=0, allow_inf_nan=False)  # GM reaction parameter lambda [1/s]
+    history_eps: float = Field(1e-3, gt=0, lt=1)  # epsilon of Theorem 1
+    lanes_count: int = Field(3, ge=1, le=8)
+    player: Literal["defender", "attacker"] = "defender"  # which role the gym action controls
+    opponent: str = "constant:beacon"  # embedded opponent (a player spec)
+    leader: LeaderConfig = Field(default_factory=LeaderConfig)
+    follower: FollowerConfig = Field(default_factory=FollowerConfig)
+    sensors: SensorConfig = Field(default_factory=SensorConfig)
+    attack: AttackConfig = Field(default_factory=AttackConfig)
+    spacing: SpacingConfig = Field(default_factory=SpacingConfig)
+    observation: ObservationConfig = Field(default_factory=ObservationConfig)
+    defender_temperature: float = Field(3.0, gt=0, allow_inf_nan=False)  # w = softmax(temp * action)
+    reward: RewardConfig = Field(default_factory=RewardConfig)
+    baselines: BaselineConfig = Field(default_factory=BaselineConfig)
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if not (0.0 < self.lam * self.dt < 2.0):
+            raise ValueError(
+                f"lam*dt = {self.lam}*{self.dt} = {self.lam * self.dt:g}; Theorem 1 needs 0 < lam*dt < 2"
+            )
+        if self.duration < self.dt:
+            raise ValueError(f"duration = {self.duration} s is shorter than one step dt = {self.dt} s")
+        if not (3.0 <= 1.0 / self.dt <= 1000.0):
+            raise ValueError(f"dt = {self.dt} s gives a policy frequency outside [3, 1000] Hz")
+        return self
+
+    @field_validator("opponent")
+    @classmethod
+    def _opponent(cls, v, info: ValidationInfo):
+        from hwattack.players import validate_spec
+
+        validate_spec(v, "attacker" if info.data.get("player", "defender") == "defender" else "defender")
+        return v
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+
+# ---------------------------------------------------------------------------------------------
+# Training run
+
+
+ALGOS = ("recurrent_ppo", "ppo", "a2c", "sac", "td3", "tqc", "ddpg")
+
+
+class AlgoConfig(_Strict):
+    algo: str = "recurrent_ppo"
+    n_envs: int = Field(8, ge=1, le=256)
+    hyperparams: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("algo")
+    @classmethod
+    def _algo(cls, v):
+        if v not in ALGOS:
+            raise ValueError(f"unknown algorithm {v!r}; valid choices: {list(ALGOS)}")
+        return v
+
+
+class ScheduleConfig(_Strict):
+    warmup_steps: int = Field(60_000, ge=0)  # defender against scripted attackers
+    rounds: int = Field(2, ge=0)
+    defender_steps: int = Field(40_000, ge=0)  # per round, against the attacker pool
+    attacker_steps: int = Field(20_000, ge=0)  # per round, against the frozen defender
+    warmup_attackers: list[str] = Field(
+        default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
+    )
+    pool_scripted: list[str] = Field(
+        default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
+    )
+    pool_snapshots: int = Field(3, ge=0)  # keep the last K attacker snapshots in the pool
+    snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
+
+    @field_validator("warmup_attackers", "pool_scripted")
+    @classmethod
+    def _specs(cls, v):
+        from hwattack.players import validate_spec
+
+        for spec in v:
+            validate_spec(spec, "attacker")
+        return v
+
+    @property
+    def total_steps(self) -> int:
+        return self.warmup_steps + self.rounds * (self.defender_steps + self.attacker_steps)
+
+
+class EvaluationConfig(_Strict):
+    episodes: int = Field(5, ge=1)
+    seed: int = Field(1_000_000, ge=0)  # evaluation seeds are seed, seed+1, ...; apart from training
+    attacks: list[str] = Field(
+        default_factory=lambda: ["none", "constant:beacon", "switching", "ramp:beacon", "random", "constant"]
+    )
+    defenders: list[str] = Field(
+        default_factory=lambda: ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"]
+    )
+
+    @field_validator("attacks")
+    @classmethod
+    def _attacks(cls, v):
+        from hwattack.players import validate_spec
+
+        for spec in v:
+            validate_spec(spec, "attacker")
+        return v
+
+    @field_validator("defenders")
+    @classmethod
+    def _defenders(cls, v):
+        from hwattack.players import validate_spec
+
+        for spec in v:
+            validate_spec(spec, "defender")
+        return v
+
+
+class TrainConfig(_Strict):
+    scenario: ScenarioConfig = Field(default_factory=ScenarioConfig)
+    defender: AlgoConfig = Field(default_factory=AlgoConfig)
+    attacker: AlgoConfig = Field(default_factory=AlgoConfig)
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+    evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    seed: int | None = Field(None, ge=0, lt=2**31)
+
+    @model_validator(mode="after")
+    def _targets_on_the_surface(self):
+        from hwattack.players import validate_spec
+
+        surface = set(self.scenario.attack.surface)
+        for where, specs in (
+            ("schedule.warmup_attackers", self.schedule.warmup_attackers),
+            ("schedule.pool_scripted", self.schedule.pool_scripted),
+            ("evaluation.attacks", self.evaluation.attacks),
+        ):
+            for spec in specs:
+                _, target = validate_spec(spec, "attacker")
+                outside = sorted(set(target or ()) - surface)
+                if outside:
+                    raise ValueError(
+                        f"{where}: {spec!r} targets {outside}, outside scenario.attack.surface {sorted(surface)}"
+                    )
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading, merging and reporting
+
+
+def format_validation_error(err: ValidationError, prefix: str = "") -> str:
+    """One line per problem: the dotted key, the value and what is allowed."""
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in (prefix, *e["loc"]) if p != "")
+        if e["type"] == "extra_forbidden":
+            lines.append(_unknown_key_message(err.title, e["loc"], loc))
+            continue
+        msg = e["msg"].removeprefix("Value error, ")
+        value = e.get("input")
+        shown = "" if isinstance(value, dict) else f" (got {value!r})"
+        lines.append(f"{loc or 'config'}: {msg}{shown}")
+    return "; ".join(lines)
+
+
+_MODELS = {m.__name__: m for m in (ScenarioConfig, TrainConfig)}
+
+
+def _unknown_key_message(title: str, loc: tuple, dotted: str) -> str:
+    model: Any = _MODELS.get(title)
+    for part in loc[:-1]:
+        field = model.model_fields.get(part) if model is not None else None
+        ann = field.annotation if field is not None else None
+        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    valid = sorted(model.model_fields) if model is not None else []
+    hint = difflib.get_close_matches(str(loc[-1]), valid, n=1)
+    did_you_mean = f" (did you mean {hint[0]!r}?)" if hint else ""
+    return f"unknown key {dotted!r}{did_you_mean}; valid keys here: {valid}"
+
+
+def deep_merge(base: dict, override: dict) -> dict:
+    """Recursive dict merge; override wins. Lists and scalars are replaced whole."""
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_yaml(path: str | Path) -> dict:
+    """Read a YAML mapping with safe loading only."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}: not valid YAML{where}: {getattr(e, 'problem', e)}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of keys, got {type(data).__name__}")
+    return data
+
+
+def parse_override(item: str) -> dict:
+    """``a.b.c=value`` -> {"a": {"b": {"c": value}}}, the value parsed as YAML."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected key=value with a dotted key, e.g. schedule.rounds=3")
+    key, raw = item.split("=", 1)
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError(f"--set {item!r}: empty part in the dotted key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    out: dict = {}
+    node = out
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+    return out
+
+
+def config_files():
+    return resources.files("hwattack.configs")
+
+
+def scenario_names() -> list[str]:
+    return sorted(
+        p.name.removesuffix(".yaml") for p in config_files().iterdir() if p.name.endswith(".yaml")
+    )
+
+
+def scenario_yaml(name: str) -> dict:
+    names = scenario_names()
+    if name not in names:
+        hint = difflib.get_close_matches(name, names, n=1)
+        did = f" (did you mean {hint[0]!r}?)" if hint else ""
+        raise ConfigError(f"unknown scenario {name!r}{did}; valid scenarios: {names}")
+    with resources.as_file(config_files() / f"{name}.yaml") as p:
+        return load_yaml(p)
+
+
+def algo_yaml(algo: str) -> dict:
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {algo!r}; valid choices: {list(ALGOS)}")
+    path = config_files() / "algos" / f"{algo}.yaml"
+    if not path.is_file():
+        return {}
+    with resources.as_file(path) as p:
+        return load_yaml(p)
+
+
+def resolve_train_config(
+    scenario: str = "follow",
+    config_file: str | Path | None = None,
+    overrides: list[str] = (),
+    extra: dict | None = None,
+) -> TrainConfig:
+    """Scenario YAML < --config file < --set overrides < explicit CLI flags (``extra``).
+
+    The algorithms' hyperparameter YAMLs (configs/algos/<algo>.yaml, one section per role) sit
+    below all of them, so ``--set defender.hyperparams.learning_rate=...`` still wins.
+    """
+    user = scenario_yaml(scenario)
+    if config_file is not None:
+        user = deep_merge(user, load_yaml(config_file))
+    for item in overrides:
+        user = deep_merge(user, parse_override(item))
+    if extra:
+        user = deep_merge(user, extra)
+    base: dict = {}
+    for role in ("defender", "attacker"):
+        section = user.get(role, {})
+        algo = section.get("algo", AlgoConfig.model_fields["algo"].default) if isinstance(section, dict) else None
+        if isinstance(algo, str) and algo in ALGOS:
+            defaults = algo_yaml(algo).get(role, {})
+            base[role] = {"algo": algo, **defaults}
+    merged = deep_merge(base, user)
+    try:
+        return TrainConfig.model_validate(merged)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e)) from None
+
+
+def validate_scenario(config: dict) -> ScenarioConfig:
+    try:
+        return ScenarioConfig.model_validate(config)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e)) from None

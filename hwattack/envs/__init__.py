@@ -1,0 +1,3 @@
+from hwattack.envs.follow import FollowAttackerEnv, FollowEnv
+
+__all__ = ["FollowEnv", "FollowAttackerEnv"]

@@ -1,0 +1,363 @@
+"""The ``follow`` scenario: a leader, a follower AV and an attacker on its four speed sensors.
+
+One env class serves both players of the zero-sum game. ``config["player"]`` says which role the
+gym action controls; the other role is an embedded opponent (:mod:`hwattack.players`), drawn at
+every reset from a pool. All the game's math comes from :mod:`hwattack.game` and
+:mod:`hwattack.theory`; highway-env provides the road, the vehicles and the picture.
+
+Order of play within step n (simultaneous moves, as in the paper):
+noise e(n) -> attacker a(n) from its history -> defender w(n) from its history (and, optionally,
+its current readings) -> v~ = w^T (z + a) -> GM follower update -> leader update -> spacing.
+
+``info`` after step n describes that step: the readings, attack, weights and estimate of step n,
+the leader speed they measured (``leader_speed``), and the state they led to: ``follower_speed``,
+``spacing``, ``optimal_spacing`` = o(v_{i-1}(n+1)) and ``deviation`` at n+1.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.common.observation import ObservationType
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
+
+from hwattack import game, theory
+from hwattack.config import ConfigError, ScenarioConfig, deep_merge, validate_scenario
+from hwattack.players import Defence, Player, make_player
+
+OBS_CLIP = 10.0
+ROLES = ("defender", "attacker")
+LEADER_COLOR = (220, 120, 40)  # orange; the follower keeps highway-env's ego green
+FEATURES_PER_STEP = game.N_SENSORS + 1  # own last action (4) + last deviation
+
+
+class GameObservation(ObservationType):
+    """Plain numpy observation of one role (never the pandas-based Kinematics observation)."""
+
+    def __init__(self, env: FollowEnv, role: str) -> None:
+        super().__init__(env)
+        self.role = role
+
+    def space(self) -> spaces.Space:
+        return spaces.Box(-OBS_CLIP, OBS_CLIP, shape=(self.env.observation_size(self.role),), dtype=np.float32)
+
+    def observe(self) -> np.ndarray:
+        return self.env.observe(self.role)
+
+
+class FollowEnv(AbstractEnv):
+    """Car following under false-data injection (Ferdowsi et al., 2018), as a highway-env scenario.
+
+    Defender action: a in [-1, 1]^4, weights w = softmax(defender_temperature * a) on the simplex.
+    Attacker action: a in [-1, 1]^4, injection a_k * tau_k on the attack surface; values outside
+    [-1, 1] are clipped to the bound, NaN or inf raise ``ValueError``.
+    """
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(
+            {
+                "simulation_frequency": 10,  # [Hz] kept equal to the policy frequency 1/T
+                "policy_frequency": 10,  # [Hz]
+                "screen_width": 800,  # [px]
+                "screen_height": 200,  # [px]
+                "centering_position": [0.35, 0.5],
+                "scaling": 6.0,  # [px/m]
+                **ScenarioConfig().model_dump(),
+            }
+        )
+        return config
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        self._pool: list[Callable[[], Player]] = []
+        self._pool_probs: np.ndarray | None = None
+        self._pool_from_config = True
+        self.opponent: Player | None = None
+        super().__init__(config, render_mode)
+
+    # ------------------------------------------------------------------ configuration
+
+    def configure(self, config: dict | None) -> None:
+        if config:
+            unknown = sorted(set(config) - set(self.config))
+            if unknown:
+                scenario_keys = sorted(ScenarioConfig.model_fields)
+                raise ConfigError(f"unknown config key(s) {unknown}; scenario keys: {scenario_keys}")
+            self.config = deep_merge(self.config, config)
+        self.params = validate_scenario({k: self.config[k] for k in ScenarioConfig.model_fields})
+        self.config.update(self.params.model_dump())
+        freq = int(round(1.0 / self.params.dt))
+        self.config["policy_frequency"] = self.config["simulation_frequency"] = freq
+        super().configure(None)
+        self._derive_constants()
+        if self._pool_from_config:
+            self._pool = [self._spec_factory(self.params.opponent)]
+            self._pool_probs = None
+
+    def _derive_constants(self) -> None:
+        p = self.params
+        self.noise_std = np.array([p.sensors.noise_std[s] for s in game.SENSORS])
+        self.tau = np.array([p.attack.tau[s] for s in game.SENSORS])
+        self.surface = game.sensor_mask(p.attack.surface)
+        self.attack_sign = float(p.attack.sign)
+        self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
+        self.max_steps = p.steps
+        self.role = p.player
+        self.opponent_role = "attacker" if self.role == "defender" else "defender"
+
+    def _spec_factory(self, spec: str) -> Callable[[], Player]:
+        role = "attacker" if self.params.player == "defender" else "defender"
+        return lambda: make_player(spec, role)
+
+    def set_opponents(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
+        """Replace the opponent pool; one factory is drawn (with ``probabilities``) at every reset."""
+        if not pool:
+            raise ValueError("the opponent pool is empty")
+        self._pool = list(pool)
+        self._pool_probs = None if probabilities is None else np.asarray(probabilities, dtype=float)
+        self._pool_from_config = False
+
+    def define_spaces(self) -> None:
+        self.observation_type = GameObservation(self, self.params.player)
+        self.observation_space = self.observation_type.space()
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(game.N_SENSORS,), dtype=np.float32)
+
+    def observation_size(self, role: str) -> int:
+        size = self.params.observation.history * FEATURES_PER_STEP
+        if role == "defender" and self.params.observation.readings != "none":
+            size += game.N_SENSORS
+        return size
+
+    # ------------------------------------------------------------------ scene
+
+    def _reset(self) -> None:
+        p = self.params
+        self.step_count = 0
+        self.leader_speed = p.leader.mean_speed
+        optimal = float(game.time_headway_spacing(self.leader_speed, p.spacing.standstill, p.spacing.headway))
+        if p.follower.initial_spacing == "optimal":
+            self.spacing, self.follower_speed = optimal, self.leader_speed
+        elif p.follower.initial_spacing == "proposition1":
+            self.spacing = theory.initial_spacing(optimal, p.leader.mean_speed, p.lam, p.dt, p.history_eps)
+            self.follower_speed = 0.0
+        else:  # convergent
+            gain = theory.spacing_gain_from_rest(p.leader.mean_speed, p.lam, p.dt, p.follower.accel_max)
+            self.spacing = optimal - gain
+            self.follower_speed = 0.0
+        if self.spacing <= 0:
+            raise ConfigError(
+                f"follower.initial_spacing={p.follower.initial_spacing!r} gives a spacing of "
+                f"{self.spacing:.2f} m <= 0; raise spacing.standstill or spacing.headway"
+            )
+        self.optimal_spacing = optimal
+        self.deviation = self.spacing - optimal
+        self.estimated_speed = self.measured_leader_speed = self.leader_speed
+        self.weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
+        self.injection = np.zeros(game.N_SENSORS)
+        self.braking_left = 0
+        self.filtered_error = 0.0
+        self.paper_deviation = 0.0
+        self.crashed = False
+        self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
+        h = p.observation.history
+        self._history = {r: np.zeros((h, FEATURES_PER_STEP)) for r in ROLES}
+        self._push_history()
+
+        self._create_scene()
+        factory = self._pool[0]
+        if len(self._pool) > 1:
+            factory = self._pool[int(self.np_random.choice(len(self._pool), p=self._pool_probs))]
+        self.opponent = factory()
+        self.opponent.reset(self)
+        self._begin_step()
+        self.played_readings, self.played_injection = self.readings, self.injection
+
+    def _create_scene(self) -> None:
+        p = self.params
+        length = max(10_000.0, 2.0 * p.leader.mean_speed * p.duration + 1_000.0)
+        self.road = Road(
+            network=RoadNetwork.straight_road_network(p.lanes_count, length=length, speed_limit=None),
+            np_random=self.np_random,
+            record_history=self.config["show_trajectories"],
+        )
+        lane = self.road.network.get_lane(("0", "1", min(1, p.lanes_count - 1)))
+        x_leader = 200.0
+        self.leader = Vehicle(self.road, lane.position(x_leader, 0), lane.heading_at(x_leader), self.leader_speed)
+        self.leader.color = LEADER_COLOR
+        x_follower = x_leader - self.spacing - Vehicle.LENGTH
+        self.follower = Vehicle(
+            self.road, lane.position(x_follower, 0), lane.heading_at(x_follower), self.follower_speed
+        )
+        self.road.vehicles = [self.follower, self.leader]
+        self.controlled_vehicles = [self.follower]
+
+    # ------------------------------------------------------------------ the game
+
+    def _begin_step(self) -> None:
+        """Sensor noise for the coming step; in the defender's view the attacker moves now."""
+        noise = self.np_random.standard_normal(game.N_SENSORS) * self.noise_std
+        self.clean_readings = game.sensor_readings(self.leader_speed, noise)
+        self.readings = self.clean_readings
+        if self.role == "defender":
+            self._apply_attack(self.opponent.act(self))
+
+    def _apply_attack(self, injection) -> None:
+        injection = _finite_vector(injection, "attacker injection")
+        self.injection = game.bound_injection(injection, self.tau, self.surface)
+        self.readings = game.attacked_readings(self.clean_readings, self.injection)
+
+    def game_action(self, role: str, action) -> np.ndarray | Defence:
+        """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
+        action = _finite_vector(action, f"{role} action")
+        if role == "defender":
+            return Defence(game.softmax_weights(np.clip(action, -1.0, 1.0), self.params.defender_temperature))
+        return np.clip(action, -1.0, 1.0) * self.tau
+
+    def _simulate(self, action=None) -> None:
+        if self.role == "defender":
+            # A Defence passes straight through: baselines play the same step() as learned policies.
+            defence = action if isinstance(action, Defence) else self.game_action("defender", action)
+        else:
+            self._apply_attack(self.game_action("attacker", action))
+            defence = self.opponent.act(self)
+        self.play(defence)
+
+    def play(self, defence: Defence) -> None:
+        """Advance the game one step with the defender's move (the attack is already applied)."""
+        p = self.params
+        self.weights = np.asarray(defence.weights, dtype=float)
+        estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
+        self.estimated_speed = float(estimate)
+        self.measured_leader_speed = self.leader_speed
+        error = self.estimated_speed - self.leader_speed
+
+        self.follower_speed = float(
+            game.gm_follower_speed(
+                self.follower_speed, estimate, p.lam, p.dt, p.follower.accel_min, p.follower.accel_max
+            )
+        )
+        self.leader_speed = self._next_leader_speed()
+        self.spacing = float(game.next_spacing(self.spacing, self.leader_speed, self.follower_speed, p.dt))
+        self.optimal_spacing = float(
+            game.time_headway_spacing(self.leader_speed, p.spacing.standstill, p.spacing.headway)
+        )
+        self.deviation = self.spacing - self.optimal_spacing
+        self.filtered_error = theory.filtered_estimation_error(self.filtered_error, error, p.lam, p.dt)
+        self.paper_deviation = theory.paper_deviation_step(self.paper_deviation, self.filtered_error)
+        self.step_count += 1
+        self.steps = self.step_count
+        self.played_readings, self.played_injection = self.readings, self.injection
+
+        self._move_vehicles()
+        self.crashed = bool(self.spacing <= 0.0 or self.follower.crashed)
+        if self.crashed:
+            self.follower.crashed = self.leader.crashed = True
+        self._costs = {
+            "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
+            "estimation_error": float(error**2),
+            "collision": float(self.crashed),
+        }
+        self._push_history()
+        if not (self.crashed or self.step_count >= self.max_steps):
+            self._begin_step()
+
+    def _next_leader_speed(self) -> float:
+        leader = self.params.leader
+        dt = self.params.dt
+        xi = self.np_random.standard_normal() if leader.process == "ou" else 0.0
+        if leader.braking_rate > 0.0:
+            if self.braking_left == 0 and self.np_random.random() < leader.braking_rate * dt:
+                self.braking_left = max(1, int(round(leader.braking_duration / dt)))
+            if self.braking_left > 0:
+                self.braking_left -= 1
+                return max(self.leader_speed - leader.braking_decel * dt, 0.0)
+        if leader.process == "constant":
+            return self.leader_speed
+        return float(game.ou_leader_speed(self.leader_speed, leader.mean_speed, leader.ou_theta, leader.ou_sigma, dt, xi))
+
+    def _move_vehicles(self) -> None:
+        dt = self.params.dt
+        self.leader.position = self.leader.position + np.array([dt * self.leader_speed, 0.0])
+        self.leader.speed = self.leader_speed
+        self.follower.position = self.leader.position - np.array([self.spacing + Vehicle.LENGTH, 0.0])
+        self.follower.speed = self.follower_speed
+
+    # ------------------------------------------------------------------ observations, rewards
+
+    def _push_history(self) -> None:
+        scale = self.params.observation.deviation_scale
+        deviation = self.deviation / scale
+        for role, own in (("defender", self.weights), ("attacker", self.injection / self.tau)):
+            buf = self._history[role]
+            buf[:-1] = buf[1:]
+            buf[-1, :-1] = own
+            buf[-1, -1] = deviation
+
+    def observe(self, role: str) -> np.ndarray:
+        """The observation of ``role``: its own last actions and the deviations (the paper's state,
+        ``observation.history`` steps of it), plus for the defender its current readings relative to
+        the median reading or to its last estimate."""
+        parts = [self._history[role].ravel()]
+        if role == "defender":
+            mode = self.params.observation.readings
+            if mode != "none":
+                ref = game.median_reading(self.readings) if mode == "residual_to_median" else self.estimated_speed
+                parts.append((self.readings - ref) / self.params.observation.readings_scale)
+        return np.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+    def _rewards(self, action=None) -> dict[str, float]:
+        return dict(self._costs)
+
+    def _reward(self, action=None) -> float:
+        weights = getattr(self.params.reward, self.role)
+        cost = sum(getattr(weights, k) * v for k, v in self._costs.items())
+        return float(-cost if self.role == "defender" else cost)
+
+    def _is_terminated(self) -> bool:
+        return self.crashed
+
+    def _is_truncated(self) -> bool:
+        return self.step_count >= self.max_steps
+
+    def _info(self, obs, action=None) -> dict:
+        return {
+            "time": self.step_count * self.params.dt,
+            "spacing": self.spacing,
+            "optimal_spacing": self.optimal_spacing,
+            "deviation": self.deviation,
+            "regret": float(theory.regret(self.deviation)),
+            "regret_paper": float(theory.paper_regret(self.paper_deviation, self.params.lam, self.params.dt)),
+            "leader_speed": self.measured_leader_speed,  # what this step's readings measured
+            "follower_speed": self.follower_speed,
+            "estimated_speed": self.estimated_speed,
+            "readings": self.played_readings.copy(),  # as the defender saw them at this step
+            "attack": self.played_injection.copy(),
+            "weights": self.weights.copy(),
+            "crashed": self.crashed,
+            "opponent": self.opponent.name if self.opponent is not None else None,
+            "rewards": dict(self._costs),
+        }
+
+
+class FollowAttackerEnv(FollowEnv):
+    """The attacker's view of the same game: the defender is embedded."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update({"player": "attacker", "opponent": "inverse_variance"})
+        return config
+
+
+def _finite_vector(value, what: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (game.N_SENSORS,):
+        raise ValueError(f"{what} must have shape ({game.N_SENSORS},) for {list(game.SENSORS)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} contains NaN or inf: {arr.tolist()}")
+    return arr

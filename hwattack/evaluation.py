@@ -1,0 +1,168 @@
+"""Seeded evaluation of defenders against attackers, and the table that reports it.
+
+Every (defender, attacker) cell plays the same episode seeds (evaluation.seed, seed+1, ...), which
+are kept apart from the training seeds. Metrics are computed from the env's own ``info``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import asdict, dataclass
+from typing import Callable, Iterable
+
+import numpy as np
+
+from hwattack.config import ScenarioConfig
+from hwattack.envs.follow import FollowEnv
+from hwattack.players import Player
+
+
+@dataclass
+class EpisodeResult:
+    defender: str
+    attacker: str
+    seed: int
+    steps: int
+    mean_abs_deviation: float  # [m]
+    final_abs_deviation: float  # [m]
+    mean_regret: float  # mean of (spacing - o)^2 [m^2]
+    collided: bool
+
+
+@dataclass
+class CellSummary:
+    defender: str
+    attacker: str
+    episodes: int
+    mean_abs_deviation: float
+    final_abs_deviation: float
+    mean_regret: float
+    collision_rate: float
+
+
+def make_eval_env(scenario: ScenarioConfig) -> FollowEnv:
+    return FollowEnv(config={**scenario.model_dump(), "player": "defender", "opponent": "none"})
+
+
+def run_episode(env: FollowEnv, defender: Player, attacker: Callable[[], Player], seed: int) -> EpisodeResult:
+    env.set_opponents([attacker])
+    env.reset(seed=seed)
+    defender.reset(env)
+    abs_dev_sum = regret_sum = 0.0
+    done = False
+    info: dict = {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(defender.act(env))
+        abs_dev_sum += abs(info["deviation"])
+        regret_sum += info["regret"]
+        done = terminated or truncated
+    n = env.step_count
+    return EpisodeResult(
+        defender=defender.name,
+        attacker=env.opponent.name,
+        seed=seed,
+        steps=n,
+        mean_abs_deviation=abs_dev_sum / n,
+        final_abs_deviation=abs(info["deviation"]),
+        mean_regret=regret_sum / n,
+        collided=bool(info["crashed"]),
+    )
+
+
+def evaluate(
+    scenario: ScenarioConfig,
+    defenders: dict[str, Callable[[], Player]],
+    attackers: dict[str, Callable[[], Player]],
+    episodes: int,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
+) -> list[EpisodeResult]:
+    """Play every defender against every attacker on ``episodes`` seeded episodes."""
+    env = make_eval_env(scenario)
+    results = []
+    for attacker_name, attacker in attackers.items():
+        for defender_name, defender_factory in defenders.items():
+            for i in range(episodes):
+                defender = defender_factory()
+                defender.name = defender_name
+                res = run_episode(env, defender, attacker, seed + i)
+                res.attacker = attacker_name
+                results.append(res)
+                if progress is not None:
+                    progress(1)
+    env.close()
+    return results
+
+
+def summarize(results: Iterable[EpisodeResult]) -> list[CellSummary]:
+    cells: dict[tuple[str, str], list[EpisodeResult]] = {}
+    for r in results:
+        cells.setdefault((r.attacker, r.defender), []).append(r)
+    out = []
+    for (attacker, defender), rs in cells.items():
+        out.append(
+            CellSummary(
+                defender=defender,
+                attacker=attacker,
+                episodes=len(rs),
+                mean_abs_deviation=float(np.mean([r.mean_abs_deviation for r in rs])),
+                final_abs_deviation=float(np.mean([r.final_abs_deviation for r in rs])),
+                mean_regret=float(np.mean([r.mean_regret for r in rs])),
+                collision_rate=float(np.mean([r.collided for r in rs])),
+            )
+        )
+    return out
+
+
+COLUMNS = (
+    ("attacker", "attacker"),
+    ("defender", "defender"),
+    ("episodes", "episodes"),
+    ("mean_abs_deviation", "mean abs dev [m]"),
+    ("final_abs_deviation", "final abs dev [m]"),
+    ("mean_regret", "mean regret [m^2]"),
+    ("collision_rate", "collisions"),
+)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}"
+    return str(value)
+
+
+def to_markdown(rows: list[CellSummary], caption: str = "") -> str:
+    header = "| " + " | ".join(title for _, title in COLUMNS) + " |"
+    rule = "|" + "|".join("---" if k in ("attacker", "defender") else "---:" for k, _ in COLUMNS) + "|"
+    body = ["| " + " | ".join(_fmt(getattr(r, k)) for k, _ in COLUMNS) + " |" for r in rows]
+    text = "\n".join([header, rule, *body]) + "\n"
+    return (caption + "\n\n" + text) if caption else text
+
+
+def to_csv(rows: list[CellSummary]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=[k for k, _ in COLUMNS])
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: getattr(r, k) for k, _ in COLUMNS})
+    return buf.getvalue()
+
+
+def to_rich_table(rows: list[CellSummary], title: str = ""):
+    from rich.table import Table
+
+    table = Table(title=title or None, show_lines=False)
+    for key, name in COLUMNS:
+        table.add_column(name, justify="left" if key in ("attacker", "defender") else "right")
+    previous = None
+    for r in rows:
+        if previous is not None and r.attacker != previous:
+            table.add_section()
+        previous = r.attacker
+        table.add_row(*(_fmt(getattr(r, k)) for k, _ in COLUMNS))
+    return table
+
+
+def as_dicts(rows) -> list[dict]:
+    return [asdict(r) for r in rows]

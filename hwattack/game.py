@@ -1,0 +1,121 @@
+"""The attack game's math, written once.
+
+Every function here is plain numpy and broadcasts over leading batch dimensions, so the
+highway-env scenario, the baselines, the evaluation and any batched simulator call the same
+code. Equation labels refer to Ferdowsi et al., "Robust Deep Reinforcement Learning for
+Security and Safety in Autonomous Vehicle Systems" (2018).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Sensor order of the measurement vector z = [c, r, u, s] (paper, Section II-A).
+SENSORS: tuple[str, ...] = ("camera", "radar", "beacon", "roadside")
+N_SENSORS = len(SENSORS)
+
+#: Measurement Jacobian: every sensor measures the leader's speed directly (H = [1, 1, 1, 1]^T).
+H = np.ones(N_SENSORS)
+
+
+def sensor_mask(sensors: list[str] | tuple[str, ...]) -> np.ndarray:
+    """Boolean mask over :data:`SENSORS` for a list of sensor names."""
+    unknown = [s for s in sensors if s not in SENSORS]
+    if unknown:
+        raise ValueError(f"unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
+    return np.array([s in sensors for s in SENSORS])
+
+
+def sensor_readings(leader_speed: np.ndarray | float, noise: np.ndarray) -> np.ndarray:
+    """Clean readings z = H v_{i-1} + e (paper, generic linear model before eq. (cost))."""
+    return np.asarray(leader_speed, dtype=float)[..., None] * H + noise
+
+
+def attacked_readings(readings: np.ndarray, injection: np.ndarray) -> np.ndarray:
+    """Readings under attack z~ = z + a (paper, Section II-B)."""
+    return readings + injection
+
+
+def bound_injection(injection: np.ndarray, tau: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """Enforce the attack constraint |a_k| <= tau_k (eq. (att)) on the attack surface.
+
+    Out-of-bound values are clipped to the bound; sensors outside the surface get no injection.
+    The paper writes a strict inequality; the closed box is used so that the supremum is playable.
+    """
+    return np.clip(injection, -tau, tau) * surface
+
+
+def fuse(weights: np.ndarray, readings: np.ndarray) -> np.ndarray:
+    """Weighted least-squares estimate of the leader's speed, v_bar = w^T z (eq. (estimation2)).
+
+    With H = 1 and w on the simplex, [H^T W H]^{-1} H^T W z (eq. (estimation)) reduces to w^T z.
+    """
+    return np.sum(weights * readings, axis=-1)
+
+
+def median_reading(readings: np.ndarray) -> np.ndarray:
+    """Median of the readings along the last axis (np.median is ~30x slower on four values)."""
+    s = np.sort(readings, axis=-1)
+    n = s.shape[-1]
+    return 0.5 * (s[..., (n - 1) // 2] + s[..., n // 2])
+
+
+def softmax_weights(action: np.ndarray, temperature: float) -> np.ndarray:
+    """Map an unconstrained action in [-1, 1]^4 onto the simplex: w = softmax(temperature * a)."""
+    logits = temperature * np.asarray(action, dtype=float)
+    logits = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(logits)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def inverse_variance_weights(noise_std: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Minimum-variance unbiased weights w_k proportional to 1/sigma_k^2 over the sensors in ``mask``.
+
+    This is the static "Kalman" weighting of the paper's baseline (Section V, Fig. "comp").
+    An empty mask falls back to all sensors.
+    """
+    precision = 1.0 / np.square(np.asarray(noise_std, dtype=float))
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if not mask.any():
+            mask = np.ones_like(mask)
+        precision = precision * mask
+    return precision / precision.sum(axis=-1, keepdims=True)
+
+
+def gm_follower_speed(
+    follower_speed: np.ndarray | float,
+    estimated_leader_speed: np.ndarray | float,
+    lam: float,
+    dt: float,
+    accel_min: float = -np.inf,
+    accel_max: float = np.inf,
+) -> np.ndarray:
+    """One step of the discretised GM first car-following model (eq. (GMdisc)).
+
+    v_i(n+1) = lambda T v~_{i-1}(n) + (1 - lambda T) v_i(n), i.e. dv/dt = lambda (v~ - v)
+    (eq. (GM)) with the acceleration clipped to [accel_min, accel_max] and the speed kept >= 0.
+    """
+    accel = lam * (np.asarray(estimated_leader_speed) - np.asarray(follower_speed))
+    accel = np.clip(accel, accel_min, accel_max)
+    return np.maximum(follower_speed + dt * accel, 0.0)
+
+
+def next_spacing(spacing, leader_speed_next, follower_speed_next, dt: float):
+    """Spacing update d(n+1) = d(n) + T (v_{i-1}(n+1) - v_i(n+1)) (eq. (spacingspeed), discretised
+    as in the proof of Proposition 1)."""
+    return spacing + dt * (leader_speed_next - follower_speed_next)
+
+
+def time_headway_spacing(speed, standstill: float, headway: float):
+    """Optimal safe spacing o(v) = s0 + h v: a constant time-headway rule.
+
+    The paper leaves o(v) undefined; this is the usual choice in the car-following literature.
+    """
+    return standstill + headway * np.asarray(speed)
+
+
+def ou_leader_speed(speed, mean_speed: float, theta: float, sigma: float, dt: float, xi):
+    """Euler-Maruyama step of an Ornstein-Uhlenbeck leader speed with mean nu (E{v_{i-1}} = nu,
+    Proposition 1): v(n+1) = v + theta (nu - v) T + sigma sqrt(T) xi, kept >= 0."""
+    return np.maximum(speed + theta * (mean_speed - speed) * dt + sigma * np.sqrt(dt) * xi, 0.0)

@@ -1,0 +1,286 @@
+"""Players of the attack game: scripted attackers, baseline defenders and saved SB3 models.
+
+A player acts inside a :class:`~hwattack.envs.follow.FollowEnv` (embedded opponent, or one side of
+an evaluation episode). Attackers return an injection in m/s, which the env bounds to the attack
+box; defenders return a :class:`Defence` (weights on the simplex, optionally an estimate that
+replaces w^T z for filters that carry a prior).
+
+Specs are strings: ``kind`` or ``kind:sensor+sensor`` for attackers that target a subset of the
+attack surface, e.g. ``constant:beacon``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, Callable, ClassVar, NamedTuple
+
+import numpy as np
+import torch
+
+from hwattack.game import N_SENSORS, SENSORS, inverse_variance_weights, median_reading, sensor_mask
+
+if TYPE_CHECKING:
+    from hwattack.envs.follow import FollowEnv
+
+
+class Defence(NamedTuple):
+    weights: np.ndarray  # on the simplex
+    estimate: float | None = None  # None: the env fuses w^T z (eq. (estimation2))
+
+
+class Player(ABC):
+    role: ClassVar[str]
+    name: str
+
+    def reset(self, env: FollowEnv) -> None:
+        """Called at the start of every episode."""
+
+    @abstractmethod
+    def act(self, env: FollowEnv):
+        """The game-level action for the current step."""
+
+
+# ------------------------------------------------------------------ scripted attackers
+
+
+class Attacker(Player):
+    role = "attacker"
+
+    def __init__(self, name: str, target: tuple[str, ...] | None = None):
+        self.name = name
+        self.target = target
+
+    def reset(self, env: FollowEnv) -> None:
+        if self.target is None:
+            self.mask = env.surface.copy()
+        else:
+            self.mask = sensor_mask(self.target)
+            outside = [s for s, m, ok in zip(SENSORS, self.mask, env.surface) if m and not ok]
+            if outside:
+                raise ValueError(
+                    f"attacker {self.name!r} targets {outside}, outside the attack surface "
+                    f"{[s for s, ok in zip(SENSORS, env.surface) if ok]}"
+                )
+        self.full = env.attack_sign * env.tau * self.mask
+
+
+class NoAttack(Attacker):
+    def act(self, env):
+        return np.zeros(N_SENSORS)
+
+
+class ConstantAttack(Attacker):
+    """Full bias +tau_k on every targeted sensor, all episode long."""
+
+    def act(self, env):
+        return self.full
+
+
+class RandomAttack(Attacker):
+    """Independent uniform injections in [-tau_k, tau_k] on the targeted sensors."""
+
+    def act(self, env):
+        return env.np_random.uniform(-1.0, 1.0, N_SENSORS) * env.tau * self.mask
+
+
+class SwitchingAttack(Attacker):
+    """Full bias on one targeted sensor, moving to another one every ``switch_period`` seconds."""
+
+    def reset(self, env):
+        super().reset(env)
+        self.candidates = np.flatnonzero(self.mask)
+        self.period = max(1, int(round(env.params.attack.switch_period / env.params.dt)))
+        self.current = int(env.np_random.choice(self.candidates))
+
+    def act(self, env):
+        if env.step_count > 0 and env.step_count % self.period == 0 and len(self.candidates) > 1:
+            others = self.candidates[self.candidates != self.current]
+            self.current = int(env.np_random.choice(others))
+        out = np.zeros(N_SENSORS)
+        out[self.current] = self.full[self.current]
+        return out
+
+
+class RampAttack(Attacker):
+    """A slow ramp from 0 to the full bias over ``ramp_duration`` seconds, then held."""
+
+    def act(self, env):
+        t = env.step_count * env.params.dt
+        return self.full * min(1.0, t / env.params.attack.ramp_duration)
+
+
+# ------------------------------------------------------------------ baseline defenders
+
+
+class Defender(Player):
+    role = "defender"
+
+    def __init__(self, name: str):
+        self.name = name
+
+
+class EqualWeights(Defender):
+    def act(self, env):
+        return Defence(np.full(N_SENSORS, 1.0 / N_SENSORS))
+
+
+class InverseVariance(Defender):
+    """Static inverse-variance weights from the known noise: the paper's "Kalman" baseline."""
+
+    def reset(self, env):
+        self.weights = inverse_variance_weights(env.noise_std)
+
+    def act(self, env):
+        return Defence(self.weights)
+
+
+class MedianFusion(Defender):
+    """The median of the four readings: weight 1/2 on the two middle ones."""
+
+    def act(self, env):
+        order = np.argsort(env.readings)
+        w = np.zeros(N_SENSORS)
+        w[order[1:3]] = 0.5
+        return Defence(w)
+
+
+class Oracle(Defender):
+    """Knows which sensors are attacked at this step and the noise: inverse-variance over the clean
+    sensors (over all of them when every sensor is attacked). The lower bound for learned defenders."""
+
+    def act(self, env):
+        clean = env.injection == 0.0
+        return Defence(inverse_variance_weights(env.noise_std, clean if clean.any() else None))
+
+
+class KalmanFilter(Defender):
+    """Scalar Kalman filter on the leader's speed with known noise (random-walk model, process noise
+    from the leader's OU diffusion). ``gated`` adds a chi-square innovation test per sensor that drops
+    readings whose normalised innovation exceeds ``baselines.kalman_gate``; rejected steps only predict.
+
+    The filter's estimate carries its prior, so it is returned as ``estimate``; the reported weights
+    are its gains on the current readings, normalised onto the simplex.
+    """
+
+    def __init__(self, name: str, gated: bool = False):
+        super().__init__(name)
+        self.gated = gated
+
+    def reset(self, env):
+        self.gate = env.params.baselines.kalman_gate if self.gated else None
+        self.r = np.square(env.noise_std)
+        leader = env.params.leader
+        self.q = max((leader.ou_sigma**2) * env.params.dt, 1e-8)
+        self.x: float | None = None
+        self.p = 0.0
+        self.last_weights = inverse_variance_weights(env.noise_std)
+
+    def act(self, env):
+        z = env.readings
+        if self.x is None:
+            # A robust start: the median is not pulled by one biased sensor.
+            self.x = float(median_reading(z)) if self.gate else float(inverse_variance_weights(env.noise_std) @ z)
+            self.p = float(1.0 / np.sum(1.0 / self.r))
+            return Defence(self.last_weights, self.x)
+        p_prior = self.p + self.q
+        accepted = np.ones(N_SENSORS, dtype=bool)
+        if self.gate:
+            nis = np.square(z - self.x) / (p_prior + self.r)
+            accepted = nis <= self.gate
+        if not accepted.any():
+            self.p = p_prior
+            return Defence(self.last_weights, self.x)
+        info = 1.0 / p_prior + np.sum(1.0 / self.r[accepted])
+        self.p = 1.0 / info
+        gains = np.where(accepted, self.p / self.r, 0.0)
+        self.x = float(self.p * (self.x / p_prior) + gains @ z)
+        self.last_weights = gains / gains.sum()
+        return Defence(self.last_weights, self.x)
+
+
+# ------------------------------------------------------------------ learned players
+
+
+class ModelPlayer(Player):
+    """A saved SB3 model embedded as a player. The recurrent state is kept per env and reset at the
+    start of every episode (RecurrentPPO.predict keeps no state by itself).
+
+    It calls the policy's own forward pass (``policy._predict``) on tensors and keeps the LSTM
+    state as tensors: the same actions as ``model.predict`` (a test checks it) at about half the
+    cost, which matters because an embedded opponent acts once per env step.
+    """
+
+    def __init__(self, model, role: str, name: str = "learned", deterministic: bool = True):
+        self.model = model
+        self.role = role  # type: ignore[misc]
+        self.name = name
+        self.deterministic = deterministic
+        self.recurrent = hasattr(model.policy, "lstm_hidden_state_shape")
+
+    def reset(self, env):
+        self.model.policy.set_training_mode(False)
+        self.state = None
+        self.episode_start = torch.ones(1)
+
+    def act(self, env):
+        obs = torch.as_tensor(env.observe(self.role)[None])
+        policy = self.model.policy
+        with torch.no_grad():
+            if self.recurrent:
+                if self.state is None:
+                    zeros = torch.zeros(policy.lstm_hidden_state_shape)
+                    self.state = (zeros, zeros.clone())
+                actions, self.state = policy._predict(
+                    obs, lstm_states=self.state, episode_starts=self.episode_start, deterministic=self.deterministic
+                )
+                self.episode_start = torch.zeros(1)
+            else:
+                actions = policy._predict(obs, deterministic=self.deterministic)
+        # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
+        return env.game_action(self.role, np.clip(actions[0].numpy(), -1.0, 1.0))
+
+
+# ------------------------------------------------------------------ specs
+
+ATTACKERS: dict[str, type[Attacker]] = {
+    "none": NoAttack,
+    "constant": ConstantAttack,
+    "random": RandomAttack,
+    "switching": SwitchingAttack,
+    "ramp": RampAttack,
+}
+
+DEFENDERS: dict[str, Callable[[str], Defender]] = {
+    "equal": EqualWeights,
+    "inverse_variance": InverseVariance,
+    "kalman": KalmanFilter,
+    "median": MedianFusion,
+    "kalman_gated": lambda name: KalmanFilter(name, gated=True),
+    "oracle": Oracle,
+}
+
+
+def validate_spec(spec: str, role: str) -> tuple[str, tuple[str, ...] | None]:
+    """Parse ``kind[:sensor+sensor]`` for ``role``; raise ValueError naming the valid choices."""
+    if not isinstance(spec, str) or not spec:
+        raise ValueError(f"a {role} spec must be a non-empty string, got {spec!r}")
+    kind, _, target = spec.partition(":")
+    table = ATTACKERS if role == "attacker" else DEFENDERS
+    if kind not in table:
+        raise ValueError(f"unknown {role} {kind!r}; valid {role}s: {sorted(table)}")
+    if not target:
+        return kind, None
+    if role != "attacker":
+        raise ValueError(f"defender {spec!r} takes no sensor target")
+    sensors = tuple(target.split("+"))
+    unknown = [s for s in sensors if s not in SENSORS]
+    if unknown:
+        raise ValueError(f"{spec!r}: unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
+    return kind, sensors
+
+
+def make_player(spec: str, role: str) -> Player:
+    kind, target = validate_spec(spec, role)
+    if role == "attacker":
+        return ATTACKERS[kind](spec, target)
+    return DEFENDERS[kind](spec)

@@ -1,0 +1,113 @@
+"""Run folders that reproduce themselves, and atomic writes.
+
+Every write goes to a temporary file in the same folder and is renamed over the target, so an
+interrupted run never leaves a half-written artefact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import shlex
+import sys
+import tempfile
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import yaml
+
+PACKAGES = ("hwattack", "numpy", "torch", "gymnasium", "highway-env", "stable-baselines3", "sb3-contrib", "rerun-sdk", "pydantic")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual mode
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_json(path: str | Path, data) -> Path:
+    return atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "item"):
+        return o.item()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def atomic_save_model(model, path: str | Path) -> Path:
+    """``model.save`` to a temporary zip, then rename over ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp.zip")
+    try:
+        model.save(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def new_run_dir(root: str | Path, name: str) -> Path:
+    """Create ``root/name_N`` with N one more than the highest existing; never reuse a folder."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    pattern = re.compile(rf"^{re.escape(name)}_(\d+)$")
+    taken = [int(m.group(1)) for p in root.iterdir() if (m := pattern.match(p.name))]
+    n = max(taken, default=0) + 1
+    while True:
+        run = root / f"{name}_{n}"
+        try:
+            run.mkdir()
+            return run
+        except FileExistsError:
+            n += 1
+
+
+def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = None) -> None:
+    """The reproducibility bundle: resolved config, the exact command, seed and versions."""
+    argv = sys.argv if argv is None else argv
+    command = shlex.join(["hwattack", *argv[1:]]) if argv and argv[0].endswith("hwattack") else shlex.join(argv)
+    atomic_write_text(run / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    atomic_write_text(run / "command.txt", command + "\n")
+    atomic_write_json(
+        run / "run.json",
+        {
+            "seed": seed,
+            "command": command,
+            "cwd": os.getcwd(),
+            "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "versions": versions(),
+        },
+    )

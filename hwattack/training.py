@@ -1,0 +1,228 @@
+"""The training schedule: warm-up against scripted attackers, then alternating best responses.
+
+SB3 has no self-play, so each player learns in its own view of the game with the opponent frozen
+inside the env (the RARL / ATLA pattern):
+
+1. warm-up: the defender trains against a uniform pool of scripted attackers;
+2. each round: the learning attacker trains against a frozen copy of the current defender, then the
+   defender trains against a pool of scripted attackers and the last few attacker snapshots, so that
+   it does not overfit a single adversary.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from hwattack.callbacks import GameMetricsCallback, ScheduleProgressCallback
+from hwattack.config import ConfigError, TrainConfig
+from hwattack.envs.follow import FollowEnv
+from hwattack.players import ModelPlayer, Player, make_player
+from hwattack.runs import atomic_save_model
+
+RECURRENT = {"recurrent_ppo"}
+
+
+def algo_class(name: str):
+    if name == "recurrent_ppo":
+        from sb3_contrib import RecurrentPPO
+
+        return RecurrentPPO
+    if name == "tqc":
+        from sb3_contrib import TQC
+
+        return TQC
+    import stable_baselines3 as sb3
+
+    classes = {"ppo": sb3.PPO, "a2c": sb3.A2C, "sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG}
+    if name not in classes:
+        raise ConfigError(f"unknown algorithm {name!r}; valid choices: {sorted([*classes, 'recurrent_ppo', 'tqc'])}")
+    return classes[name]
+
+
+def check_hyperparams(algo: str, hyperparams: dict, role: str) -> None:
+    """Unknown constructor arguments are a config error, found before any run folder exists."""
+    cls = algo_class(algo)
+    valid = sorted(p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "env"))
+    valid = [p for p in valid if p not in ("seed", "tensorboard_log", "device", "verbose", "_init_setup_model")]
+    unknown = sorted(set(hyperparams) - set(valid))
+    if unknown:
+        raise ConfigError(f"{role}.hyperparams: unknown {algo} hyperparameter(s) {unknown}; valid hyperparameters: {valid}")
+
+
+def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: str | None):
+    cls = algo_class(algo)
+    hp = dict(hyperparams)
+    policy = hp.pop("policy", "MlpLstmPolicy" if algo in RECURRENT else "MlpPolicy")
+    try:
+        return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
+    except (TypeError, ValueError, AssertionError) as e:  # e.g. an unknown policy_kwargs entry
+        raise ConfigError(f"{algo} hyperparameters {hp}: {type(e).__name__}: {e}") from None
+
+
+def load_model(algo: str, path: str | Path):
+    """Load a saved SB3 model. SB3 zips hold pickles: load only files you trust."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"model file {str(path)!r} does not exist")
+    try:
+        return algo_class(algo).load(path, device="cpu")
+    except Exception as e:  # a truncated or foreign zip: say which file and why
+        raise ConfigError(f"cannot load {algo} model from {str(path)!r}: {type(e).__name__}: {e}") from None
+
+
+def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int) -> DummyVecEnv:
+    opponent = "none" if role == "defender" else "inverse_variance"
+    env_config = {**cfg.scenario.model_dump(), "player": role, "opponent": opponent}
+    return make_vec_env(FollowEnv, n_envs=n_envs, seed=seed, env_kwargs={"config": env_config}, vec_env_cls=DummyVecEnv)
+
+
+def set_pool(vec_env: DummyVecEnv, pool: list[Callable[[], Player]], probabilities=None) -> None:
+    for env in vec_env.envs:
+        env.unwrapped.set_opponents(pool, probabilities)
+
+
+def scripted(specs: list[str], role: str = "attacker") -> list[Callable[[], Player]]:
+    return [lambda spec=spec: make_player(spec, role) for spec in specs]
+
+
+def frozen_player(model, role: str, name: str) -> Callable[[], Player]:
+    return lambda: ModelPlayer(model, role, name=name)
+
+
+@dataclass
+class Phase:
+    name: str
+    role: str
+    steps: int
+    seconds: float
+    episodes: list[dict] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        out = {
+            "phase": self.name,
+            "role": self.role,
+            "steps": self.steps,
+            "seconds": round(self.seconds, 3),
+            "env_steps_per_s": round(self.steps / self.seconds, 1) if self.seconds > 0 else None,
+            "episodes": len(self.episodes),
+        }
+        for key in ("mean_abs_deviation", "mean_regret", "collided"):
+            if self.episodes:
+                out[f"train/{key}"] = float(np.mean([e[key] for e in self.episodes]))
+        return out
+
+
+@dataclass
+class TrainResult:
+    defender: object
+    attacker: object
+    attacker_steps: int
+    phases: list[Phase]
+    snapshots: list[Path]
+
+
+def effective_steps(model, steps: int) -> int:
+    """Env steps that ``model.learn(steps)`` really takes: on-policy algorithms collect whole
+    rollouts of n_steps * n_envs, off-policy ones whole vec-env steps."""
+    if steps <= 0:
+        return 0
+    chunk = model.n_steps * model.n_envs if hasattr(model, "n_steps") else model.n_envs
+    return math.ceil(steps / chunk) * chunk
+
+
+def planned_steps(cfg: TrainConfig, defender, attacker) -> int:
+    s = cfg.schedule
+    return effective_steps(defender, s.warmup_steps) + s.rounds * (
+        effective_steps(defender, s.defender_steps) + effective_steps(attacker, s.attacker_steps)
+    )
+
+
+def train(
+    cfg: TrainConfig,
+    run: Path,
+    seed: int,
+    advance: Callable[[int], None] = lambda n: None,
+    log: Callable[[str], None] = print,
+    set_total: Callable[[int], None] = lambda n: None,
+) -> TrainResult:
+    torch.set_num_threads(1)  # 2 cores, no GPU: more threads make SB3 slower here
+    sched = cfg.schedule
+    tb = str(run / "tb")
+    snapshots_dir = run / "snapshots"
+    snapshots_dir.mkdir(exist_ok=True)
+
+    defender_env = make_role_env(cfg, "defender", cfg.defender.n_envs, seed)
+    attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, seed + 10_000)
+    defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
+    attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + 1, tb)
+    set_total(planned_steps(cfg, defender, attacker))
+    phases: list[Phase] = []
+    progress = ScheduleProgressCallback(advance)
+
+    def learn(model, steps: int, name: str, role: str) -> None:
+        if steps <= 0:
+            return
+        metrics = GameMetricsCallback(prefix="game" if role == "defender" else "attack")
+        start, before = time.perf_counter(), model.num_timesteps
+        model.learn(steps, callback=[progress, metrics], reset_num_timesteps=False, tb_log_name=role)
+        taken = model.num_timesteps - before
+        phase = Phase(name, role, taken, time.perf_counter() - start, metrics.episodes)
+        phases.append(phase)
+        s = phase.summary()
+        dev = s.get("train/mean_abs_deviation")
+        log(
+            f"{name}: {taken} steps in {phase.seconds:.1f} s ({s['env_steps_per_s']} env-steps/s)"
+            + (f", train mean |deviation| {dev:.2f} m" if dev is not None else "")
+        )
+
+    set_pool(defender_env, scripted(sched.warmup_attackers))
+    learn(defender, sched.warmup_steps, "warm-up", "defender")
+
+    attacker_snapshots: list[object] = []
+    snapshot_paths: list[Path] = []
+    attacker_steps = 0
+    for r in range(1, sched.rounds + 1):
+        if sched.attacker_steps > 0:
+            frozen_defender = _freeze(defender, cfg.defender.algo, snapshots_dir / f"defender_round{r}.zip")
+            set_pool(attacker_env, [frozen_player(frozen_defender, "defender", f"defender@round{r}")])
+            learn(attacker, sched.attacker_steps, f"round {r} attacker", "attacker")
+            attacker_steps = attacker.num_timesteps
+            path = snapshots_dir / f"attacker_round{r}.zip"
+            attacker_snapshots.append(_freeze(attacker, cfg.attacker.algo, path))
+            snapshot_paths.append(path)
+        pool, probs = attacker_pool(sched.pool_scripted, attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else [], sched.snapshot_probability)
+        set_pool(defender_env, pool, probs)
+        learn(defender, sched.defender_steps, f"round {r} defender", "defender")
+
+    defender_env.close()
+    attacker_env.close()
+    return TrainResult(defender, attacker, attacker_steps, phases, snapshot_paths)
+
+
+def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float):
+    """Scripted attackers share 1 - p of the draws, snapshots share p (all of it if no scripted)."""
+    pool = scripted(scripted_specs)
+    learned = [frozen_player(m, "attacker", f"attacker_snapshot{i}") for i, m in enumerate(snapshots)]
+    if not learned:
+        return pool, None
+    if not pool:
+        return learned, None
+    p = snapshot_probability
+    probs = [(1 - p) / len(pool)] * len(pool) + [p / len(learned)] * len(learned)
+    return pool + learned, np.asarray(probs) / np.sum(probs)
+
+
+def _freeze(model, algo: str, path: Path):
+    """An independent, frozen copy of ``model`` (saved to ``path`` as a snapshot artefact)."""
+    atomic_save_model(model, path)
+    return algo_class(algo).load(path, device="cpu")

@@ -1,0 +1,148 @@
+"""`hwattack train` and `hwattack evaluate` end to end, on tiny budgets."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from hwattack.cli import app
+
+TINY = [
+    "--set", "scenario.duration=3",
+    "--set", "evaluation.episodes=2",
+    "--set", "schedule.rounds=1",
+    "--set", "schedule.pool_snapshots=1",
+]
+for role in ("defender", "attacker"):
+    TINY += [
+        "--set", f"{role}.n_envs=2",
+        "--set", f"{role}.hyperparams.n_steps=16",
+        "--set", f"{role}.hyperparams.batch_size=32",
+        "--set", f"{role}.hyperparams.n_epochs=2",
+        "--set", f"{role}.hyperparams.policy_kwargs.lstm_hidden_size=8",
+        "--set", f"{role}.hyperparams.policy_kwargs.net_arch=[8]",
+    ]
+
+ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.zip", "attacker.zip", "metrics.json",
+             "evaluation.md", "evaluation.csv"]
+DEFENDERS = {"learned", "equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"}
+ATTACKS = {"none", "constant:beacon", "switching", "ramp:beacon", "random", "constant", "learned"}
+
+runner = CliRunner()
+
+
+def run_cli(*args):
+    result = runner.invoke(app, list(args), catch_exceptions=False)
+    return result
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """One tiny training run through the real console entry point, in a subprocess."""
+    out = tmp_path_factory.mktemp("runs")
+    cmd = [sys.executable, "-m", "hwattack", "train", "--scenario", "follow", "--timesteps", "256",
+           "--seed", "3", "--out", str(out), *TINY]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run,) = out.iterdir()
+    return run, proc
+
+
+def test_train_writes_every_artefact(trained_run):
+    run, proc = trained_run
+    assert run.name == "follow_1"
+    for name in ARTEFACTS:
+        assert (run / name).is_file() and (run / name).stat().st_size > 0, name
+    assert any((run / "tb").rglob("events.out.tfevents.*"))
+    assert "--seed 3" in (run / "command.txt").read_text()
+    bundle = json.loads((run / "run.json").read_text())
+    assert bundle["seed"] == 3 and bundle["versions"]["stable-baselines3"] != "not installed"
+    assert "learned" in proc.stdout and "oracle" in proc.stdout  # the printed table
+
+
+def test_evaluation_table_covers_every_defender_and_attack(trained_run):
+    run, _ = trained_run
+    rows = list(csv.DictReader((run / "evaluation.csv").open()))
+    assert {(r["defender"], r["attacker"]) for r in rows} == {(d, a) for d in DEFENDERS for a in ATTACKS}
+    metrics = json.loads((run / "metrics.json").read_text())
+    episodes = metrics["evaluation_episodes"]
+    assert len(episodes) == len(rows) * 2
+    for r in rows:
+        assert r["episodes"] == "2"
+        cell = [e for e in episodes if e["defender"] == r["defender"] and e["attacker"] == r["attacker"]]
+        # every cell is the mean of its episodes, computed from the env's info
+        assert float(r["mean_abs_deviation"]) == pytest.approx(sum(e["mean_abs_deviation"] for e in cell) / 2)
+        for key in ("mean_abs_deviation", "final_abs_deviation", "mean_regret", "collision_rate"):
+            assert math.isfinite(float(r[key]))
+    assert metrics["attacker_trained_steps"] > 0
+    assert [p["phase"] for p in metrics["phases"]] == ["warm-up", "round 1 attacker", "round 1 defender"]
+
+
+def test_evaluate_reprints_the_same_numbers(trained_run):
+    run, _ = trained_run
+    result = run_cli("evaluate", str(run), "--json")
+    assert result.exit_code == 0, result.output
+    printed = json.loads(result.stdout)
+    saved = json.loads((run / "metrics.json").read_text())["evaluation"]
+    assert printed == saved
+
+
+def test_same_seed_same_metrics(tmp_path):
+    def metrics(folder):
+        result = run_cli("train", "--timesteps", "128", "--seed", "11", "--out", str(folder), *TINY)
+        assert result.exit_code == 0, result.output
+        (run,) = folder.iterdir()
+        m = json.loads((run / "metrics.json").read_text())
+        return m["evaluation_episodes"], [{k: v for k, v in p.items() if "second" not in k and "per_s" not in k}
+                                          for p in m["phases"]]
+
+    assert metrics(tmp_path / "a") == metrics(tmp_path / "b")
+
+
+def test_a_new_run_never_overwrites_an_existing_folder(tmp_path):
+    (tmp_path / "follow_1").mkdir()
+    (tmp_path / "follow_1" / "keep.txt").write_text("x")
+    result = run_cli("train", "--timesteps", "64", "--seed", "1", "--out", str(tmp_path), *TINY,
+                     "--set", "schedule.rounds=0", "--set", "evaluation.episodes=1")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "follow_1" / "keep.txt").read_text() == "x"
+    assert (tmp_path / "follow_2" / "metrics.json").is_file()
+
+
+@pytest.mark.parametrize("args,pattern", [
+    (["train", "--scenario", "folow"], "unknown scenario 'folow'"),
+    (["train", "--set", "schedule.roundz=2"], "unknown key 'schedule.roundz'"),
+    (["train", "--set", "scenario.attack.tau.beacon=0"], "tau of beacon is 0.0"),
+    (["train", "--algo", "dqnn"], "unknown algorithm 'dqnn'"),
+    (["train", "--set", "defender.hyperparams.n_stepz=3"], "unknown recurrent_ppo hyperparameter(s) ['n_stepz']"),
+    (["evaluate", "/nonexistent/run"], "does not exist"),
+    (["evaluate", "--defender", "oracle:beacon"], "takes no sensor target"),
+])
+def test_bad_input_exits_2_with_one_line(tmp_path, args, pattern):
+    if args[0] == "train":
+        args = [*args, "--out", str(tmp_path), "--timesteps", "64"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert pattern in result.stderr
+    assert "Traceback" not in result.output
+    assert result.stderr.count("error:") == 1
+    if args[0] == "train":
+        assert not any(tmp_path.iterdir()), "a rejected config must not leave a run folder"
+
+
+def test_truncated_model_file_gives_a_clear_error(trained_run, tmp_path):
+    run, _ = trained_run
+    broken = tmp_path / "run"
+    broken.mkdir()
+    for name in ("config.yaml", "attacker.zip"):
+        (broken / name).write_bytes((run / name).read_bytes())
+    (broken / "defender.zip").write_bytes((run / "defender.zip").read_bytes()[:200])
+    result = runner.invoke(app, ["evaluate", str(broken)])
+    assert result.exit_code == 2
+    assert "cannot load recurrent_ppo model from" in result.stderr
+    assert not (Path(broken) / "metrics.json").exists()

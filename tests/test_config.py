@@ -1,0 +1,93 @@
+"""Configuration: precedence, validation and the one-line errors."""
+
+import pytest
+
+from hwattack.config import (
+    ConfigError,
+    load_yaml,
+    parse_override,
+    resolve_train_config,
+    scenario_names,
+)
+
+
+def test_packaged_scenarios_are_found():
+    assert {"follow", "beacon_only", "all_sensors"} <= set(scenario_names())
+
+
+@pytest.mark.parametrize("name", ["follow", "beacon_only", "all_sensors"])
+def test_every_packaged_scenario_resolves(name):
+    cfg = resolve_train_config(name)
+    assert cfg.defender.algo == "recurrent_ppo"
+    assert cfg.defender.hyperparams["policy"] == "MlpLstmPolicy"  # from configs/algos/recurrent_ppo.yaml
+
+
+def test_precedence_scenario_then_file_then_set(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("schedule: {rounds: 5, warmup_steps: 7}\nscenario: {leader: {mean_speed: 20.0}}\n")
+    cfg = resolve_train_config("follow", f, ["schedule.rounds=3", "defender.hyperparams.learning_rate=0.01"])
+    assert cfg.schedule.rounds == 3  # --set beats --config
+    assert cfg.schedule.warmup_steps == 7  # --config beats the scenario YAML
+    assert cfg.scenario.leader.mean_speed == 20.0
+    assert cfg.scenario.leader.ou_sigma == 0.3  # untouched nested keys keep their defaults
+    assert cfg.defender.hyperparams["learning_rate"] == 0.01  # beats configs/algos
+    assert cfg.defender.hyperparams["n_steps"] == 128
+
+
+def test_algo_flag_pulls_that_algorithms_hyperparameters():
+    cfg = resolve_train_config("follow", extra={"defender": {"algo": "ppo"}})
+    assert cfg.defender.algo == "ppo" and "policy" not in cfg.defender.hyperparams
+    assert cfg.attacker.algo == "recurrent_ppo"
+
+
+@pytest.mark.parametrize(
+    "override,pattern",
+    [
+        ("schedule.roundz=3", r"unknown key 'schedule.roundz' \(did you mean 'rounds'\?\); valid keys here: \[.*'rounds'"),
+        ("bogus=1", r"unknown key 'bogus'; valid keys here: \['attacker', 'defender'"),
+        ("scenario.attack.surface=[]", r"scenario.attack.surface: the attack surface is empty"),
+        ("scenario.attack.surface=[lidar]", r"unknown sensor\(s\) \['lidar'\]; valid sensors"),
+        ("scenario.dt=5", r"Theorem 1 needs 0 < lam\*dt < 2"),
+        ("scenario.duration=0.01", r"duration = 0.01 s is shorter than one step"),
+        ("scenario.sensors.noise_std.radar=-1", r"noise std of radar is -1.0"),
+        ("scenario.leader.process=jumpy", r"scenario.leader.process: Input should be 'ou' or 'constant' \(got 'jumpy'\)"),
+        ("defender.algo=dqnn", r"unknown algorithm 'dqnn'; valid choices"),
+        ("evaluation.attacks=[laser]", r"unknown attacker 'laser'; valid attackers"),
+        ("schedule.rounds=-1", r"schedule.rounds: Input should be greater than or equal to 0 \(got -1\)"),
+        ("scenario.leader.mean_speed=.nan", r"scenario.leader.mean_speed"),
+    ],
+)
+def test_bad_values_give_one_line_naming_the_key(override, pattern):
+    with pytest.raises(ConfigError, match=pattern) as err:
+        resolve_train_config("follow", overrides=[override])
+    assert "\n" not in str(err.value)
+
+
+def test_attack_target_outside_the_surface_is_rejected():
+    with pytest.raises(ConfigError, match=r"evaluation.attacks: 'constant:beacon' targets \['beacon'\], outside"):
+        resolve_train_config("follow", overrides=["scenario.attack.surface=[radar]", "schedule.warmup_attackers=[constant]",
+                                                  "schedule.pool_scripted=[constant]"])
+
+
+def test_unknown_scenario_lists_the_choices():
+    with pytest.raises(ConfigError, match=r"unknown scenario 'folow' \(did you mean 'follow'\?\); valid scenarios: \["):
+        resolve_train_config("folow")
+
+
+def test_override_parsing():
+    assert parse_override("a.b.c=3") == {"a": {"b": {"c": 3}}}
+    assert parse_override("a=[x, y]") == {"a": ["x", "y"]}
+    with pytest.raises(ConfigError, match="expected key=value"):
+        parse_override("novalue")
+
+
+def test_yaml_is_read_safely(tmp_path):
+    f = tmp_path / "evil.yaml"
+    f.write_text("scenario: !!python/object/apply:os.system ['echo pwned']\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_yaml(f)
+    f.write_text("- just\n- a list\n")
+    with pytest.raises(ConfigError, match="top level must be a mapping"):
+        load_yaml(f)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_yaml(tmp_path / "missing.yaml")

@@ -1,0 +1,176 @@
+"""The highway-env scenario: registration, checkers, info, rendering, errors, determinism."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import hwattack
+from hwattack import game, theory
+from hwattack.config import ConfigError
+from hwattack.envs.follow import FollowAttackerEnv, FollowEnv
+
+INFO_KEYS = {
+    "spacing", "optimal_spacing", "deviation", "regret", "leader_speed", "follower_speed",
+    "estimated_speed", "readings", "attack", "weights", "crashed",
+}
+
+
+@pytest.mark.parametrize("env_id", sorted(hwattack.ENV_IDS))
+def test_checkers_pass_on_every_registered_env(env_id):
+    env = gym.make(env_id, config={"duration": 5.0})
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=True)
+
+
+@pytest.mark.parametrize("env_id", sorted(hwattack.ENV_IDS))
+def test_info_carries_the_game_state(env_id):
+    env = gym.make(env_id, config={"duration": 2.0})
+    _, info = env.reset(seed=0)
+    assert INFO_KEYS <= set(info)
+    _, _, _, _, info = env.step(env.action_space.sample())
+    assert INFO_KEYS <= set(info)
+    for key in ("readings", "attack", "weights"):
+        assert np.asarray(info[key]).shape == (4,)
+    assert np.sum(info["weights"]) == pytest.approx(1.0)
+    assert info["deviation"] == pytest.approx(info["spacing"] - info["optimal_spacing"])
+    assert info["regret"] == pytest.approx(info["deviation"] ** 2)
+
+
+def test_info_readings_are_what_the_step_fused():
+    env = FollowEnv(config={"opponent": "random", "duration": 3.0})
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, 4))
+        assert info["estimated_speed"] == pytest.approx(float(np.dot(info["weights"], info["readings"])))
+
+
+def test_same_seed_same_trajectory():
+    def run(seed):
+        env = FollowEnv(config={"opponent": "switching", "duration": 10.0})
+        env.reset(seed=seed)
+        rng = np.random.default_rng(5)
+        out = []
+        done = False
+        while not done:
+            _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 4))
+            out.append((info["spacing"], info["estimated_speed"], r, *info["readings"]))
+            done = term or trunc
+        return np.array(out)
+
+    a, b, c = run(7), run(7), run(8)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_render_returns_a_real_frame_with_distinct_vehicle_colours():
+    env = FollowEnv(config={"duration": 2.0}, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(np.zeros(4))
+    frame = env.render()
+    h, w = env.config["screen_height"], env.config["screen_width"]
+    assert frame.shape == (h, w, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5  # not blank
+    colours = {tuple(c) for c in frame.reshape(-1, 3)}
+    from hwattack.envs.follow import LEADER_COLOR
+    from highway_env.vehicle.graphics import VehicleGraphics
+
+    assert LEADER_COLOR in colours
+    assert tuple(VehicleGraphics.DEFAULT_COLOR) in colours or tuple(VehicleGraphics.EGO_COLOR) in colours
+    env.close()
+
+
+def test_collision_terminates():
+    # The all-sensor constant attack pushes every reading up: the follower closes in and crashes.
+    env = FollowEnv(config={"opponent": "constant", "duration": 200.0})
+    env.reset(seed=0)
+    terminated = False
+    for _ in range(2000):
+        _, _, terminated, truncated, info = env.step(np.zeros(4))
+        if terminated or truncated:
+            break
+    assert terminated and info["crashed"] and info["spacing"] <= 0
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, 0]])
+@pytest.mark.parametrize("cls", [FollowEnv, FollowAttackerEnv])
+def test_bad_actions_raise_a_clear_error(cls, bad):
+    env = cls(config={"duration": 2.0})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN or inf|must have shape"):
+        env.step(np.array(bad, dtype=float))
+
+
+def test_out_of_range_attacker_actions_are_clipped_to_tau():
+    env = FollowAttackerEnv(config={"duration": 2.0, "attack": {"surface": ["radar", "beacon"]}})
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([5.0, -7.0, 3.0, 9.0]))
+    tau = env.tau
+    assert np.allclose(info["attack"], [0.0, -tau[1], tau[2], 0.0])
+
+
+def test_unknown_config_key_names_the_valid_keys():
+    with pytest.raises(ConfigError, match="unknown config key\\(s\\) \\['bogus'\\]; scenario keys: .*'attack'"):
+        FollowEnv(config={"bogus": 1})
+    with pytest.raises(ConfigError, match="attack.tau: .*tau of beacon is -1.0"):
+        FollowEnv(config={"attack": {"tau": {"camera": 0.5, "radar": 1, "beacon": -1, "roadside": 1.5}}})
+    with pytest.raises(ConfigError, match="attack.surface: .*empty"):
+        FollowEnv(config={"attack": {"surface": []}})
+    with pytest.raises(ConfigError, match="Theorem 1 needs 0 < lam\\*dt < 2"):
+        FollowEnv(config={"lam": 25.0})
+    with pytest.raises(ConfigError, match="opponent: .*unknown attacker 'laser'; valid attackers"):
+        FollowEnv(config={"opponent": "laser"})
+
+
+def test_reset_options_config_changes_the_scenario():
+    env = FollowEnv(config={"duration": 2.0})
+    env.reset(seed=0, options={"config": {"leader": {"mean_speed": 10.0}}})
+    assert env.leader_speed == 10.0
+
+
+@pytest.mark.parametrize(
+    "mode,expected_final",
+    [
+        ("optimal", lambda o, nu: o),
+        ("convergent", lambda o, nu: o),
+        # the paper's d*(nu) converges short of o(nu) by 1.199 nu - 0.9 nu (docs/theory.md)
+        ("proposition1", lambda o, nu: theory.initial_spacing(o, nu) + theory.spacing_gain_from_rest(nu)),
+    ],
+)
+def test_initial_spacing_modes(mode, expected_final):
+    nu = 25.0
+    env = FollowEnv(
+        config={
+            "duration": 60.0,
+            "leader": {"process": "constant", "mean_speed": nu},
+            "sensors": {"noise_std": {s: 1e-12 for s in game.SENSORS}},
+            "opponent": "none",
+            "follower": {"initial_spacing": mode, "accel_max": 1e6},  # the paper's model has no limit
+            "spacing": {"standstill": 2.0, "headway": 2.0},
+        }
+    )
+    env.reset(seed=0)
+    o = 2.0 + 2.0 * nu
+    for _ in range(500):
+        _, _, _, _, info = env.step(np.zeros(4))
+    assert info["spacing"] == pytest.approx(expected_final(o, nu), abs=1e-6)
+
+
+def test_convergent_start_reaches_the_optimal_spacing_under_acceleration_limits():
+    env = FollowEnv(
+        config={
+            "duration": 60.0,
+            "leader": {"process": "constant"},
+            "sensors": {"noise_std": {s: 1e-12 for s in game.SENSORS}},
+            "opponent": "none",
+            "follower": {"initial_spacing": "convergent", "accel_max": 3.0},
+            "spacing": {"standstill": 2.0, "headway": 6.0},
+        }
+    )
+    env.reset(seed=0)
+    assert env.follower_speed == 0.0
+    for _ in range(500):
+        _, _, _, _, info = env.step(np.zeros(4))
+    assert info["spacing"] == pytest.approx(info["optimal_spacing"], abs=1e-6)

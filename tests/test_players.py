@@ -1,0 +1,154 @@
+"""Scripted attackers and baseline defenders do what their docstrings say."""
+
+import numpy as np
+import pytest
+
+from hwattack import game
+from hwattack.config import ScenarioConfig
+from hwattack.envs.follow import FollowEnv
+from hwattack.evaluation import evaluate, summarize
+from hwattack.players import make_player, validate_spec
+
+BEACON = game.SENSORS.index("beacon")
+TAU = np.array([0.5, 1.0, 1.0, 1.5])
+
+
+def play(attacker: str, defender: str = "inverse_variance", steps: int = 300, **config):
+    env = FollowEnv(config={"opponent": attacker, "duration": steps * 0.1, **config})
+    env.reset(seed=0)
+    d = make_player(defender, "defender")
+    d.reset(env)
+    infos = []
+    for _ in range(steps):
+        _, _, term, trunc, info = env.step(d.act(env))
+        infos.append(info)
+        if term or trunc:
+            break
+    return env, infos
+
+
+def test_constant_attack_is_the_full_bias_on_its_target():
+    _, infos = play("constant:beacon", steps=20)
+    for info in infos:
+        expected = np.zeros(4)
+        expected[BEACON] = TAU[BEACON]
+        assert np.array_equal(info["attack"], expected)
+    _, infos = play("constant", steps=5)
+    assert np.allclose(infos[-1]["attack"], TAU)
+
+
+def test_random_attack_stays_in_the_box_and_on_the_surface():
+    _, infos = play("random", steps=200, attack={"surface": ["camera", "roadside"]})
+    attacks = np.array([i["attack"] for i in infos])
+    assert np.all(np.abs(attacks) <= TAU)
+    assert np.all(attacks[:, [1, 2]] == 0)
+    assert attacks[:, 0].std() > 0.1 and attacks[:, 3].std() > 0.1
+
+
+def test_switching_attack_moves_to_another_sensor_every_period():
+    _, infos = play("switching", steps=300, attack={"switch_period": 5.0})
+    targets = np.array([np.flatnonzero(i["attack"]) for i in infos])
+    assert targets.shape == (300, 1)  # exactly one sensor at a time
+    changes = np.flatnonzero(np.diff(targets[:, 0]))
+    assert np.array_equal(changes + 1, [50, 100, 150, 200, 250])
+
+
+def test_ramp_attack_rises_linearly_to_tau():
+    _, infos = play("ramp:beacon", steps=300, attack={"ramp_duration": 20.0})
+    beacon = np.array([i["attack"][BEACON] for i in infos])
+    assert beacon[0] == 0.0
+    assert beacon[99] == pytest.approx(TAU[BEACON] * 99 / 200)
+    assert np.all(beacon[200:] == TAU[BEACON])
+
+
+def test_negative_sign_opens_the_gap():
+    _, infos = play("constant:beacon", steps=200, attack={"sign": -1})
+    assert infos[-1]["attack"][BEACON] == -1.0 and infos[-1]["deviation"] > 5.0
+
+
+def test_attacker_outside_the_surface_is_an_error():
+    with pytest.raises(ValueError, match="targets \\['beacon'\\], outside the attack surface"):
+        FollowEnv(config={"opponent": "constant:beacon", "attack": {"surface": ["radar"]}})
+
+
+def test_oracle_ignores_attacked_sensors():
+    _, infos = play("constant:beacon", "oracle", steps=50)
+    assert all(i["weights"][BEACON] == 0 for i in infos)
+    _, infos = play("constant", "oracle", steps=5)  # every sensor attacked: all of them, inverse variance
+    assert np.allclose(infos[-1]["weights"], game.inverse_variance_weights([0.3, 0.5, 0.1, 1.0]))
+
+
+def test_median_weights_the_two_middle_readings():
+    env, infos = play("none", "median", steps=30)
+    for info in infos:
+        assert info["estimated_speed"] == pytest.approx(np.median(info["readings"]))
+
+
+def test_kalman_filter_estimates_the_leader_speed_better_than_static_weights():
+    def rmse(defender):
+        _, infos = play("none", defender, steps=600)
+        return np.sqrt(np.mean([(i["estimated_speed"] - i["leader_speed"]) ** 2 for i in infos]))
+
+    static = rmse("inverse_variance")
+    assert static == pytest.approx(np.sqrt(1 / np.sum(1 / np.square([0.3, 0.5, 0.1, 1.0]))), rel=0.1)
+    assert rmse("kalman") < 0.9 * static
+    assert rmse("equal") > static
+
+
+def test_gated_kalman_filter_rejects_a_gross_fault():
+    # With a large beacon bias (tau = 5 m/s) the innovation test rejects the beacon almost always.
+    _, infos = play("constant:beacon", "kalman_gated", steps=300,
+                    attack={"tau": {"camera": 0.5, "radar": 1.0, "beacon": 5.0, "roadside": 1.5}})
+    beacon_weight = np.mean([i["weights"][BEACON] for i in infos[1:]])
+    assert beacon_weight < 0.05
+    assert abs(infos[-1]["estimated_speed"] - infos[-1]["leader_speed"]) < 1.0
+
+
+def test_oracle_beats_every_baseline_under_the_beacon_attack_and_nobody_survives_all_sensors():
+    cfg = ScenarioConfig(duration=60.0)
+    specs = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"]
+    rows = summarize(evaluate(
+        cfg, {s: (lambda s=s: make_player(s, "defender")) for s in specs},
+        {a: (lambda a=a: make_player(a, "attacker")) for a in ("constant:beacon", "constant")}, episodes=2, seed=0))
+    beacon = {r.defender: r.mean_abs_deviation for r in rows if r.attacker == "constant:beacon"}
+    assert min(beacon, key=beacon.get) == "oracle"
+    assert beacon["oracle"] < 0.2 * beacon["inverse_variance"]
+    shared = {r.defender: r.collision_rate for r in rows if r.attacker == "constant"}
+    assert all(rate == 1.0 for rate in shared.values())  # a bias every sensor shares cannot be removed
+
+
+@pytest.mark.parametrize("spec,role,pattern", [
+    ("laser", "attacker", "unknown attacker 'laser'; valid attackers: \\["),
+    ("constant:lidar", "attacker", "unknown sensor\\(s\\) \\['lidar'\\]"),
+    ("oracle:beacon", "defender", "takes no sensor target"),
+    ("", "defender", "non-empty string"),
+])
+def test_bad_specs(spec, role, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        validate_spec(spec, role)
+
+
+@pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo"])
+def test_model_player_acts_like_model_predict(algo):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from hwattack.players import ModelPlayer
+    from hwattack.training import build_model
+
+    hp = {"n_steps": 16, "batch_size": 16}
+    hp["policy_kwargs"] = {"lstm_hidden_size": 8, "net_arch": [8]} if algo == "recurrent_ppo" else {"net_arch": [8]}
+    vec = make_vec_env(FollowEnv, n_envs=1, env_kwargs={"config": {"duration": 2.0}})
+    model = build_model(algo, hp, vec, seed=0, tensorboard_log=None)
+    env = FollowEnv(config={"duration": 2.0, "opponent": "random"})
+    player = ModelPlayer(model, "defender")
+    for episode in range(2):  # the second episode checks the state reset
+        env.reset(seed=episode)
+        player.reset(env)
+        state, start = None, np.ones(1, dtype=bool)
+        for _ in range(15):
+            expected, state = model.predict(env.observe("defender")[None], state=state, episode_start=start,
+                                            deterministic=True)
+            start = np.zeros(1, dtype=bool)
+            got = player.act(env)
+            assert np.allclose(got.weights, game.softmax_weights(expected[0], 3.0), atol=1e-6)
+            env.step(got)
