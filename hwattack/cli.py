@@ -16,10 +16,20 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from hwattack.config import ConfigError, TrainConfig, format_validation_error, load_yaml, resolve_train_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Attacks on AV car following, and defenders that stay safe.")
-console = Console(stderr=True)
-out = Console()
+# Logs and pipes get a wide table instead of rich's 80-column default.
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
+out = Console(width=None if sys.stdout.isatty() else 120)
 
 PICKLE_WARNING = "SB3 model files are pickles: load only files you trust."
+
+
+@app.callback()
+def _single_torch_thread() -> None:
+    """Every command runs torch on one thread: on these 2-core machines a second thread makes
+    small-batch inference and SB3 training several times slower."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def fail(message: str) -> None:
@@ -49,11 +59,14 @@ def train(
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Seed; drawn and printed when not given."),
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
     algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm (default recurrent_ppo)."),
+    no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
 ) -> None:
     """Train a defender against a scheduled learning attacker, then evaluate it against every baseline."""
     from hwattack import evaluation, runs
 
-    extra = {"defender": {"algo": algo}} if algo else {}
+    extra: dict = {"defender": {"algo": algo}} if algo else {}
+    if no_record:
+        extra["recording"] = {"enabled": False}
     try:
         cfg = resolve_train_config(scenario, config, set_, extra)
         if timesteps is not None:
@@ -112,9 +125,10 @@ def train(
         "evaluation": evaluation.as_dicts(rows),
         "evaluation_episodes": evaluation.as_dicts(episodes),
     }
-    _write_tables(run, cfg, rows)
+    caption = _caption(cfg, metrics["total_steps"])
+    _write_tables(run, rows, caption)
     runs.atomic_write_json(run / "metrics.json", metrics)
-    out.print(evaluation.to_rich_table(rows, title=_caption(cfg)))
+    out.print(evaluation.to_rich_table(rows, title=caption))
     console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
 
 
@@ -128,12 +142,12 @@ def _scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
     return cfg.model_copy(update={"schedule": s.model_copy(update=update)})
 
 
-def _caption(cfg: TrainConfig) -> str:
+def _caption(cfg: TrainConfig, trained_steps: int | None = None) -> str:
     e = cfg.evaluation
-    return (
-        f"{e.episodes} episode(s) of {cfg.scenario.duration:g} s per cell, seeds {e.seed}..{e.seed + e.episodes - 1}; "
-        f"training seed {cfg.seed}, {cfg.schedule.total_steps} env steps"
-    )
+    text = f"{e.episodes} episode(s) of {cfg.scenario.duration:g} s per cell, seeds {e.seed}..{e.seed + e.episodes - 1}"
+    if trained_steps is not None:
+        text += f"; training seed {cfg.seed}, {trained_steps} env steps"
+    return text
 
 
 def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defenders=None, attackers=None):
@@ -164,10 +178,10 @@ def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defend
     return evaluation.summarize(episodes), episodes, time.perf_counter() - start
 
 
-def _write_tables(run: Path, cfg: TrainConfig, rows) -> None:
+def _write_tables(run: Path, rows, caption: str) -> None:
     from hwattack import evaluation, runs
 
-    runs.atomic_write_text(run / "evaluation.md", evaluation.to_markdown(rows, caption=_caption(cfg)))
+    runs.atomic_write_text(run / "evaluation.md", evaluation.to_markdown(rows, caption=caption))
     runs.atomic_write_text(run / "evaluation.csv", evaluation.to_csv(rows))
 
 
@@ -238,7 +252,10 @@ def evaluate(
     if as_json:
         sys.stdout.write(json.dumps(evaluation.as_dicts(rows), indent=2) + "\n")
     else:
-        out.print(evaluation.to_rich_table(rows, title=_caption(cfg)))
+        trained = None
+        if run_dir is not None and (run_dir / "metrics.json").is_file():
+            trained = json.loads((run_dir / "metrics.json").read_text()).get("total_steps")
+        out.print(evaluation.to_rich_table(rows, title=_caption(cfg, trained)))
 
 
 def _override(cfg: TrainConfig, items: list[str]) -> TrainConfig:
@@ -271,6 +288,11 @@ def scenarios() -> None:
 
     for name in scenario_names():
         out.print(name)
+
+
+from hwattack import cli_record  # noqa: E402  (the record / view commands)
+
+cli_record.register(app)
 
 
 def main() -> None:  # pragma: no cover

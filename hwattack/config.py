@@ -251,12 +251,31 @@ class EvaluationConfig(_Strict):
         return v
 
 
+class RecordingConfig(_Strict):
+    """Rerun recordings of evaluation episodes during training, one .rrd per recorded round."""
+
+    enabled: bool = True  # `hwattack train --no-record` turns it off
+    every: int = Field(1, ge=1)  # after the warm-up (round 0) and every N-th round
+    attack: str = "switching"  # the scripted attacker the recorded episodes play against
+    episodes: int = Field(1, ge=1)  # seeds evaluation.seed, evaluation.seed + 1, ...
+    frame_every: int = Field(10, ge=0)  # highway-env picture every K steps (0: none)
+
+    @field_validator("attack")
+    @classmethod
+    def _attack(cls, v):
+        from hwattack.players import validate_spec
+
+        validate_spec(v, "attacker")
+        return v
+
+
 class TrainConfig(_Strict):
     scenario: ScenarioConfig = Field(default_factory=ScenarioConfig)
     defender: AlgoConfig = Field(default_factory=AlgoConfig)
     attacker: AlgoConfig = Field(default_factory=AlgoConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    recording: RecordingConfig = Field(default_factory=RecordingConfig)
     seed: int | None = Field(None, ge=0, lt=2**31)
 
     @model_validator(mode="after")
@@ -268,6 +287,7 @@ class TrainConfig(_Strict):
             ("schedule.warmup_attackers", self.schedule.warmup_attackers),
             ("schedule.pool_scripted", self.schedule.pool_scripted),
             ("evaluation.attacks", self.evaluation.attacks),
+            ("recording.attack", [self.recording.attack]),
         ):
             for spec in specs:
                 _, target = validate_spec(spec, "attacker")

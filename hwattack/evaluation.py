@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import io
 from dataclasses import asdict, dataclass
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
@@ -45,18 +45,35 @@ def make_eval_env(scenario: ScenarioConfig) -> FollowEnv:
     return FollowEnv(config={**scenario.model_dump(), "player": "defender", "opponent": "none"})
 
 
-def run_episode(env: FollowEnv, defender: Player, attacker: Callable[[], Player], seed: int) -> EpisodeResult:
+class EpisodeObserver(Protocol):
+    """Sees every reset and step of an evaluation episode (e.g. a recorder)."""
+
+    def on_reset(self, info: dict) -> None: ...
+
+    def on_step(self, info: dict, done: bool) -> None: ...
+
+
+def run_episode(
+    env: FollowEnv,
+    defender: Player,
+    attacker: Callable[[], Player],
+    seed: int,
+    observer: EpisodeObserver | None = None,
+) -> EpisodeResult:
     env.set_opponents([attacker])
-    env.reset(seed=seed)
+    _, info = env.reset(seed=seed)
+    if observer is not None:
+        observer.on_reset(info)
     defender.reset(env)
     abs_dev_sum = regret_sum = 0.0
     done = False
-    info: dict = {}
     while not done:
         _, _, terminated, truncated, info = env.step(defender.act(env))
         abs_dev_sum += abs(info["deviation"])
         regret_sum += info["regret"]
         done = terminated or truncated
+        if observer is not None:
+            observer.on_step(info, done)
     n = env.step_count
     return EpisodeResult(
         defender=defender.name,
@@ -119,9 +136,9 @@ COLUMNS = (
     ("attacker", "attacker"),
     ("defender", "defender"),
     ("episodes", "episodes"),
-    ("mean_abs_deviation", "mean abs dev [m]"),
-    ("final_abs_deviation", "final abs dev [m]"),
-    ("mean_regret", "mean regret [m^2]"),
+    ("mean_abs_deviation", "mean abs dev (m)"),
+    ("final_abs_deviation", "final abs dev (m)"),
+    ("mean_regret", "mean regret (m^2)"),
     ("collision_rate", "collisions"),
 )
 

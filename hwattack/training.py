@@ -185,8 +185,29 @@ def train(
             + (f", train mean |deviation| {dev:.2f} m" if dev is not None else "")
         )
 
+    def record(round_index: int) -> None:
+        rec = cfg.recording
+        if not rec.enabled or round_index % rec.every:
+            return
+        from hwattack.recording import record_episodes
+
+        path = run / "recordings" / f"round{round_index}.rrd"
+        summary = record_episodes(
+            path,
+            cfg.scenario,
+            defender=frozen_player(defender, "defender", "learned"),
+            attacker=lambda: make_player(rec.attack, "attacker"),
+            episodes=rec.episodes,
+            seed=cfg.evaluation.seed,
+            frame_every=rec.frame_every,
+            round_label=f"round {round_index}",
+        )
+        dev = np.mean([r.mean_abs_deviation for r in summary.results])
+        log(f"recorded {path.relative_to(run)} against {rec.attack}: mean |deviation| {dev:.2f} m ({summary.seconds:.1f} s)")
+
     set_pool(defender_env, scripted(sched.warmup_attackers))
     learn(defender, sched.warmup_steps, "warm-up", "defender")
+    record(0)
 
     attacker_snapshots: list[object] = []
     snapshot_paths: list[Path] = []
@@ -203,6 +224,7 @@ def train(
         pool, probs = attacker_pool(sched.pool_scripted, attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else [], sched.snapshot_probability)
         set_pool(defender_env, pool, probs)
         learn(defender, sched.defender_steps, f"round {r} defender", "defender")
+        record(r)
 
     defender_env.close()
     attacker_env.close()

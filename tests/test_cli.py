@@ -65,6 +65,17 @@ def test_train_writes_every_artefact(trained_run):
     assert "learned" in proc.stdout and "oracle" in proc.stdout  # the printed table
 
 
+def test_train_records_an_episode_after_the_warm_up_and_every_round(trained_run):
+    run, _ = trained_run
+    recordings = sorted(p.name for p in (run / "recordings").iterdir())
+    assert recordings == ["round0.rrd", "round1.rrd"]
+    rerun = Path(sys.executable).with_name("rerun")
+    for name in recordings:
+        proc = subprocess.run([str(rerun), "rrd", "verify", str(run / "recordings" / name)],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+
+
 def test_evaluation_table_covers_every_defender_and_attack(trained_run):
     run, _ = trained_run
     rows = list(csv.DictReader((run / "evaluation.csv").open()))
@@ -108,10 +119,11 @@ def test_a_new_run_never_overwrites_an_existing_folder(tmp_path):
     (tmp_path / "follow_1").mkdir()
     (tmp_path / "follow_1" / "keep.txt").write_text("x")
     result = run_cli("train", "--timesteps", "64", "--seed", "1", "--out", str(tmp_path), *TINY,
-                     "--set", "schedule.rounds=0", "--set", "evaluation.episodes=1")
+                     "--set", "schedule.rounds=0", "--set", "evaluation.episodes=1", "--no-record")
     assert result.exit_code == 0, result.output
     assert (tmp_path / "follow_1" / "keep.txt").read_text() == "x"
     assert (tmp_path / "follow_2" / "metrics.json").is_file()
+    assert not (tmp_path / "follow_2" / "recordings").exists()  # --no-record
 
 
 @pytest.mark.parametrize("args,pattern", [
@@ -146,3 +158,24 @@ def test_truncated_model_file_gives_a_clear_error(trained_run, tmp_path):
     assert result.exit_code == 2
     assert "cannot load recurrent_ppo model from" in result.stderr
     assert not (Path(broken) / "metrics.json").exists()
+
+
+def test_wheel_installs_configs_and_callbacks_inside_the_package(tmp_path):
+    """configs/ and callbacks/ live at the top of the repo but must install as hwattack.configs and
+    hwattack.callbacks (no bare top-level `callbacks` module in site-packages)."""
+    import zipfile
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(tmp_path), str(root)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (wheel,) = tmp_path.glob("hwattack-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for required in ("hwattack/configs/follow.yaml", "hwattack/configs/beacon_only.yaml",
+                     "hwattack/configs/all_sensors.yaml", "hwattack/configs/algos/recurrent_ppo.yaml",
+                     "hwattack/callbacks/__init__.py", "hwattack/envs/follow.py"):
+        assert required in names, required
+    top_level = {n.split("/")[0] for n in names}
+    assert top_level <= {"hwattack"} | {n.split("/")[0] for n in names if ".dist-info" in n}

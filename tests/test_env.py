@@ -74,11 +74,9 @@ def test_render_returns_a_real_frame_with_distinct_vehicle_colours():
     assert frame.shape == (h, w, 3) and frame.dtype == np.uint8
     assert frame.std() > 5  # not blank
     colours = {tuple(c) for c in frame.reshape(-1, 3)}
-    from hwattack.envs.follow import LEADER_COLOR
-    from highway_env.vehicle.graphics import VehicleGraphics
+    from hwattack.envs.follow import FOLLOWER_COLOR, LEADER_COLOR
 
-    assert LEADER_COLOR in colours
-    assert tuple(VehicleGraphics.DEFAULT_COLOR) in colours or tuple(VehicleGraphics.EGO_COLOR) in colours
+    assert LEADER_COLOR in colours and FOLLOWER_COLOR in colours
     env.close()
 
 

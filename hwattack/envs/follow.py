@@ -31,7 +31,9 @@ from hwattack.players import Defence, Player, make_player
 
 OBS_CLIP = 10.0
 ROLES = ("defender", "attacker")
-LEADER_COLOR = (220, 120, 40)  # orange; the follower keeps highway-env's ego green
+LEADER_COLOR = (220, 120, 40)  # orange
+FOLLOWER_COLOR = (50, 200, 0)  # highway-env's ego green
+CRASH_COLOR = (255, 100, 100)  # highway-env's red
 FEATURES_PER_STEP = game.N_SENSORS + 1  # own last action (4) + last deviation
 
 
@@ -193,6 +195,7 @@ class FollowEnv(AbstractEnv):
         self.follower = Vehicle(
             self.road, lane.position(x_follower, 0), lane.heading_at(x_follower), self.follower_speed
         )
+        self.follower.color = FOLLOWER_COLOR
         self.road.vehicles = [self.follower, self.leader]
         self.controlled_vehicles = [self.follower]
 
@@ -257,6 +260,7 @@ class FollowEnv(AbstractEnv):
         self.crashed = bool(self.spacing <= 0.0 or self.follower.crashed)
         if self.crashed:
             self.follower.crashed = self.leader.crashed = True
+            self.follower.color = self.leader.color = CRASH_COLOR
         self._costs = {
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
             "estimation_error": float(error**2),
