@@ -9,12 +9,14 @@ class ScheduleProgressCallback(BaseCallback):
     """Advance one progress bar that spans the whole training schedule (every ``learn`` call).
 
     :param advance: called with the number of env steps just taken (``n_envs`` per call)
+    :param stop: polled at every step; when it returns True, training stops (a graceful Ctrl-C)
     """
 
-    def __init__(self, advance: Callable[[int], None], verbose: int = 0):
+    def __init__(self, advance: Callable[[int], None], stop: Callable[[], bool] = lambda: False, verbose: int = 0):
         super().__init__(verbose)
         self.advance = advance
+        self.stop = stop
 
     def _on_step(self) -> bool:
         self.advance(self.training_env.num_envs)
-        return True
+        return not self.stop()

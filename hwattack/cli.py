@@ -60,30 +60,49 @@ def train(
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
     algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm (default recurrent_ppo)."),
     no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run folder with its own config."),
 ) -> None:
-    """Train a defender against a scheduled learning attacker, then evaluate it against every baseline."""
+    """Train a defender against a scheduled learning attacker, then evaluate it against every baseline.
+
+    Ctrl-C (or SIGTERM) stops cleanly: the run folder keeps the models and metrics of the last
+    completed phase and `hwattack train --resume RUN_DIR` continues from there.
+    """
     from hwattack import evaluation, runs
+    from hwattack.interrupt import Interrupted, StopFlag
+    from hwattack.training import check_hyperparams
+    from hwattack.training import train as run_training
 
-    extra: dict = {"defender": {"algo": algo}} if algo else {}
-    if no_record:
-        extra["recording"] = {"enabled": False}
-    try:
-        cfg = resolve_train_config(scenario, config, set_, extra)
-        if timesteps is not None:
-            cfg = _scale_schedule(cfg, timesteps)
-        from hwattack.training import check_hyperparams
-
-        for role in ("defender", "attacker"):
-            check_hyperparams(getattr(cfg, role).algo, getattr(cfg, role).hyperparams, role)
-    except ConfigError as e:
-        fail(str(e))
-    if seed is None:
-        seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
-    cfg.seed = seed
-    run = runs.new_run_dir(out_dir, scenario)
-    resolved = cfg.model_dump(mode="json")
-    runs.write_bundle(run, resolved, seed)
-    console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]  (warning: {PICKLE_WARNING})")
+    if resume is not None:
+        given = [name for name, v in (("--config", config), ("--set", set_), ("--timesteps", timesteps),
+                                      ("--seed", seed), ("--algo", algo), ("--no-record", no_record)) if v]
+        if given:
+            fail(f"--resume continues a run with its own config.yaml and seed; drop {', '.join(given)}")
+        cfg = _load_run_config(resume)
+        status = runs.read_status(resume)
+        if status.get("state") == "finished":
+            fail(f"{str(resume)!r} finished already; nothing to resume")
+        if not (resume / "checkpoint" / "state.json").is_file():
+            fail(f"{str(resume)!r} has no checkpoint to resume from")
+        run, seed = resume, cfg.seed
+        console.print(f"resuming [bold]{run}[/] (seed {seed}, stopped during {status.get('stopped_during', '?')})")
+    else:
+        extra: dict = {"defender": {"algo": algo}} if algo else {}
+        if no_record:
+            extra["recording"] = {"enabled": False}
+        try:
+            cfg = resolve_train_config(scenario, config, set_, extra)
+            if timesteps is not None:
+                cfg = _scale_schedule(cfg, timesteps)
+            for role in ("defender", "attacker"):
+                check_hyperparams(getattr(cfg, role).algo, getattr(cfg, role).hyperparams, role)
+        except ConfigError as e:
+            fail(str(e))
+        if seed is None:
+            seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
+        cfg.seed = seed
+        run = runs.new_run_dir(out_dir, scenario)
+        runs.write_bundle(run, cfg.model_dump(mode="json"), seed)
+        console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]  (warning: {PICKLE_WARNING})")
     for role in ("defender", "attacker"):
         a = getattr(cfg, role)
         console.print(f"{role}: {a.algo}, n_envs={a.n_envs}, {a.hyperparams}", highlight=False)
@@ -94,42 +113,72 @@ def train(
         highlight=False,
     )
 
-    from hwattack.training import train as run_training
-
+    runs.write_status(run, "running")
     started = time.perf_counter()
-    with _progress() as bar:
-        task = bar.add_task("training", total=max(1, s.total_steps))
+    with StopFlag() as stop:
         try:
-            result = run_training(
-                cfg,
-                run,
-                seed,
-                advance=lambda n: bar.advance(task, n),
-                log=bar.console.print,
-                set_total=lambda n: bar.update(task, total=max(1, n)),
-            )
+            with _progress() as bar:
+                task = bar.add_task("training", total=max(1, s.total_steps))
+                result = run_training(
+                    cfg,
+                    run,
+                    seed,
+                    advance=lambda n: bar.advance(task, n),
+                    log=bar.console.print,
+                    set_total=lambda n: bar.update(task, total=max(1, n)),
+                    stop=stop,
+                    resume=resume is not None,
+                )
+            train_seconds = time.perf_counter() - started
+            runs.atomic_save_model(result.defender, run / "defender.zip")
+            runs.atomic_save_model(result.attacker, run / "attacker.zip")
+            trained_attacker = result.attacker if result.attacker_steps else None
+            rows, episodes, eval_seconds = _evaluate(cfg, result.defender, trained_attacker, stop=stop)
+        except Interrupted as e:
+            _stop_cleanly(run, seed, e)
         except ConfigError as e:
             fail(str(e))
-    train_seconds = time.perf_counter() - started
-    runs.atomic_save_model(result.defender, run / "defender.zip")
-    runs.atomic_save_model(result.attacker, run / "attacker.zip")
-
-    rows, episodes, eval_seconds = _evaluate(cfg, result.defender, result.attacker if result.attacker_steps else None)
     metrics = {
         "seed": seed,
-        "total_steps": sum(p.steps for p in result.phases),
+        "total_steps": sum(p["steps"] for p in result.phases),
         "train_seconds": round(train_seconds, 2),
         "eval_seconds": round(eval_seconds, 2),
         "attacker_trained_steps": result.attacker_steps,
-        "phases": [p.summary() for p in result.phases],
+        "phases": result.phases,
         "evaluation": evaluation.as_dicts(rows),
         "evaluation_episodes": evaluation.as_dicts(episodes),
     }
     caption = _caption(cfg, metrics["total_steps"])
     _write_tables(run, rows, caption)
     runs.atomic_write_json(run / "metrics.json", metrics)
+    runs.write_status(run, "finished")
     out.print(evaluation.to_rich_table(rows, title=caption))
     console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
+
+
+def _stop_cleanly(run: Path, seed: int, e) -> None:
+    """Leave the last completed phase's models and metrics in the run folder, and a status marker."""
+    import shutil
+
+    from hwattack import runs
+
+    state = json.loads((run / "checkpoint" / "state.json").read_text())
+    for role in ("defender", "attacker"):
+        tmp = run / f".{role}.tmp.zip"
+        shutil.copyfile(run / "checkpoint" / f"{role}.zip", tmp)
+        tmp.replace(run / f"{role}.zip")
+    runs.atomic_write_json(
+        run / "metrics.json",
+        {"seed": seed, "interrupted": {"signal": e.signal_name, "during": e.where}, "phases": state["phases"]},
+    )
+    runs.write_status(run, "interrupted", stopped_during=e.where, signal=e.signal_name,
+                      completed_phases=state["completed"])
+    console.print(
+        f"[bold yellow]{e.signal_name}[/] during {e.where}: saved the models and metrics of the last completed "
+        f"phase ({state['completed']} done) in {run}; continue with: hwattack train --resume {run}",
+        highlight=False,
+    )
+    raise typer.Exit(code=130 if e.signal_name == "SIGINT" else 143)
 
 
 def _scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
@@ -150,7 +199,7 @@ def _caption(cfg: TrainConfig, trained_steps: int | None = None) -> str:
     return text
 
 
-def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defenders=None, attackers=None):
+def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defenders=None, attackers=None, stop=None):
     from hwattack import evaluation
     from hwattack.players import ModelPlayer, make_player
 
@@ -167,12 +216,15 @@ def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defend
         attacker_factories["learned"] = lambda: ModelPlayer(attacker_model, "attacker", name="learned")
     total = len(defender_factories) * len(attacker_factories) * e.episodes
     start = time.perf_counter()
+    def advance(n: int) -> None:
+        bar.advance(task, n)
+        if stop is not None:
+            stop.check("evaluation")
+
     with _progress() as bar:
         task = bar.add_task("evaluation", total=total)
         try:
-            episodes = evaluation.evaluate(
-                cfg.scenario, defender_factories, attacker_factories, e.episodes, e.seed, lambda n: bar.advance(task, n)
-            )
+            episodes = evaluation.evaluate(cfg.scenario, defender_factories, attacker_factories, e.episodes, e.seed, advance)
         except ValueError as err:
             fail(str(err))
     return evaluation.summarize(episodes), episodes, time.perf_counter() - start

@@ -111,3 +111,16 @@ def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = No
             "versions": versions(),
         },
     )
+
+
+STATUS = "status.json"
+
+
+def write_status(run: Path, state: str, **details) -> None:
+    """The run's marker: running, interrupted (with where it stopped) or finished."""
+    atomic_write_json(run / STATUS, {"state": state, **details})
+
+
+def read_status(run: Path) -> dict:
+    path = run / STATUS
+    return json.loads(path.read_text()) if path.is_file() else {}

@@ -12,7 +12,9 @@ inside the env (the RARL / ATLA pattern):
 from __future__ import annotations
 
 import inspect
+import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +29,8 @@ from hwattack.callbacks import GameMetricsCallback, ScheduleProgressCallback
 from hwattack.config import ConfigError, TrainConfig
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
-from hwattack.runs import atomic_save_model
+from hwattack.interrupt import StopFlag
+from hwattack.runs import atomic_save_model, atomic_write_json
 
 RECURRENT = {"recurrent_ppo"}
 
@@ -122,12 +125,38 @@ class Phase:
         return out
 
 
+@dataclass(frozen=True)
+class PlannedPhase:
+    index: int
+    name: str
+    role: str  # the player that learns
+    round: int  # 0 for the warm-up
+    steps: int
+
+
+def schedule_plan(cfg: TrainConfig) -> list[PlannedPhase]:
+    """The schedule as a list of phases: warm-up, then per round the attacker and the defender."""
+    s = cfg.schedule
+    plan = [PlannedPhase(0, "warm-up", "defender", 0, s.warmup_steps)]
+    for r in range(1, s.rounds + 1):
+        if s.attacker_steps > 0:
+            plan.append(PlannedPhase(len(plan), f"round {r} attacker", "attacker", r, s.attacker_steps))
+        plan.append(PlannedPhase(len(plan), f"round {r} defender", "defender", r, s.defender_steps))
+    return plan
+
+
+def phase_seed(seed: int, index: int) -> int:
+    """Every phase starts from its own seed (and fresh env resets), so that a phase's outcome
+    depends only on the models it starts from: a resumed run repeats an uninterrupted one."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0] % (2**31 - 1))
+
+
 @dataclass
 class TrainResult:
     defender: object
     attacker: object
     attacker_steps: int
-    phases: list[Phase]
+    phases: list[dict]  # Phase.summary() of every phase that took steps
     snapshots: list[Path]
 
 
@@ -140,11 +169,50 @@ def effective_steps(model, steps: int) -> int:
     return math.ceil(steps / chunk) * chunk
 
 
-def planned_steps(cfg: TrainConfig, defender, attacker) -> int:
-    s = cfg.schedule
-    return effective_steps(defender, s.warmup_steps) + s.rounds * (
-        effective_steps(defender, s.defender_steps) + effective_steps(attacker, s.attacker_steps)
-    )
+CHECKPOINT = "checkpoint"
+
+
+class Checkpoint:
+    """The state at a phase boundary: both models (with optimiser state, and replay buffers for
+    off-policy algorithms), the attacker snapshots so far and the phase summaries. Written
+    atomically after every phase, so an interrupted run loses at most the phase in progress."""
+
+    def __init__(self, run: Path):
+        self.dir = run / CHECKPOINT
+        self.run = run
+
+    def exists(self) -> bool:
+        return (self.dir / "state.json").is_file()
+
+    def save(self, completed: int, defender, attacker, phases: list[dict], snapshots: list[Path]) -> None:
+        self.dir.mkdir(exist_ok=True)
+        for role, model in (("defender", defender), ("attacker", attacker)):
+            atomic_save_model(model, self.dir / f"{role}.zip")
+            if getattr(model, "replay_buffer", None) is not None:
+                tmp = self.dir / f".{role}_replay.tmp.pkl"
+                model.save_replay_buffer(tmp)
+                os.replace(tmp, self.dir / f"{role}_replay.pkl")
+        state = {
+            "completed": completed,
+            "phases": phases,
+            "snapshots": [str(p.relative_to(self.run)) for p in snapshots],
+        }
+        atomic_write_json(self.dir / "state.json", state)
+
+    def load(self, cfg: TrainConfig, defender_env, attacker_env):
+        state = json.loads((self.dir / "state.json").read_text())
+        models = {}
+        for role, env in (("defender", defender_env), ("attacker", attacker_env)):
+            algo = getattr(cfg, role).algo
+            path = self.dir / f"{role}.zip"
+            try:
+                models[role] = algo_class(algo).load(path, env=env, device="cpu")
+            except Exception as e:
+                raise ConfigError(f"cannot resume: {path} does not load ({type(e).__name__}: {e})") from None
+            replay = self.dir / f"{role}_replay.pkl"
+            if replay.is_file():
+                models[role].load_replay_buffer(replay)
+        return state, models["defender"], models["attacker"]
 
 
 def train(
@@ -154,34 +222,57 @@ def train(
     advance: Callable[[int], None] = lambda n: None,
     log: Callable[[str], None] = print,
     set_total: Callable[[int], None] = lambda n: None,
+    stop: StopFlag | None = None,
+    resume: bool = False,
 ) -> TrainResult:
+    """Run the schedule in ``run``; with ``resume``, continue from its checkpoint.
+
+    ``stop`` is polled at every env step: when it is set the phase in progress is dropped and
+    :class:`~hwattack.interrupt.Interrupted` is raised; the checkpoint holds the last completed phase.
+    """
     torch.set_num_threads(1)  # 2 cores, no GPU: more threads make SB3 slower here
+    stop = stop or StopFlag()
     sched = cfg.schedule
     tb = str(run / "tb")
     snapshots_dir = run / "snapshots"
     snapshots_dir.mkdir(exist_ok=True)
+    checkpoint = Checkpoint(run)
 
     defender_env = make_role_env(cfg, "defender", cfg.defender.n_envs, seed)
     attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, seed + 10_000)
-    defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
-    attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + 1, tb)
-    set_total(planned_steps(cfg, defender, attacker))
-    phases: list[Phase] = []
-    progress = ScheduleProgressCallback(advance)
+    if resume:
+        state, defender, attacker = checkpoint.load(cfg, defender_env, attacker_env)
+        completed, phases = state["completed"], state["phases"]
+        snapshot_paths = [run / p for p in state["snapshots"]]
+        log(f"resuming after {completed} completed phase(s)")
+    else:
+        defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
+        attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + 1, tb)
+        completed, phases, snapshot_paths = 0, [], []
+        checkpoint.save(0, defender, attacker, phases, snapshot_paths)
+    attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device="cpu") for p in snapshot_paths]
 
-    def learn(model, steps: int, name: str, role: str) -> None:
-        if steps <= 0:
+    plan = schedule_plan(cfg)
+    models = {"defender": defender, "attacker": attacker}
+    set_total(sum(effective_steps(models[p.role], p.steps) for p in plan))
+    advance(sum(effective_steps(models[p.role], p.steps) for p in plan[:completed]))
+    progress = ScheduleProgressCallback(advance, stop=stop)
+
+    def learn(model, phase: PlannedPhase) -> None:
+        if phase.steps <= 0:
             return
-        metrics = GameMetricsCallback(prefix="game" if role == "defender" else "attack")
+        model.set_random_seed(phase_seed(seed, phase.index))
+        model._last_obs = None  # start the phase from fresh, seeded env resets
+        metrics = GameMetricsCallback(prefix="game" if phase.role == "defender" else "attack")
         start, before = time.perf_counter(), model.num_timesteps
-        model.learn(steps, callback=[progress, metrics], reset_num_timesteps=False, tb_log_name=role)
+        model.learn(phase.steps, callback=[progress, metrics], reset_num_timesteps=False, tb_log_name=phase.role)
+        stop.check(phase.name)
         taken = model.num_timesteps - before
-        phase = Phase(name, role, taken, time.perf_counter() - start, metrics.episodes)
-        phases.append(phase)
-        s = phase.summary()
-        dev = s.get("train/mean_abs_deviation")
+        summary = Phase(phase.name, phase.role, taken, time.perf_counter() - start, metrics.episodes).summary()
+        phases.append(summary)
+        dev = summary.get("train/mean_abs_deviation")
         log(
-            f"{name}: {taken} steps in {phase.seconds:.1f} s ({s['env_steps_per_s']} env-steps/s)"
+            f"{phase.name}: {taken} steps in {summary['seconds']:.1f} s ({summary['env_steps_per_s']} env-steps/s)"
             + (f", train mean |deviation| {dev:.2f} m" if dev is not None else "")
         )
 
@@ -205,30 +296,27 @@ def train(
         dev = np.mean([r.mean_abs_deviation for r in summary.results])
         log(f"recorded {path.relative_to(run)} against {rec.attack}: mean |deviation| {dev:.2f} m ({summary.seconds:.1f} s)")
 
-    set_pool(defender_env, scripted(sched.warmup_attackers))
-    learn(defender, sched.warmup_steps, "warm-up", "defender")
-    record(0)
-
-    attacker_snapshots: list[object] = []
-    snapshot_paths: list[Path] = []
-    attacker_steps = 0
-    for r in range(1, sched.rounds + 1):
-        if sched.attacker_steps > 0:
-            frozen_defender = _freeze(defender, cfg.defender.algo, snapshots_dir / f"defender_round{r}.zip")
-            set_pool(attacker_env, [frozen_player(frozen_defender, "defender", f"defender@round{r}")])
-            learn(attacker, sched.attacker_steps, f"round {r} attacker", "attacker")
-            attacker_steps = attacker.num_timesteps
-            path = snapshots_dir / f"attacker_round{r}.zip"
+    for phase in plan[completed:]:
+        if phase.role == "attacker":
+            frozen = _freeze(defender, cfg.defender.algo, snapshots_dir / f"defender_round{phase.round}.zip")
+            set_pool(attacker_env, [frozen_player(frozen, "defender", f"defender@round{phase.round}")])
+            learn(attacker, phase)
+            path = snapshots_dir / f"attacker_round{phase.round}.zip"
             attacker_snapshots.append(_freeze(attacker, cfg.attacker.algo, path))
             snapshot_paths.append(path)
-        pool, probs = attacker_pool(sched.pool_scripted, attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else [], sched.snapshot_probability)
-        set_pool(defender_env, pool, probs)
-        learn(defender, sched.defender_steps, f"round {r} defender", "defender")
-        record(r)
+        else:
+            if phase.round == 0:
+                set_pool(defender_env, scripted(sched.warmup_attackers))
+            else:
+                recent = attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else []
+                set_pool(defender_env, *attacker_pool(sched.pool_scripted, recent, sched.snapshot_probability))
+            learn(defender, phase)
+            record(phase.round)
+        checkpoint.save(phase.index + 1, defender, attacker, phases, snapshot_paths)
 
     defender_env.close()
     attacker_env.close()
-    return TrainResult(defender, attacker, attacker_steps, phases, snapshot_paths)
+    return TrainResult(defender, attacker, attacker.num_timesteps, phases, snapshot_paths)
 
 
 def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float):
