@@ -61,6 +61,7 @@ def train(
     algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm (default recurrent_ppo)."),
     no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run folder with its own config."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print the resolved config and exit without training."),
 ) -> None:
     """Train a defender against a scheduled learning attacker, then evaluate it against every baseline.
 
@@ -97,6 +98,9 @@ def train(
                 check_hyperparams(getattr(cfg, role).algo, getattr(cfg, role).hyperparams, role)
         except ConfigError as e:
             fail(str(e))
+        if dry_run:
+            out.print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="", highlight=False)
+            return
         if seed is None:
             seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
         cfg.seed = seed

@@ -604,13 +604,20 @@ def newest_rrd(target: str | Path) -> Path:
     if target.is_file():
         if target.suffix != ".rrd":
             raise ValueError(f"{str(target)!r} is not a .rrd file")
-        return target
+        return _check_rrd_header(target)
     if not target.is_dir():
         raise ValueError(f"{str(target)!r} does not exist")
     files = [p for p in target.rglob("*.rrd") if p.is_file() and not p.name.startswith(".")]
     if not files:
         raise ValueError(f"no .rrd file in {str(target)!r}; write one with `hwattack record {target}`")
-    return max(files, key=lambda p: (p.stat().st_mtime, str(p)))
+    return _check_rrd_header(max(files, key=lambda p: (p.stat().st_mtime, str(p))))
+
+
+def _check_rrd_header(path: Path) -> Path:
+    with path.open("rb") as f:
+        if f.read(3) != b"RRF":  # Rerun's file magic ("RRF2" in 0.41)
+            raise ValueError(f"{str(path)!r} is not a Rerun recording (no RRF header)")
+    return path
 
 
 def has_display(environ=None) -> bool:

@@ -179,3 +179,14 @@ def test_wheel_installs_configs_and_callbacks_inside_the_package(tmp_path):
         assert required in names, required
     top_level = {n.split("/")[0] for n in names}
     assert top_level <= {"hwattack"} | {n.split("/")[0] for n in names if ".dist-info" in n}
+
+
+def test_foreign_model_file_gives_a_clear_error(tmp_path):
+    import zipfile
+
+    foreign = tmp_path / "model.zip"
+    with zipfile.ZipFile(foreign, "w") as z:
+        z.writestr("hello.txt", "not a model")
+    result = runner.invoke(app, ["evaluate", "--defender", str(foreign), "--episodes", "1"])
+    assert result.exit_code == 2
+    assert "cannot load recurrent_ppo model from" in result.stderr and "Traceback" not in result.output

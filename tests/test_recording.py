@@ -320,8 +320,8 @@ def test_cli_record_run_folder(tmp_path):
 def test_view_plans_without_running_anything(tmp_path):
     a, b = tmp_path / "a.rrd", tmp_path / "sub" / "b.rrd"
     b.parent.mkdir()
-    a.write_bytes(b"x")
-    b.write_bytes(b"x")
+    a.write_bytes(b"RRF2x")
+    b.write_bytes(b"RRF2x")
     os.utime(a, (2_000_000_000, 2_000_000_000))
     os.utime(b, (1_000_000_000, 1_000_000_000))
     assert recording.newest_rrd(tmp_path) == a
@@ -336,3 +336,12 @@ def test_view_plans_without_running_anything(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no .rrd file"):
         recording.newest_rrd(tmp_path / "empty")
+
+
+def test_view_refuses_a_file_that_is_not_a_recording(tmp_path):
+    from hwattack.recording import plan_view
+
+    bad = tmp_path / "foreign.rrd"
+    bad.write_text("not a recording")
+    with pytest.raises(ValueError, match="is not a Rerun recording"):
+        plan_view(bad, web=True)
