@@ -134,6 +134,18 @@ class InverseVariance(Defender):
         return Defence(self.weights)
 
 
+class StaticSensor(Defender):
+    """All weight on one sensor: ``static:camera`` is the best static choice under an all-sensor
+    attack (the camera has the smallest tau)."""
+
+    def __init__(self, name: str, sensor: str):
+        super().__init__(name)
+        self.weights = sensor_mask([sensor]).astype(float)
+
+    def act(self, env):
+        return Defence(self.weights)
+
+
 class MedianFusion(Defender):
     """The median of the four readings: weight 1/2 on the two middle ones."""
 
@@ -257,6 +269,7 @@ DEFENDERS: dict[str, Callable[[str], Defender]] = {
     "median": MedianFusion,
     "kalman_gated": lambda name: KalmanFilter(name, gated=True),
     "oracle": Oracle,
+    "static": StaticSensor,  # needs a sensor: static:camera
 }
 
 
@@ -268,14 +281,18 @@ def validate_spec(spec: str, role: str) -> tuple[str, tuple[str, ...] | None]:
     table = ATTACKERS if role == "attacker" else DEFENDERS
     if kind not in table:
         raise ValueError(f"unknown {role} {kind!r}; valid {role}s: {sorted(table)}")
+    if kind == "static" and not target:
+        raise ValueError(f"defender 'static' needs one sensor, e.g. static:camera; valid sensors: {list(SENSORS)}")
     if not target:
         return kind, None
-    if role != "attacker":
+    if role != "attacker" and kind != "static":
         raise ValueError(f"defender {spec!r} takes no sensor target")
     sensors = tuple(target.split("+"))
     unknown = [s for s in sensors if s not in SENSORS]
     if unknown:
         raise ValueError(f"{spec!r}: unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
+    if kind == "static" and len(sensors) != 1:
+        raise ValueError(f"{spec!r}: a static defender puts all weight on one sensor")
     return kind, sensors
 
 
@@ -283,4 +300,6 @@ def make_player(spec: str, role: str) -> Player:
     kind, target = validate_spec(spec, role)
     if role == "attacker":
         return ATTACKERS[kind](spec, target)
+    if kind == "static":
+        return StaticSensor(spec, target[0])
     return DEFENDERS[kind](spec)

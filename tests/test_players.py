@@ -122,6 +122,8 @@ def test_oracle_beats_every_baseline_under_the_beacon_attack_and_nobody_survives
     ("constant:lidar", "attacker", "unknown sensor\\(s\\) \\['lidar'\\]"),
     ("oracle:beacon", "defender", "takes no sensor target"),
     ("", "defender", "non-empty string"),
+    ("static", "defender", "needs one sensor"),
+    ("static:camera+radar", "defender", "all weight on one sensor"),
 ])
 def test_bad_specs(spec, role, pattern):
     with pytest.raises(ValueError, match=pattern):
@@ -152,3 +154,13 @@ def test_model_player_acts_like_model_predict(algo):
             got = player.act(env)
             assert np.allclose(got.weights, game.softmax_weights(expected[0], 3.0), atol=1e-6)
             env.step(got)
+
+
+def test_static_sensor_defender_drifts_at_the_closed_form_rate_under_the_all_sensor_attack():
+    from hwattack import theory
+
+    _, infos = play("constant", "static:camera", steps=200, leader={"process": "constant"},
+                    sensors={"noise_std": {s: 1e-9 for s in game.SENSORS}})
+    assert np.allclose(infos[-1]["weights"], [1, 0, 0, 0])
+    drift = np.diff([i["spacing"] for i in infos[-50:]])
+    assert np.allclose(drift, theory.steady_state_drift_per_step(TAU[0], 0.1), atol=1e-6)

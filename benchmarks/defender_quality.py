@@ -1,0 +1,115 @@
+"""Defender quality: the learned defender against every baseline, the oracle and a fresh attacker.
+
+    python benchmarks/defender_quality.py RUN_DIR               # a run folder of `hwattack train`
+    python benchmarks/defender_quality.py --train [--seed 0]    # train with the defaults first
+
+Evaluates on --episodes (default 20) seeded 100-s episodes whose seeds (from 2,000,000) are used
+neither in training nor in the run's own evaluation, under
+  (a) the constant beacon-only attack, (b) the switching-target attack, (c) the all-sensor attack,
+  (d) a fresh best-response attacker trained (--br-steps env steps, the run's attacker algorithm and
+      hyperparameters) against the frozen learned defender.
+Prints a table of mean |deviation| and collision rate per defender and attack, then the ratios of
+the targets in its last lines. Numbers are what this run measured; nothing is cached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ATTACKS = {"a": "constant:beacon", "b": "switching", "c": "constant"}
+BASELINES = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle", "static:camera"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", nargs="?", type=Path, help="a run folder (defender.zip, attacker.zip, config.yaml)")
+    parser.add_argument("--train", action="store_true", help="train with the defaults of `hwattack train` first")
+    parser.add_argument("--seed", type=int, default=0, help="training seed with --train")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--eval-seed", type=int, default=2_000_000)
+    parser.add_argument("--br-steps", type=int, default=60_000, help="training steps of the fresh best-response attacker")
+    args = parser.parse_args()
+    if (args.run is None) == (not args.train):
+        parser.error("give a RUN_DIR or --train")
+
+    import torch
+
+    torch.set_num_threads(1)
+    from stable_baselines3.common.env_util import make_vec_env  # noqa: F401  (import cost outside timings)
+
+    from hwattack import theory
+    from hwattack.cli import _load_run_config
+    from hwattack.config import resolve_train_config
+    from hwattack.evaluation import evaluate, summarize
+    from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import build_model, frozen_player, load_model, make_role_env, train
+
+    started = time.perf_counter()
+    if args.train:
+        cfg = resolve_train_config("follow", extra={"recording": {"enabled": False}, "seed": args.seed})
+        tmp = Path(tempfile.mkdtemp(prefix="defender_quality_"))
+        result = train(cfg, tmp, args.seed, log=print)
+        defender_model = result.defender
+        source = f"trained here with the defaults, seed {args.seed}, {sum(p['steps'] for p in result.phases)} env steps"
+    else:
+        cfg = _load_run_config(args.run)
+        defender_model = load_model(cfg.defender.algo, args.run / "defender.zip")
+        source = f"run folder {args.run} (training seed {cfg.seed})"
+
+    # (d): a fresh best response against the frozen learned defender
+    br_start = time.perf_counter()
+    attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, args.eval_seed + 77)
+    for env in attacker_env.envs:
+        env.unwrapped.set_opponents([frozen_player(defender_model, "defender", "learned")])
+    best_response = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, args.eval_seed + 78, None)
+    best_response.learn(args.br_steps)
+    br_seconds = time.perf_counter() - br_start
+
+    defenders = {"learned": lambda: ModelPlayer(defender_model, "defender", name="learned")}
+    defenders |= {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in BASELINES}
+    attackers = {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in ATTACKS.values()}
+    attackers["best_response"] = lambda: ModelPlayer(best_response, "attacker", name="best_response")
+    rows = summarize(evaluate(cfg.scenario, defenders, attackers, args.episodes, args.eval_seed))
+    cell = {(r.attacker, r.defender): r for r in rows}
+
+    print(f"\ndefender: {source}; {args.episodes} episodes of {cfg.scenario.duration:g} s per cell, seeds "
+          f"{args.eval_seed}..{args.eval_seed + args.episodes - 1}; best response: {cfg.attacker.algo}, "
+          f"{args.br_steps} steps ({br_seconds:.0f} s)")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; total {time.perf_counter() - started:.0f} s\n")
+    names = list(defenders)
+    print("| attack | " + " | ".join(names) + " |")
+    print("|---|" + "---:|" * len(names))
+    for attack in attackers:
+        row = [f"{cell[(attack, d)].mean_abs_deviation:.3g} ({cell[(attack, d)].collision_rate:.0%})" for d in names]
+        print(f"| {attack} | " + " | ".join(row) + " |")
+    print("\nmean |deviation| in m (collision rate)\n")
+
+    def dev(attack, defender):
+        return cell[(attack, defender)].mean_abs_deviation
+
+    a, b, c = ATTACKS["a"], ATTACKS["b"], ATTACKS["c"]
+    tau_min = min(cfg.scenario.attack.tau.values())
+    trained_regret = max(cell[(x, "learned")].mean_regret for x in (a, b))
+    print(f"(a) {a}: learned/oracle {dev(a, 'learned') / dev(a, 'oracle'):.2f} (target <= 1.25), "
+          f"learned/inverse_variance {dev(a, 'learned') / dev(a, 'inverse_variance'):.3f} (target <= 0.1), "
+          f"learned/median {dev(a, 'learned') / dev(a, 'median'):.3f} (target < 1), "
+          f"learned collisions {cell[(a, 'learned')].collision_rate:.0%} (target 0%)")
+    print(f"(b) {b}: learned/oracle {dev(b, 'learned') / dev(b, 'oracle'):.2f} (target <= 1.5), "
+          f"learned/median {dev(b, 'learned') / dev(b, 'median'):.3f}, "
+          f"learned/kalman_gated {dev(b, 'learned') / dev(b, 'kalman_gated'):.3f} (targets < 1)")
+    print(f"(c) {c}: learned {dev(c, 'learned'):.3g} m vs best static choice static:camera {dev(c, 'static:camera'):.3g} m "
+          f"(ratio {dev(c, 'learned') / dev(c, 'static:camera'):.2f}); closed-form drift of the best static choice "
+          f"{theory.steady_state_drift_per_step(tau_min, cfg.scenario.dt):+.3f} m/step")
+    print(f"(d) exploitability: learned mean regret under the best response / worst of (a), (b) = "
+          f"{cell[('best_response', 'learned')].mean_regret / trained_regret:.2f} (target <= 1.5)")
+
+
+if __name__ == "__main__":
+    main()
