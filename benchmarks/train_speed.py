@@ -46,15 +46,15 @@ def main() -> None:
             profiler.disable()
         total = time.perf_counter() - start
     steps = sum(p["steps"] for p in result.phases)
-    inside = sum(p["seconds"] for p in result.phases)
+    inside = sum(t["seconds"] for t in result.timings)
     note = " (under cProfile)" if profiler else ""
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; seed {args.seed}; "
           f"scenario {args.scenario}, schedule scaled to {args.timesteps} steps")
     if profiler:
         stats = pstats.Stats(profiler)
         stats.sort_stats("tottime").print_stats(args.top)
-    for p in result.phases:
-        print(f"{p['phase']:>18}: {p['steps']:7d} steps, {p['env_steps_per_s']:7.0f} env-steps/s{note}")
+    for p, t in zip(result.phases, result.timings):
+        print(f"{p['phase']:>18}: {p['steps']:7d} steps, {t['env_steps_per_s']:7.0f} env-steps/s{note}")
     print(f"overall: {steps} env steps in {total:.1f} s = {steps / total:.0f} env-steps/s end to end "
           f"({steps / inside:.0f} inside learn){note}; target >= 1000")
     if profiler:

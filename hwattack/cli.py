@@ -142,11 +142,9 @@ def train(
             _stop_cleanly(run, seed, e)
         except ConfigError as e:
             fail(str(e))
-    metrics = {
+    metrics = {  # deterministic for a seed; wall-clock figures go to timings.json
         "seed": seed,
         "total_steps": sum(p["steps"] for p in result.phases),
-        "train_seconds": round(train_seconds, 2),
-        "eval_seconds": round(eval_seconds, 2),
         "attacker_trained_steps": result.attacker_steps,
         "phases": result.phases,
         "evaluation": evaluation.as_dicts(rows),
@@ -155,6 +153,8 @@ def train(
     caption = _caption(cfg, metrics["total_steps"])
     _write_tables(run, rows, caption)
     runs.atomic_write_json(run / "metrics.json", metrics)
+    timings = {"train_seconds": round(train_seconds, 2), "eval_seconds": round(eval_seconds, 2), "phases": result.timings}
+    runs.atomic_write_json(run / "timings.json", timings)
     runs.write_status(run, "finished")
     out.print(evaluation.to_rich_table(rows, title=caption))
     console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")

@@ -12,16 +12,30 @@ import difflib
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from hwattack.game import SENSORS
 
 
 class ConfigError(ValueError):
     """A configuration problem, stated in one line."""
+
+
+def _spec_validator(role: str):
+    def check(spec: str) -> str:
+        from hwattack.players import validate_spec
+
+        validate_spec(spec, role)
+        return spec
+
+    return AfterValidator(check)
+
+
+AttackerSpec = Annotated[str, _spec_validator("attacker")]
+DefenderSpec = Annotated[str, _spec_validator("defender")]
 
 
 class _Strict(BaseModel):
@@ -199,23 +213,14 @@ class ScheduleConfig(_Strict):
     rounds: int = Field(2, ge=0)
     defender_steps: int = Field(40_000, ge=0)  # per round, against the attacker pool
     attacker_steps: int = Field(20_000, ge=0)  # per round, against the frozen defender
-    warmup_attackers: list[str] = Field(
+    warmup_attackers: list[AttackerSpec] = Field(
         default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
     )
-    pool_scripted: list[str] = Field(
+    pool_scripted: list[AttackerSpec] = Field(
         default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
     )
     pool_snapshots: int = Field(3, ge=0)  # keep the last K attacker snapshots in the pool
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
-
-    @field_validator("warmup_attackers", "pool_scripted")
-    @classmethod
-    def _specs(cls, v):
-        from hwattack.players import validate_spec
-
-        for spec in v:
-            validate_spec(spec, "attacker")
-        return v
 
     @property
     def total_steps(self) -> int:
@@ -225,30 +230,12 @@ class ScheduleConfig(_Strict):
 class EvaluationConfig(_Strict):
     episodes: int = Field(5, ge=1)
     seed: int = Field(1_000_000, ge=0)  # evaluation seeds are seed, seed+1, ...; apart from training
-    attacks: list[str] = Field(
+    attacks: list[AttackerSpec] = Field(
         default_factory=lambda: ["none", "constant:beacon", "switching", "ramp:beacon", "random", "constant"]
     )
-    defenders: list[str] = Field(
+    defenders: list[DefenderSpec] = Field(
         default_factory=lambda: ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"]
     )
-
-    @field_validator("attacks")
-    @classmethod
-    def _attacks(cls, v):
-        from hwattack.players import validate_spec
-
-        for spec in v:
-            validate_spec(spec, "attacker")
-        return v
-
-    @field_validator("defenders")
-    @classmethod
-    def _defenders(cls, v):
-        from hwattack.players import validate_spec
-
-        for spec in v:
-            validate_spec(spec, "defender")
-        return v
 
 
 class RecordingConfig(_Strict):
@@ -256,17 +243,9 @@ class RecordingConfig(_Strict):
 
     enabled: bool = True  # `hwattack train --no-record` turns it off
     every: int = Field(1, ge=1)  # after the warm-up (round 0) and every N-th round
-    attack: str = "switching"  # the scripted attacker the recorded episodes play against
+    attack: AttackerSpec = "switching"  # the scripted attacker the recorded episodes play against
     episodes: int = Field(1, ge=1)  # seeds evaluation.seed, evaluation.seed + 1, ...
     frame_every: int = Field(10, ge=0)  # highway-env picture every K steps (0: none)
-
-    @field_validator("attack")
-    @classmethod
-    def _attack(cls, v):
-        from hwattack.players import validate_spec
-
-        validate_spec(v, "attacker")
-        return v
 
 
 class TrainConfig(_Strict):

@@ -111,18 +111,16 @@ class Phase:
     episodes: list[dict] = field(default_factory=list)
 
     def summary(self) -> dict:
-        out = {
-            "phase": self.name,
-            "role": self.role,
-            "steps": self.steps,
-            "seconds": round(self.seconds, 3),
-            "env_steps_per_s": round(self.steps / self.seconds, 1) if self.seconds > 0 else None,
-            "episodes": len(self.episodes),
-        }
+        """What the phase did: deterministic for a given seed (wall-clock figures are in timing())."""
+        out = {"phase": self.name, "role": self.role, "steps": self.steps, "episodes": len(self.episodes)}
         for key in ("mean_abs_deviation", "mean_regret", "collided"):
             if self.episodes:
                 out[f"train/{key}"] = float(np.mean([e[key] for e in self.episodes]))
         return out
+
+    def timing(self) -> dict:
+        rate = round(self.steps / self.seconds, 1) if self.seconds > 0 else None
+        return {"phase": self.name, "seconds": round(self.seconds, 3), "env_steps_per_s": rate}
 
 
 @dataclass(frozen=True)
@@ -157,6 +155,7 @@ class TrainResult:
     attacker: object
     attacker_steps: int
     phases: list[dict]  # Phase.summary() of every phase that took steps
+    timings: list[dict]  # Phase.timing() of the same phases (of this process, when resumed)
     snapshots: list[Path]
 
 
@@ -184,7 +183,8 @@ class Checkpoint:
     def exists(self) -> bool:
         return (self.dir / "state.json").is_file()
 
-    def save(self, completed: int, defender, attacker, phases: list[dict], snapshots: list[Path]) -> None:
+    def save(self, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
+             snapshots: list[Path]) -> None:
         self.dir.mkdir(exist_ok=True)
         for role, model in (("defender", defender), ("attacker", attacker)):
             atomic_save_model(model, self.dir / f"{role}.zip")
@@ -195,6 +195,7 @@ class Checkpoint:
         state = {
             "completed": completed,
             "phases": phases,
+            "timings": timings,
             "snapshots": [str(p.relative_to(self.run)) for p in snapshots],
         }
         atomic_write_json(self.dir / "state.json", state)
@@ -242,14 +243,14 @@ def train(
     attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, seed + 10_000)
     if resume:
         state, defender, attacker = checkpoint.load(cfg, defender_env, attacker_env)
-        completed, phases = state["completed"], state["phases"]
+        completed, phases, timings = state["completed"], state["phases"], state["timings"]
         snapshot_paths = [run / p for p in state["snapshots"]]
         log(f"resuming after {completed} completed phase(s)")
     else:
         defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
         attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + 1, tb)
-        completed, phases, snapshot_paths = 0, [], []
-        checkpoint.save(0, defender, attacker, phases, snapshot_paths)
+        completed, phases, timings, snapshot_paths = 0, [], [], []
+        checkpoint.save(0, defender, attacker, phases, timings, snapshot_paths)
     attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device="cpu") for p in snapshot_paths]
 
     plan = schedule_plan(cfg)
@@ -268,11 +269,12 @@ def train(
         model.learn(phase.steps, callback=[progress, metrics], reset_num_timesteps=False, tb_log_name=phase.role)
         stop.check(phase.name)
         taken = model.num_timesteps - before
-        summary = Phase(phase.name, phase.role, taken, time.perf_counter() - start, metrics.episodes).summary()
-        phases.append(summary)
-        dev = summary.get("train/mean_abs_deviation")
+        done = Phase(phase.name, phase.role, taken, time.perf_counter() - start, metrics.episodes)
+        phases.append(done.summary())
+        timings.append(done.timing())
+        dev = phases[-1].get("train/mean_abs_deviation")
         log(
-            f"{phase.name}: {taken} steps in {summary['seconds']:.1f} s ({summary['env_steps_per_s']} env-steps/s)"
+            f"{phase.name}: {taken} steps in {done.seconds:.1f} s ({timings[-1]['env_steps_per_s']} env-steps/s)"
             + (f", train mean |deviation| {dev:.2f} m" if dev is not None else "")
         )
 
@@ -312,11 +314,11 @@ def train(
                 set_pool(defender_env, *attacker_pool(sched.pool_scripted, recent, sched.snapshot_probability))
             learn(defender, phase)
             record(phase.round)
-        checkpoint.save(phase.index + 1, defender, attacker, phases, snapshot_paths)
+        checkpoint.save(phase.index + 1, defender, attacker, phases, timings, snapshot_paths)
 
     defender_env.close()
     attacker_env.close()
-    return TrainResult(defender, attacker, attacker.num_timesteps, phases, snapshot_paths)
+    return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths)
 
 
 def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float):

@@ -29,7 +29,7 @@ for role in ("defender", "attacker"):
     ]
 
 ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.zip", "attacker.zip", "metrics.json",
-             "evaluation.md", "evaluation.csv"]
+             "timings.json", "status.json", "evaluation.md", "evaluation.csv"]
 DEFENDERS = {"learned", "equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"}
 ATTACKS = {"none", "constant:beacon", "switching", "ramp:beacon", "random", "constant", "learned"}
 
@@ -104,15 +104,15 @@ def test_evaluate_reprints_the_same_numbers(trained_run):
 
 
 def test_same_seed_same_metrics(tmp_path):
-    def metrics(folder):
-        result = run_cli("train", "--timesteps", "128", "--seed", "11", "--out", str(folder), *TINY)
+    def metrics(folder, seed=11):
+        result = run_cli("train", "--timesteps", "128", "--seed", str(seed), "--out", str(folder), *TINY)
         assert result.exit_code == 0, result.output
         (run,) = folder.iterdir()
-        m = json.loads((run / "metrics.json").read_text())
-        return m["evaluation_episodes"], [{k: v for k, v in p.items() if "second" not in k and "per_s" not in k}
-                                          for p in m["phases"]]
+        return (run / "metrics.json").read_bytes()
 
-    assert metrics(tmp_path / "a") == metrics(tmp_path / "b")
+    a = metrics(tmp_path / "a")
+    assert a == metrics(tmp_path / "b")  # byte for byte: wall-clock figures live in timings.json
+    assert a != metrics(tmp_path / "c", seed=12)
 
 
 def test_a_new_run_never_overwrites_an_existing_folder(tmp_path):

@@ -21,14 +21,6 @@ def train_cmd(out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "hwattack", "train", "--seed", "5", "--out", str(out), *TINY, *SCHEDULE, *extra]
 
 
-def comparable(metrics: dict) -> dict:
-    """metrics.json without wall-clock figures."""
-    drop = ("seconds", "per_s")
-    phases = [{k: v for k, v in p.items() if not any(d in k for d in drop)} for p in metrics["phases"]]
-    return {"phases": phases, "evaluation": metrics["evaluation"], "episodes": metrics["evaluation_episodes"],
-            "total_steps": metrics["total_steps"]}
-
-
 def completed_phases(run: Path) -> int:
     state = run / "checkpoint" / "state.json"
     try:
@@ -74,8 +66,7 @@ def test_signal_saves_the_last_round_and_resume_matches_an_uninterrupted_run(tmp
 
     ref_run = reference_run
     assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in ref_run.iterdir())
-    assert comparable(json.loads((run / "metrics.json").read_text())) == comparable(
-        json.loads((ref_run / "metrics.json").read_text()))
+    assert (run / "metrics.json").read_bytes() == (ref_run / "metrics.json").read_bytes()
     assert (run / "evaluation.csv").read_text() == (ref_run / "evaluation.csv").read_text()
 
 
