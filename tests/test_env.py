@@ -172,3 +172,13 @@ def test_convergent_start_reaches_the_optimal_spacing_under_acceleration_limits(
     for _ in range(500):
         _, _, _, _, info = env.step(np.zeros(4))
     assert info["spacing"] == pytest.approx(info["optimal_spacing"], abs=1e-6)
+
+
+@pytest.mark.parametrize("weights", [[0.5, 0.5, 0.5, 0.5], [1.5, -0.5, 0, 0], [np.nan, 0, 0, 1]])
+def test_a_defence_off_the_simplex_is_refused(weights):
+    from hwattack.players import Defence
+
+    env = FollowEnv(config={"duration": 2.0})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="simplex|NaN or inf"):
+        env.step(Defence(np.array(weights, dtype=float)))

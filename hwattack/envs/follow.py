@@ -228,12 +228,16 @@ class FollowEnv(AbstractEnv):
         else:
             self._apply_attack(self.game_action("attacker", action))
             defence = self.opponent.act(self)
-        self.play(defence)
+        self._play(defence)
 
-    def play(self, defence: Defence) -> None:
+    def _play(self, defence: Defence) -> None:
         """Advance the game one step with the defender's move (the attack is already applied)."""
         p = self.params
-        self.weights = np.asarray(defence.weights, dtype=float)
+        self.weights = _finite_vector(defence.weights, "defender weights")
+        if np.any(self.weights < 0) or abs(self.weights.sum() - 1.0) > 1e-6:
+            raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {self.weights.tolist()}")
+        if defence.estimate is not None and not np.isfinite(defence.estimate):
+            raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
