@@ -56,7 +56,8 @@ def main() -> None:
         if step % args.every == 0:
             heap = tracemalloc.get_traced_memory()[0] if args.trace_heap else float("nan")
             samples.append((step, rss_mib(), heap / 2**20))
-            print(f"step {step:>9}: RSS {samples[-1][1]:8.1f} MiB, Python heap {samples[-1][2]:7.2f} MiB, "
+            heap_text = f", Python heap {samples[-1][2]:7.2f} MiB" if args.trace_heap else ""
+            print(f"step {step:>9}: RSS {samples[-1][1]:8.1f} MiB{heap_text}, "
                   f"{episodes} episodes, {step / (time.perf_counter() - start):.0f} steps/s", flush=True)
     if len(samples) < 2:
         print("too few samples: raise --steps or lower --every")
