@@ -18,6 +18,11 @@ N_SENSORS = len(SENSORS)
 H = np.ones(N_SENSORS)
 
 
+def clip(x, low, high):
+    """np.clip for the hot path: two ufuncs are several times faster than np.clip on small arrays."""
+    return np.minimum(np.maximum(x, low), high)
+
+
 def sensor_mask(sensors: list[str] | tuple[str, ...]) -> np.ndarray:
     """Boolean mask over :data:`SENSORS` for a list of sensor names."""
     unknown = [s for s in sensors if s not in SENSORS]
@@ -42,7 +47,7 @@ def bound_injection(injection: np.ndarray, tau: np.ndarray, surface: np.ndarray)
     Out-of-bound values are clipped to the bound; sensors outside the surface get no injection.
     The paper writes a strict inequality; the closed box is used so that the supremum is playable.
     """
-    return np.clip(injection, -tau, tau) * surface
+    return clip(injection, -tau, tau) * surface
 
 
 def fuse(weights: np.ndarray, readings: np.ndarray) -> np.ndarray:
@@ -97,7 +102,7 @@ def gm_follower_speed(
     (eq. (GM)) with the acceleration clipped to [accel_min, accel_max] and the speed kept >= 0.
     """
     accel = lam * (np.asarray(estimated_leader_speed) - np.asarray(follower_speed))
-    accel = np.clip(accel, accel_min, accel_max)
+    accel = clip(accel, accel_min, accel_max)
     return np.maximum(follower_speed + dt * accel, 0.0)
 
 

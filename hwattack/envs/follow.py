@@ -218,8 +218,8 @@ class FollowEnv(AbstractEnv):
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
         action = _finite_vector(action, f"{role} action")
         if role == "defender":
-            return Defence(game.softmax_weights(np.clip(action, -1.0, 1.0), self.params.defender_temperature))
-        return np.clip(action, -1.0, 1.0) * self.tau
+            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature))
+        return game.clip(action, -1.0, 1.0) * self.tau
 
     def _simulate(self, action=None) -> None:
         if self.role == "defender":
@@ -234,7 +234,7 @@ class FollowEnv(AbstractEnv):
         """Advance the game one step with the defender's move (the attack is already applied)."""
         p = self.params
         self.weights = _finite_vector(defence.weights, "defender weights")
-        if np.any(self.weights < 0) or abs(self.weights.sum() - 1.0) > 1e-6:
+        if (self.weights < 0).any() or abs(self.weights.sum() - 1.0) > 1e-6:
             raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {self.weights.tolist()}")
         if defence.estimate is not None and not np.isfinite(defence.estimate):
             raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
@@ -316,7 +316,7 @@ class FollowEnv(AbstractEnv):
             if mode != "none":
                 ref = game.median_reading(self.readings) if mode == "residual_to_median" else self.estimated_speed
                 parts.append((self.readings - ref) / self.params.observation.readings_scale)
-        return np.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
+        return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _rewards(self, action=None) -> dict[str, float]:
         return dict(self._costs)
@@ -366,6 +366,6 @@ def _finite_vector(value, what: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (game.N_SENSORS,):
         raise ValueError(f"{what} must have shape ({game.N_SENSORS},) for {list(game.SENSORS)}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{what} contains NaN or inf: {arr.tolist()}")
     return arr
