@@ -19,13 +19,16 @@ scenario:
   spacing:
     standstill: 2.0        # [m] s0 of o(v) = s0 + h v
     headway: 0.9           # [s] h
+  observation:
+    readings_scale: 0.15   # [m/s] residuals / 0.15: the one knob that moved robustness (docs/benchmarks.md)
 defender:
   algo: recurrent_ppo
 attacker:
   algo: recurrent_ppo
 schedule:
-  warmup_attackers: [constant:beacon, switching, ramp:beacon, constant, random, none]
-  pool_scripted: [constant:beacon, switching, ramp:beacon, constant, random, none]
+  # repeats weight the draw: beacon attacks and clean episodes twice as often
+  warmup_attackers: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant]
+  pool_scripted: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant]
   warmup_steps: 60000
   rounds: 2
   attacker_steps: 20000

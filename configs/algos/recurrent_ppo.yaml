@@ -8,7 +8,7 @@ defender:
     batch_size: 1024
     n_epochs: 10
     learning_rate: 1.0e-3
-    gamma: 0.9
+    gamma: 0.5             # the defender's reward is dense and immediate
     gae_lambda: 0.95
     ent_coef: 0.0
     policy_kwargs: {lstm_hidden_size: 64, net_arch: [64], enable_critic_lstm: false}
