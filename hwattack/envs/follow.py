@@ -16,6 +16,8 @@ the leader speed they measured (``leader_speed``), and the state they led to: ``
 
 from __future__ import annotations
 
+import os
+import tempfile
 from typing import Callable
 
 import numpy as np
@@ -294,6 +296,13 @@ class FollowEnv(AbstractEnv):
         self.leader.speed = self.leader_speed
         self.follower.position = self.leader.position - np.array([self.spacing + Vehicle.LENGTH, 0.0])
         self.follower.speed = self.follower_speed
+
+    def render(self):
+        # Headless machines often have no XDG_RUNTIME_DIR; SDL then prints a harmless "error:" line
+        # that reads like a failure in the middle of a training log. Give it a private one.
+        if self.render_mode is not None and not os.environ.get("XDG_RUNTIME_DIR"):
+            os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="hwattack-xdg-")
+        return super().render()
 
     # ------------------------------------------------------------------ observations, rewards
 
