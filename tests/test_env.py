@@ -182,3 +182,33 @@ def test_a_defence_off_the_simplex_is_refused(weights):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="simplex|NaN or inf"):
         env.step(Defence(np.array(weights, dtype=float)))
+
+
+def test_history_window_stacks_the_last_n_hat_steps():
+    n_hat = theory.history_length(1.0, 0.1, 1e-3)
+    env = FollowEnv(config={"duration": 10.0, "observation": {"history": n_hat, "readings": "none"}})
+    sb3_check_env(env, warn=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (n_hat * 5,)
+    rng = np.random.default_rng(0)
+    rows = []
+    for _ in range(3):
+        obs, _, _, _, info = env.step(rng.uniform(-1, 1, 4))
+        rows.append(np.r_[info["weights"], info["deviation"] / 10.0])
+    window = obs.reshape(n_hat, 5)
+    assert np.allclose(window[-3:], rows, atol=1e-6)  # newest last, the paper's (w, delta) pairs
+    assert np.allclose(window[:-4], 0.0)  # zero-padded before the episode start
+
+
+def test_braking_events_decelerate_the_leader():
+    env = FollowEnv(config={"duration": 30.0, "opponent": "none",
+                            "leader": {"process": "constant", "braking_rate": 0.5, "braking_decel": 3.0,
+                                       "braking_duration": 1.0}})
+    env.reset(seed=0)
+    speeds = [env.leader_speed]
+    for _ in range(200):
+        env.step(np.zeros(4))
+        speeds.append(env.leader_speed)
+    steps = np.diff(speeds)
+    assert np.any(np.isclose(steps, -0.3))  # 3 m/s^2 for 0.1 s
+    assert set(np.round(steps, 9)) <= {0.0, -0.3}  # constant speed between events
