@@ -202,7 +202,7 @@ def test_history_window_stacks_the_last_n_hat_steps():
 
 def test_braking_events_decelerate_the_leader():
     env = FollowEnv(config={"duration": 30.0, "opponent": "none",
-                            "leader": {"process": "constant", "braking_rate": 0.5, "braking_decel": 3.0,
+                            "leader": {"process": "constant", "braking_rate": 0.1, "braking_decel": 3.0,
                                        "braking_duration": 1.0}})
     env.reset(seed=0)
     speeds = [env.leader_speed]
