@@ -67,8 +67,8 @@ def main() -> None:
             return sum(v for (f, n), v in cumulative.items() if n == func and f in files)
 
         rows = [
-            ("env step (AbstractEnv.step)", seconds(("abstract.py",), "step")),
-            ("players acting (embedded learned opponents dominate)", seconds(("players.py",), "act")),
+            ("env step, embedded opponents included", seconds(("abstract.py",), "step")),
+            ("  of which players acting (learned ones dominate)", seconds(("players.py",), "act")),
             ("rollout collection (collect_rollouts)", seconds(("ppo_recurrent.py", "on_policy_algorithm.py"), "collect_rollouts")),
             ("gradient updates (train)", seconds(("ppo_recurrent.py", "ppo.py"), "train")),
         ]
