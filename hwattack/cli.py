@@ -70,7 +70,7 @@ def train(
     """
     from hwattack import evaluation, runs
     from hwattack.interrupt import Interrupted, StopFlag
-    from hwattack.training import check_hyperparams
+    from hwattack.training import check_constructible
     from hwattack.training import train as run_training
 
     if resume is not None:
@@ -94,8 +94,7 @@ def train(
             cfg = resolve_train_config(scenario, config, set_, extra)
             if timesteps is not None:
                 cfg = _scale_schedule(cfg, timesteps)
-            for role in ("defender", "attacker"):
-                check_hyperparams(getattr(cfg, role).algo, getattr(cfg, role).hyperparams, role)
+            check_constructible(cfg)
         except ConfigError as e:
             fail(str(e))
         if dry_run:

@@ -52,14 +52,51 @@ def algo_class(name: str):
     return classes[name]
 
 
+# Ranges SB3 does not check itself before training starts (a batch size of 0 fails mid-rollout).
+HYPERPARAM_RANGES = {
+    "n_steps": (1, None), "batch_size": (1, None), "n_epochs": (1, None), "buffer_size": (1, None),
+    "learning_starts": (0, None), "gradient_steps": (1, None), "learning_rate": (0, None),
+    "gamma": (0, 1), "gae_lambda": (0, 1), "ent_coef": (0, None), "vf_coef": (0, None),
+    "max_grad_norm": (0, None), "tau": (0, 1),
+}
+
+
 def check_hyperparams(algo: str, hyperparams: dict, role: str) -> None:
-    """Unknown constructor arguments are a config error, found before any run folder exists."""
+    """Unknown constructor arguments and out-of-range values are config errors, found before any
+    run folder exists."""
+    for key, (low, high) in HYPERPARAM_RANGES.items():
+        value = hyperparams.get(key)
+        if value is None or isinstance(value, str):  # strings: SB3 schedules such as "auto"
+            continue
+        bad = not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
+        bad = bad or value < low or (high is not None and value > high)
+        bad = bad or (low == 0 and key in ("learning_rate", "max_grad_norm") and value == 0)
+        if bad:
+            allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
+            if key in ("learning_rate", "max_grad_norm"):
+                allowed = "> 0"
+            raise ConfigError(f"{role}.hyperparams.{key} = {value!r}; it must be a number {allowed}")
     cls = algo_class(algo)
     valid = sorted(p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "env"))
     valid = [p for p in valid if p not in ("seed", "tensorboard_log", "device", "verbose", "_init_setup_model")]
     unknown = sorted(set(hyperparams) - set(valid))
     if unknown:
         raise ConfigError(f"{role}.hyperparams: unknown {algo} hyperparameter(s) {unknown}; valid hyperparameters: {valid}")
+
+
+def check_constructible(cfg: TrainConfig) -> None:
+    """Build both models once on a one-env copy of their view, so that a bad hyperparameter value
+    (or policy_kwargs entry) stops the command before any run folder exists."""
+    for role in ("defender", "attacker"):
+        algo = getattr(cfg, role)
+        check_hyperparams(algo.algo, algo.hyperparams, role)
+        env = make_role_env(cfg, role, 1, 0)
+        try:
+            build_model(algo.algo, algo.hyperparams, env, seed=0, tensorboard_log=None)
+        except ConfigError as e:
+            raise ConfigError(f"{role}: {e}") from None
+        finally:
+            env.close()
 
 
 def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: str | None):

@@ -12,14 +12,15 @@ from typer.testing import CliRunner
 
 from hwattack.cli import app
 
-TINY = [
+TINY_COMMON = [
     "--set", "scenario.duration=3",
     "--set", "evaluation.episodes=2",
     "--set", "schedule.rounds=1",
     "--set", "schedule.pool_snapshots=1",
 ]
+TINY_ROLE = {}
 for role in ("defender", "attacker"):
-    TINY += [
+    TINY_ROLE[role] = [
         "--set", f"{role}.n_envs=2",
         "--set", f"{role}.hyperparams.n_steps=16",
         "--set", f"{role}.hyperparams.batch_size=32",
@@ -27,6 +28,7 @@ for role in ("defender", "attacker"):
         "--set", f"{role}.hyperparams.policy_kwargs.lstm_hidden_size=8",
         "--set", f"{role}.hyperparams.policy_kwargs.net_arch=[8]",
     ]
+TINY = TINY_COMMON + TINY_ROLE["defender"] + TINY_ROLE["attacker"]
 
 ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.zip", "attacker.zip", "metrics.json",
              "timings.json", "status.json", "evaluation.md", "evaluation.csv"]
@@ -132,6 +134,9 @@ def test_a_new_run_never_overwrites_an_existing_folder(tmp_path):
     (["train", "--set", "scenario.attack.tau.beacon=0"], "tau of beacon is 0.0"),
     (["train", "--algo", "dqnn"], "unknown algorithm 'dqnn'"),
     (["train", "--set", "defender.hyperparams.n_stepz=3"], "unknown recurrent_ppo hyperparameter(s) ['n_stepz']"),
+    (["train", "--set", "defender.hyperparams.policy_kwargs.lstm_size=3"], "unexpected keyword argument 'lstm_size'"),
+    (["train", "--set", "attacker.hyperparams.batch_size=0"], "attacker.hyperparams.batch_size = 0; it must be a number >= 1"),
+    (["train", "--set", "defender.hyperparams.gamma=1.5"], "defender.hyperparams.gamma = 1.5; it must be a number in [0, 1]"),
     (["evaluate", "/nonexistent/run"], "does not exist"),
     (["evaluate", "--defender", "oracle:beacon"], "takes no sensor target"),
 ])
@@ -190,3 +195,25 @@ def test_foreign_model_file_gives_a_clear_error(tmp_path):
     result = runner.invoke(app, ["evaluate", "--defender", str(foreign), "--episodes", "1"])
     assert result.exit_code == 2
     assert "cannot load recurrent_ppo model from" in result.stderr and "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("algo,hyper", [
+    ("ppo", ["n_steps=16", "batch_size=16", "n_epochs=1", "policy_kwargs.net_arch=[8]"]),
+    ("sac", ["learning_starts=16", "buffer_size=2000", "batch_size=16", "policy_kwargs.net_arch=[8]"]),
+])
+def test_other_sb3_algorithms_train_as_the_defender(tmp_path, algo, hyper):
+    args = ["train", "--algo", algo, "--timesteps", "96", "--seed", "2", "--out", str(tmp_path),
+            *TINY_COMMON, *TINY_ROLE["attacker"],
+            "--set", "defender.n_envs=2", "--set", "scenario.observation.history=4",
+            "--set", "evaluation.episodes=1", "--no-record"]
+    for item in hyper:
+        args += ["--set", f"defender.hyperparams.{item}"]
+    result = run_cli(*args)
+    assert result.exit_code == 0, result.output
+    run = tmp_path / "follow_1"
+    cfg = (run / "config.yaml").read_text()
+    assert f"algo: {algo}" in cfg
+    if algo == "sac":  # off-policy checkpoints keep the replay buffer, so a resume continues it
+        assert (run / "checkpoint" / "defender_replay.pkl").is_file()
+    result = run_cli("evaluate", str(run), "--json")
+    assert result.exit_code == 0 and json.loads(result.stdout)
