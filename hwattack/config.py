@@ -54,8 +54,9 @@ def _check_per_sensor(value: dict[str, float], what: str, strictly_positive: boo
     if missing:
         raise ValueError(f"missing sensor(s) {missing}; give all of {list(SENSORS)}")
     for name, v in value.items():
-        if not math.isfinite(v) or v < 0 or (strictly_positive and v == 0):
-            bound = "> 0" if strictly_positive else ">= 0"
+        # 1/v^2 must stay finite too: inverse-variance weights divide by it
+        if not math.isfinite(v) or v < 0 or (strictly_positive and (v * v == 0 or not math.isfinite(1.0 / (v * v)))):
+            bound = "> 0 (at least 1e-150)" if strictly_positive else ">= 0"
             raise ValueError(f"{what} of {name} is {v}; it must be finite and {bound}")
     return {s: float(value[s]) for s in SENSORS}
 

@@ -50,6 +50,7 @@ def test_algo_flag_pulls_that_algorithms_hyperparameters():
         ("scenario.dt=5", r"Theorem 1 needs 0 < lam\*dt < 2"),
         ("scenario.duration=0.01", r"duration = 0.01 s is shorter than one step"),
         ("scenario.sensors.noise_std.radar=-1", r"noise std of radar is -1.0"),
+        ("scenario.sensors.noise_std.radar=1e-200", r"noise std of radar is 1e-200; it must be finite and > 0"),
         ("scenario.leader.process=jumpy", r"scenario.leader.process: Input should be 'ou' or 'constant' \(got 'jumpy'\)"),
         ("defender.algo=dqnn", r"unknown algorithm 'dqnn'; valid choices"),
         ("evaluation.attacks=[laser]", r"unknown attacker 'laser'; valid attackers"),
