@@ -314,15 +314,12 @@ def evaluate(
 
 
 def _override(cfg: TrainConfig, items: list[str]) -> TrainConfig:
-    from hwattack.config import deep_merge, parse_override
+    from hwattack.config import apply_overrides
 
     if not items:
         return cfg
-    data = cfg.model_dump(mode="json")
-    for item in items:
-        data = deep_merge(data, parse_override(item))
     try:
-        return TrainConfig.model_validate(data)
+        return TrainConfig.model_validate(apply_overrides(cfg.model_dump(mode="json"), items))
     except Exception as e:
         raise ConfigError(format_validation_error(e)) from None
 

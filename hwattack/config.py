@@ -362,6 +362,13 @@ def parse_override(item: str) -> dict:
     return out
 
 
+def apply_overrides(data: dict, items: list[str]) -> dict:
+    """Merge ``--set key=value`` items over ``data``, in order."""
+    for item in items:
+        data = deep_merge(data, parse_override(item))
+    return data
+
+
 def config_files():
     return resources.files("hwattack.configs")
 
@@ -406,8 +413,7 @@ def resolve_train_config(
     user = scenario_yaml(scenario)
     if config_file is not None:
         user = deep_merge(user, load_yaml(config_file))
-    for item in overrides:
-        user = deep_merge(user, parse_override(item))
+    user = apply_overrides(user, overrides)
     if extra:
         user = deep_merge(user, extra)
     base: dict = {}

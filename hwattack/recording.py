@@ -39,6 +39,7 @@ from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FOLLOWER_COLOR, LEADER_COLOR
 from hwattack.evaluation import EpisodeResult
 from hwattack.players import Player
+from hwattack.runs import default_file_mode
 
 SENSORS = game.SENSORS
 #: One colour per sensor, the same in the viewer and in the PNG summary.
@@ -203,7 +204,7 @@ def record_episodes(
             traces.append(recorder.trace())
         stream.flush()
         stream.disconnect()  # closes the file sink and writes the footer
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -225,12 +226,6 @@ def record_episodes(
         bytes=path.stat().st_size,
         seconds=time.perf_counter() - started,
     )
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 class _EpisodeRecorder:
@@ -567,7 +562,7 @@ def write_png_summary(path_png: str | Path, trace: EpisodeTrace, title: str | No
     os.close(fd)
     try:
         fig.savefig(tmp, format="png", dpi=100)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path_png)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -22,10 +22,12 @@ import yaml
 PACKAGES = ("hwattack", "numpy", "torch", "gymnasium", "highway-env", "stable-baselines3", "sb3-contrib", "rerun-sdk", "pydantic")
 
 
-def _umask() -> int:
+def default_file_mode() -> int:
+    """The mode a plain open() would give a new file (0666 less the umask)."""
     mask = os.umask(0)
     os.umask(mask)
-    return mask
+    return 0o666 & ~mask
+
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
@@ -36,7 +38,7 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual mode
+        os.chmod(tmp, default_file_mode())  # mkstemp makes 0600 files; give the usual mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
