@@ -31,6 +31,7 @@ class GameMetricsCallback(BaseCallback):
             if done:
                 self._ended.append(
                     {
+                        "step": float(self.num_timesteps),  # the learner's steps when it ended
                         "mean_abs_deviation": self._abs_dev[i] / self._steps[i],
                         "final_abs_deviation": abs(info["deviation"]),
                         "mean_regret": self._regret[i] / self._steps[i],

@@ -185,13 +185,9 @@ def _stop_cleanly(run: Path, seed: int, e) -> None:
 
 
 def _scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
-    s = cfg.schedule
-    total = s.total_steps
-    if total == 0:
-        raise ConfigError("--timesteps: the schedule has no steps to scale (all step counts are 0)")
-    f = timesteps / total
-    update = {k: int(round(getattr(s, k) * f)) for k in ("warmup_steps", "defender_steps", "attacker_steps")}
-    return cfg.model_copy(update={"schedule": s.model_copy(update=update)})
+    from hwattack.training import scale_schedule
+
+    return scale_schedule(cfg, timesteps)
 
 
 def _caption(cfg: TrainConfig, trained_steps: int | None = None) -> str:
@@ -342,9 +338,11 @@ def scenarios() -> None:
         out.print(name)
 
 
-from hwattack import cli_record  # noqa: E402  (the record / view commands)
+from hwattack import cli_compare, cli_record, cli_reproduce  # noqa: E402  (record / view, compare, reproduce)
 
 cli_record.register(app)
+cli_compare.register(app)
+cli_reproduce.register(app)
 
 
 def main() -> None:  # pragma: no cover

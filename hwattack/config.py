@@ -46,13 +46,13 @@ def _per_sensor(default: dict[str, float]):
     return Field(default_factory=lambda: dict(default))
 
 
-def _check_per_sensor(value: dict[str, float], what: str, strictly_positive: bool) -> dict[str, float]:
-    missing = [s for s in SENSORS if s not in value]
+def _check_per_sensor(value: dict[str, float], what: str, strictly_positive: bool, default: dict[str, float]) -> dict[str, float]:
+    """Validate a per-sensor table; sensors it leaves out keep their default (so that
+    ``--set scenario.attack.tau.beacon=0.5`` changes one value whatever the scenario YAML lists)."""
     unknown = [s for s in value if s not in SENSORS]
     if unknown:
         raise ValueError(f"unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
-    if missing:
-        raise ValueError(f"missing sensor(s) {missing}; give all of {list(SENSORS)}")
+    value = {**default, **value}
     for name, v in value.items():
         # 1/v^2 must stay finite too: inverse-variance weights divide by it
         if not math.isfinite(v) or v < 0 or (strictly_positive and (v * v == 0 or not math.isfinite(1.0 / (v * v)))):
@@ -79,20 +79,24 @@ class FollowerConfig(_Strict):
     initial_spacing: Literal["optimal", "proposition1", "convergent"] = "optimal"
 
 
+NOISE_STD = {"camera": 0.3, "radar": 0.5, "beacon": 0.1, "roadside": 1.0}  # [m/s]
+TAU = {"camera": 0.5, "radar": 1.0, "beacon": 1.0, "roadside": 1.5}  # [m/s]
+
+
 class SensorConfig(_Strict):
     # Noise powers descend roadside > radar > camera > beacon (paper, Section V) [m/s].
-    noise_std: dict[str, float] = _per_sensor({"camera": 0.3, "radar": 0.5, "beacon": 0.1, "roadside": 1.0})
+    noise_std: dict[str, float] = _per_sensor(NOISE_STD)
 
     @field_validator("noise_std")
     @classmethod
     def _noise(cls, v):
-        return _check_per_sensor(v, "noise std", strictly_positive=True)
+        return _check_per_sensor(v, "noise std", strictly_positive=True, default=NOISE_STD)
 
 
 class AttackConfig(_Strict):
     surface: list[str] = Field(default_factory=lambda: list(SENSORS))  # sensors the attacker can reach
     # Thresholds of the paper's simulation section [m/s].
-    tau: dict[str, float] = _per_sensor({"camera": 0.5, "radar": 1.0, "beacon": 1.0, "roadside": 1.5})
+    tau: dict[str, float] = _per_sensor(TAU)
     switch_period: float = Field(25.0, gt=0, allow_inf_nan=False)  # switching attacker [s]
     ramp_duration: float = Field(50.0, gt=0, allow_inf_nan=False)  # ramp attacker reaches tau [s]
     sign: Literal[1, -1] = 1  # +1: the follower over-estimates the leader speed and closes in
@@ -110,7 +114,7 @@ class AttackConfig(_Strict):
     @field_validator("tau")
     @classmethod
     def _tau(cls, v):
-        return _check_per_sensor(v, "tau", strictly_positive=True)
+        return _check_per_sensor(v, "tau", strictly_positive=True, default=TAU)
 
 
 class SpacingConfig(_Strict):
@@ -193,12 +197,19 @@ class ScenarioConfig(_Strict):
 # Training run
 
 
-ALGOS = ("recurrent_ppo", "ppo", "a2c", "sac", "td3", "tqc", "ddpg")
+ALGOS = ("recurrent_ppo", "ppo", "a2c", "sac", "td3", "tqc", "ddpg", "paper_dqn")
+#: Algorithms that play a discretised action set (the simplex grid / the attack-box grid).
+DISCRETE_ALGOS = ("paper_dqn",)
 
 
 class AlgoConfig(_Strict):
     algo: str = "recurrent_ppo"
     n_envs: int = Field(8, ge=1, le=256)
+    # Steps of (own action, deviation) history this player observes; None: scenario.observation.history.
+    history: int | None = Field(None, ge=1, le=1000)
+    # Discrete algorithms only: the defender's simplex resolution (weights in multiples of
+    # 1/action_grid) or the attacker's levels per sensor in [-tau_k, tau_k]. None: 4 / 3.
+    action_grid: int | None = Field(None, ge=1, le=12)
     hyperparams: dict[str, Any] = Field(default_factory=dict)
 
     @field_validator("algo")
@@ -207,6 +218,14 @@ class AlgoConfig(_Strict):
         if v not in ALGOS:
             raise ValueError(f"unknown algorithm {v!r}; valid choices: {list(ALGOS)}")
         return v
+
+    @model_validator(mode="after")
+    def _grid_for_discrete_algos(self):
+        if self.action_grid is not None and self.algo not in DISCRETE_ALGOS:
+            raise ValueError(
+                f"action_grid applies to the discrete algorithms {list(DISCRETE_ALGOS)} only, not {self.algo!r}"
+            )
+        return self
 
 
 class ScheduleConfig(_Strict):
@@ -262,6 +281,8 @@ class TrainConfig(_Strict):
     def _targets_on_the_surface(self):
         from hwattack.players import validate_spec
 
+        if self.attacker.action_grid == 1:
+            raise ValueError("attacker.action_grid: the attack grid needs >= 2 levels per sensor")
         surface = set(self.scenario.attack.surface)
         for where, specs in (
             ("schedule.warmup_attackers", self.schedule.warmup_attackers),

@@ -8,6 +8,8 @@ Security and Safety in Autonomous Vehicle Systems" (2018).
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 #: Sensor order of the measurement vector z = [c, r, u, s] (paper, Section II-A).
@@ -71,6 +73,27 @@ def softmax_weights(action: np.ndarray, temperature: float) -> np.ndarray:
     logits = logits - logits.max(axis=-1, keepdims=True)
     e = np.exp(logits)
     return e / e.sum(axis=-1, keepdims=True)
+
+
+def simplex_grid(resolution: int, n: int = N_SENSORS) -> np.ndarray:
+    """Every weight vector on the simplex whose entries are multiples of 1/resolution, shape
+    (C(resolution + n - 1, n - 1), n): the defender's discretised action set for Q-learning.
+
+    The paper's w lies on the continuous simplex; Q-learning (eq. (Qfunction)) needs a finite set.
+    """
+    if resolution < 1:
+        raise ValueError(f"simplex resolution must be >= 1, got {resolution}")
+    points = [c for c in itertools.product(range(resolution + 1), repeat=n) if sum(c) == resolution]
+    return np.asarray(points, dtype=float) / resolution
+
+
+def box_grid(levels: int, n: int = N_SENSORS) -> np.ndarray:
+    """The grid of ``levels`` evenly spaced values in [-1, 1] per sensor, shape (levels^n, n): the
+    attacker's discretised action set (multiplied by tau_k, it spans the attack box |a_k| <= tau_k)."""
+    if levels < 2:
+        raise ValueError(f"attack grid levels must be >= 2, got {levels}")
+    values = np.linspace(-1.0, 1.0, levels)
+    return np.asarray(list(itertools.product(values, repeat=n)), dtype=float)
 
 
 def inverse_variance_weights(noise_std: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -228,14 +228,22 @@ class ModelPlayer(Player):
         self.name = name
         self.deterministic = deterministic
         self.recurrent = hasattr(model.policy, "lstm_hidden_state_shape")
+        self.table = None
+        if hasattr(model.action_space, "n"):  # a discrete algorithm: index -> point of the role's grid
+            from hwattack.paper_dqn import action_table, discrete_env_action
+
+            self.table = action_table(role, n_actions=int(model.action_space.n))
+            self.discrete_env_action = discrete_env_action
 
     def reset(self, env):
         self.model.policy.set_training_mode(False)
         self.state = None
         self.episode_start = torch.ones(1)
+        # The model may observe a longer history than the env's own learner (a per-player setting).
+        self.steps = env.history_steps(self.role, int(np.prod(self.model.observation_space.shape)))
 
     def act(self, env):
-        obs = torch.as_tensor(env.observe(self.role)[None])
+        obs = torch.as_tensor(env.observe(self.role, self.steps)[None])
         policy = self.model.policy
         with torch.no_grad():
             if self.recurrent:
@@ -248,6 +256,9 @@ class ModelPlayer(Player):
                 self.episode_start = torch.zeros(1)
             else:
                 actions = policy._predict(obs, deterministic=self.deterministic)
+        if self.table is not None:
+            action = self.discrete_env_action(self.role, self.table, actions.numpy())
+            return action if self.role == "defender" else env.game_action(self.role, action)
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
         return env.game_action(self.role, np.clip(actions[0].numpy(), -1.0, 1.0))
 

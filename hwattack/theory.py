@@ -89,6 +89,28 @@ def steady_state_drift_per_step(bias: float, dt: float = 0.1) -> float:
     return -dt * bias
 
 
+def bias_deviation(bias: float, steps: int, lam: float, dt: float) -> float:
+    """Spacing deviation after ``steps`` steps of a constant estimation bias b, from a settled
+    follower (speed = leader speed, constant leader), in the pure GM model (eq. (GMdisc) and
+    eq. (spacingspeed)):
+
+        delta(N) = N * (-T b) + b (1 - lambda T) / lambda * (1 - (1 - lambda T)^N),
+
+    the steady drift of :func:`steady_state_drift_per_step` per step, less the transient
+    that the follower's lag gives back (:func:`spacing_gain_from_rest` for a speed step b).
+    """
+    c = 1.0 - lam * dt
+    return steps * steady_state_drift_per_step(bias, dt) + spacing_gain_from_rest(bias, lam, dt) * (1.0 - c**steps)
+
+
+def collision_time(bias: float, optimal: float, lam: float, dt: float, max_steps: int) -> float | None:
+    """When a constant bias b closes a spacing that starts at o(nu) [s], or None within ``max_steps``."""
+    for n in range(1, max_steps + 1):
+        if optimal + bias_deviation(bias, n, lam, dt) <= 0.0:
+            return n * dt
+    return None
+
+
 def regret(deviation):
     """Regret R = (d - o(v_{i-1}))^2 = delta^2 [m^2] (eq. (att)), with delta = spacing - o."""
     return np.square(deviation)

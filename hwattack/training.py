@@ -16,6 +16,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -26,13 +27,13 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hwattack.callbacks import GameMetricsCallback, ScheduleProgressCallback
-from hwattack.config import ConfigError, TrainConfig
+from hwattack.config import ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
 from hwattack.interrupt import StopFlag
 from hwattack.runs import atomic_save_model, atomic_write_json
 
-RECURRENT = {"recurrent_ppo"}
+DEFAULT_POLICY = {"recurrent_ppo": "MlpLstmPolicy", "paper_dqn": "LstmHistoryPolicy"}
 
 
 def algo_class(name: str):
@@ -44,11 +45,15 @@ def algo_class(name: str):
         from sb3_contrib import TQC
 
         return TQC
+    if name == "paper_dqn":
+        from hwattack.paper_dqn import PaperDQN
+
+        return PaperDQN
     import stable_baselines3 as sb3
 
     classes = {"ppo": sb3.PPO, "a2c": sb3.A2C, "sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG}
     if name not in classes:
-        raise ConfigError(f"unknown algorithm {name!r}; valid choices: {sorted([*classes, 'recurrent_ppo', 'tqc'])}")
+        raise ConfigError(f"unknown algorithm {name!r}; valid choices: {list(ALGOS)}")
     return classes[name]
 
 
@@ -92,7 +97,9 @@ def check_constructible(cfg: TrainConfig) -> None:
         check_hyperparams(algo.algo, algo.hyperparams, role)
         env = make_role_env(cfg, role, 1, 0)
         try:
-            build_model(algo.algo, algo.hyperparams, env, seed=0, tensorboard_log=None)
+            with warnings.catch_warnings():  # e.g. PPO's batch-size hint, about this one-env copy only
+                warnings.simplefilter("ignore", UserWarning)
+                build_model(algo.algo, algo.hyperparams, env, seed=0, tensorboard_log=None)
         except ConfigError as e:
             raise ConfigError(f"{role}: {e}") from None
         finally:
@@ -102,7 +109,7 @@ def check_constructible(cfg: TrainConfig) -> None:
 def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: str | None):
     cls = algo_class(algo)
     hp = dict(hyperparams)
-    policy = hp.pop("policy", "MlpLstmPolicy" if algo in RECURRENT else "MlpPolicy")
+    policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
     try:
         return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
     except (TypeError, ValueError, AssertionError) as e:  # e.g. an unknown policy_kwargs entry
@@ -120,10 +127,44 @@ def load_model(algo: str, path: str | Path):
         raise ConfigError(f"cannot load {algo} model from {str(path)!r}: {type(e).__name__}: {e}") from None
 
 
+def role_env_config(cfg: TrainConfig, role: str) -> dict:
+    """The scenario as ``role``'s learner sees it: its own history length, the other role embedded."""
+    algo = getattr(cfg, role)
+    env_config = {**cfg.scenario.model_dump(), "player": role}
+    env_config["opponent"] = "none" if role == "defender" else "inverse_variance"
+    if algo.history is not None:
+        env_config["observation"] = {**env_config["observation"], "history": algo.history}
+    return env_config
+
+
+class GameVecEnv(DummyVecEnv):
+    """SB3's DummyVecEnv without the deepcopy of the info dicts at every step (about 8 % of a
+    training step here). FollowEnv builds a fresh info dict, with copied arrays, at every step, so
+    the dicts handed out are never touched again by the env."""
+
+    def step_wait(self):
+        for i, env in enumerate(self.envs):
+            obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.step(self.actions[i])
+            self.buf_dones[i] = terminated or truncated
+            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                self.buf_infos[i]["terminal_observation"] = obs
+                obs, self.reset_infos[i] = env.reset()
+            self._save_obs(i, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+
+
 def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int) -> DummyVecEnv:
-    opponent = "none" if role == "defender" else "inverse_variance"
-    env_config = {**cfg.scenario.model_dump(), "player": role, "opponent": opponent}
-    return make_vec_env(FollowEnv, n_envs=n_envs, seed=seed, env_kwargs={"config": env_config}, vec_env_cls=DummyVecEnv)
+    algo = getattr(cfg, role)
+    wrapper, wrapper_kwargs = None, None
+    if algo.algo in DISCRETE_ALGOS:
+        from hwattack.paper_dqn import DiscreteGameActions
+
+        wrapper, wrapper_kwargs = DiscreteGameActions, {"role": role, "grid": algo.action_grid}
+    return make_vec_env(
+        FollowEnv, n_envs=n_envs, seed=seed, env_kwargs={"config": role_env_config(cfg, role)},
+        vec_env_cls=GameVecEnv, wrapper_class=wrapper, wrapper_kwargs=wrapper_kwargs,
+    )
 
 
 def set_pool(vec_env: DummyVecEnv, pool: list[Callable[[], Player]], probabilities=None) -> None:
@@ -153,6 +194,8 @@ class Phase:
         for key in ("mean_abs_deviation", "mean_regret", "collided"):
             if self.episodes:
                 out[f"train/{key}"] = float(np.mean([e[key] for e in self.episodes]))
+        # The learning curve: (learner's env steps, mean |deviation|) of every training episode.
+        out["curve"] = [[int(e["step"]), round(float(e["mean_abs_deviation"]), 4)] for e in self.episodes]
         return out
 
     def timing(self) -> dict:
@@ -178,6 +221,17 @@ def schedule_plan(cfg: TrainConfig) -> list[PlannedPhase]:
             plan.append(PlannedPhase(len(plan), f"round {r} attacker", "attacker", r, s.attacker_steps))
         plan.append(PlannedPhase(len(plan), f"round {r} defender", "defender", r, s.defender_steps))
     return plan
+
+
+def scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
+    """The schedule with every phase scaled so that the total is about ``timesteps`` env steps."""
+    s = cfg.schedule
+    total = s.total_steps
+    if total == 0:
+        raise ConfigError("--timesteps: the schedule has no steps to scale (all step counts are 0)")
+    f = timesteps / total
+    update = {k: int(round(getattr(s, k) * f)) for k in ("warmup_steps", "defender_steps", "attacker_steps")}
+    return cfg.model_copy(update={"schedule": s.model_copy(update=update)})
 
 
 def phase_seed(seed: int, index: int) -> int:

@@ -92,3 +92,10 @@ def test_yaml_is_read_safely(tmp_path):
         load_yaml(f)
     with pytest.raises(ConfigError, match="does not exist"):
         load_yaml(tmp_path / "missing.yaml")
+
+
+def test_a_partial_per_sensor_table_keeps_the_other_defaults():
+    cfg = resolve_train_config("beacon_only", overrides=["scenario.attack.tau.beacon=0.25",
+                                                         "scenario.sensors.noise_std.camera=0.2"])
+    assert cfg.scenario.attack.tau == {"camera": 0.5, "radar": 1.0, "beacon": 0.25, "roadside": 1.5}
+    assert cfg.scenario.sensors.noise_std == {"camera": 0.2, "radar": 0.5, "beacon": 0.1, "roadside": 1.0}

@@ -110,6 +110,9 @@ class FollowEnv(AbstractEnv):
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
+        # Kept long enough for an embedded opponent that observes Theorem 1's n_hat steps while the
+        # learner observes fewer (the history is a per-player choice, AlgoConfig.history).
+        self.history_buffer = max(p.observation.history, self.n_hat)
         self.max_steps = p.steps
         self.role = p.player
         self.opponent_role = "attacker" if self.role == "defender" else "defender"
@@ -131,11 +134,25 @@ class FollowEnv(AbstractEnv):
         self.observation_space = self.observation_type.space()
         self.action_space = spaces.Box(-1.0, 1.0, shape=(game.N_SENSORS,), dtype=np.float32)
 
-    def observation_size(self, role: str) -> int:
-        size = self.params.observation.history * FEATURES_PER_STEP
+    def observation_size(self, role: str, steps: int | None = None) -> int:
+        size = (steps or self.params.observation.history) * FEATURES_PER_STEP
         if role == "defender" and self.params.observation.readings != "none":
             size += game.N_SENSORS
         return size
+
+    def history_steps(self, role: str, observation_size: int) -> int:
+        """The history length of a policy whose observation of ``role`` has ``observation_size``
+        entries (an embedded model may observe more steps than the learner)."""
+        extra = game.N_SENSORS if role == "defender" and self.params.observation.readings != "none" else 0
+        steps, rest = divmod(observation_size - extra, FEATURES_PER_STEP)
+        if rest or not 1 <= steps <= self.history_buffer:
+            raise ValueError(
+                f"a {role} model with {observation_size} observation entries does not fit this scenario: "
+                f"it observes 5 per history step (up to {self.history_buffer})"
+                + (f" plus {extra} readings" if extra else "")
+                + f"; this scenario's {role} observes {self.observation_size(role)}"
+            )
+        return steps
 
     # ------------------------------------------------------------------ scene
 
@@ -168,8 +185,7 @@ class FollowEnv(AbstractEnv):
         self.paper_deviation = 0.0
         self.crashed = False
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
-        h = p.observation.history
-        self._history = {r: np.zeros((h, FEATURES_PER_STEP)) for r in ROLES}
+        self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
         self._push_history()
 
         self._create_scene()
@@ -315,11 +331,12 @@ class FollowEnv(AbstractEnv):
             buf[-1, :-1] = own
             buf[-1, -1] = deviation
 
-    def observe(self, role: str) -> np.ndarray:
+    def observe(self, role: str, steps: int | None = None) -> np.ndarray:
         """The observation of ``role``: its own last actions and the deviations (the paper's state,
-        ``observation.history`` steps of it), plus for the defender its current readings relative to
-        the median reading or to its last estimate."""
-        parts = [self._history[role].ravel()]
+        ``steps`` of it, by default ``observation.history``), plus for the defender its current
+        readings relative to the median reading or to its last estimate."""
+        steps = steps or self.params.observation.history
+        parts = [self._history[role][-steps:].ravel()]
         if role == "defender":
             mode = self.params.observation.readings
             if mode != "none":

@@ -1,0 +1,149 @@
+"""``hwattack compare``: train defender algorithms and score them, and the baselines, on the same
+attacks, including a fresh best-response attacker per defender (exploitability).
+
+:func:`register` adds the command to the main typer app (``hwattack.cli``).
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+DEFAULT_ALGOS = "recurrent-ppo,ppo,a2c,sac,td3,tqc,paper-dqn"
+
+
+def _split(text: str) -> list[str]:
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def compare(
+    algos: str = typer.Option(DEFAULT_ALGOS, "--algos", help="Defender algorithms to train, comma-separated."),
+    attacks: str = typer.Option("beacon,all,switching", "--attacks", help="Attack settings: beacon, all, switching or a scenario name."),
+    baselines: str = typer.Option(
+        "equal,inverse_variance,kalman,median,kalman_gated,oracle", "--baselines",
+        help="Baseline defenders scored on the same episodes (empty: none).",
+    ),
+    seeds: int = typer.Option(3, "--seeds", min=1, help="Training seeds 0..N-1 per algorithm and setting."),
+    timesteps: int = typer.Option(50_000, "--timesteps", "-n", min=1, help="Training env steps per run (the schedule is scaled to it)."),
+    br_timesteps: int = typer.Option(20_000, "--br-timesteps", min=1, help="Env steps of each fresh best-response attacker."),
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Evaluation episodes per attack and defender."),
+    eval_seed: int = typer.Option(3_000_000, "--eval-seed", min=0, help="First evaluation episode seed (apart from training seeds)."),
+    set_: list[str] = typer.Option([], "--set", help="Override for every run, or `ALGO:key=value` for one algorithm's runs (repeatable)."),
+    backend: str = typer.Option("local", "--backend", help="local (a process pool) or ray (tasks on a running cluster)."),
+    address: Optional[str] = typer.Option(None, "--address", help="With --backend ray: the cluster, e.g. 127.0.0.1:6379."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local processes (default: one per core)."),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="Output folder (default runs/compare-DATE); re-running reuses its finished jobs."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="List the runs it would make, and exit."),
+) -> None:
+    """Compare defender algorithms and baselines under the same attacks: mean ± std over seeds,
+    scripted attacks and a fresh best response per defender (the strongest attack decides)."""
+    import sys
+
+    from hwattack import compare as cmp
+    from hwattack import runs
+    from hwattack.cli import PICKLE_WARNING, _progress, console, fail, out
+    from hwattack.config import ConfigError
+
+    if backend not in cmp.BACKENDS:
+        fail(f"--backend {backend!r}; valid choices: {list(cmp.BACKENDS)}")
+    if backend == "ray" and not address:
+        fail("--backend ray needs --address HOST:PORT of a running Ray cluster (e.g. from `ray start --head`)")
+    if backend == "ray":
+        try:
+            cmp.check_reachable(address)
+        except ConfigError as e:
+            fail(str(e))
+    out_path = out_dir or Path("runs") / f"compare-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    try:
+        jobs = cmp.plan(
+            _split(algos), _split(attacks), list(range(seeds)), timesteps, br_timesteps, episodes, eval_seed,
+            overrides=list(set_), baselines=_split(baselines), out=out_path, check=not dry_run,
+        )
+    except ConfigError as e:
+        fail(str(e))
+    if not jobs:
+        fail("the grid is empty")
+
+    finished = cmp.load_finished(out_path, jobs) if out_path.is_dir() else {}
+    if dry_run:
+        from rich.table import Table
+
+        t = Table(title=f"{len(jobs)} runs ({len(finished)} finished already) into {out_path}")
+        for column in ("run", "trains", "train steps", "best-response steps", "episodes per attack", "status"):
+            t.add_column(column)
+        for i, job in enumerate(jobs):
+            t.add_row(job.name, "yes" if job.trained else "baseline", str(job.timesteps), str(job.br_timesteps),
+                      str(job.episodes), "finished" if i in finished else "to run")
+        out.print(t)
+        return
+
+    command = cmp.command_line(sys.argv)
+    (out_path / "jobs").mkdir(parents=True, exist_ok=True)
+    runs.atomic_write_text(out_path / "command.txt", command + "\n")
+    runs.atomic_write_json(out_path / "run.json", {"command": command, "versions": runs.versions(),
+                                                   "backend": backend, "address": address})
+    todo = [job for i, job in enumerate(jobs) if i not in finished]
+    n_workers = 1 if backend == "ray" else (workers or cmp.default_workers(len(todo)))
+    console.print(
+        f"{len(jobs)} runs into [bold]{out_path}[/] ({len(finished)} finished already); backend {backend}"
+        + (f" at {address}" if backend == "ray" else f", {n_workers} process(es)")
+        + f". {PICKLE_WARNING}",
+        highlight=False,
+    )
+
+    started = time.perf_counter()
+    with _progress() as bar:
+        task = bar.add_task("compare", total=len(jobs), completed=len(finished))
+
+        def done(job, result) -> None:
+            runs.atomic_write_json(cmp.job_file(out_path, job), result)
+            m = cmp.job_metrics(result)
+            bar.console.print(
+                f"{job.name}: worst case |dev| {m['worst_case']:.3g} m (best response {m['best_response']:.3g} m), "
+                f"{result['seconds']['total']:.0f} s",
+                highlight=False,
+            )
+            bar.advance(task, 1)
+
+        try:
+            new = cmp.run_grid(todo, backend=backend, workers=workers, address=address, on_done=done)
+        except ConfigError as e:
+            fail(str(e))
+        except KeyboardInterrupt:
+            console.print(
+                f"[bold yellow]interrupted[/]: the finished runs are saved in {out_path / 'jobs'}; "
+                f"the same command continues from them",
+                highlight=False,
+            )
+            raise typer.Exit(code=130) from None
+    wall = time.perf_counter() - started
+
+    by_name = {r["name"]: r for r in [*finished.values(), *new]}
+    results = [by_name[job.name] for job in jobs]
+    rows = cmp.table(jobs, results)
+    caption = cmp.caption(jobs, wall, command, results)
+    runs.atomic_write_text(out_path / "compare.md", cmp.to_markdown(rows, caption))
+    runs.atomic_write_text(out_path / "compare.csv", cmp.to_csv(rows))
+    runs.atomic_write_json(out_path / "compare.json", {
+        "command": command,
+        "caption": caption,
+        "wall_seconds": round(wall, 1),
+        "table": [{"setting": r.setting, "defender": r.defender, "trained": r.trained, "seeds": r.seeds,
+                   "episodes": r.episodes, "attacks": r.attacks, "values": r.values} for r in rows],
+        "jobs": results,
+    })
+    plots = [cmp.plot_curves(jobs, results, rows, out_path / f"curves-{s}.png", s) for s in dict.fromkeys(j.setting for j in jobs)]
+    out.print(cmp.to_markdown(rows, caption), highlight=False)
+    console.print(
+        f"wrote {out_path / 'compare.md'}, compare.csv, compare.json"
+        + "".join(f", {p.name}" for p in plots if p is not None),
+        highlight=False,
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(compare)

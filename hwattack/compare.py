@@ -1,0 +1,524 @@
+"""``hwattack compare``: defender algorithms and baseline defenders on the same attacks.
+
+The grid is (attack setting x defender x seed). Every cell of it is one self-contained job
+(:func:`run_job`): train the defender algorithm with the scenario's schedule scaled to the budget
+(learned defenders only), evaluate it on the same seeded episodes against the setting's scripted
+attacks, then train a fresh best-response attacker against the frozen defender and evaluate
+against that too. The strongest attack found decides the score (the worst case), as robust-RL
+papers report exploitability (e.g. ATLA, Zhang et al. 2021).
+
+Jobs depend only on their own fields, so the local process pool and Ray give the same numbers.
+Finished jobs are written to ``OUT/jobs/`` as they end; running the same command again reuses them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import shlex
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from hwattack.config import ALGOS, ConfigError, TrainConfig, resolve_train_config, scenario_names
+
+#: Short names of the paper's attack settings -> scenario YAMLs in configs/.
+SETTINGS = {"beacon": "beacon_only", "all": "all_sensors", "switching": "switching"}
+DEFAULT_BASELINES = ("equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle")
+BACKENDS = ("local", "ray")
+
+
+def algo_name(name: str) -> str:
+    """``recurrent-ppo`` and ``recurrent_ppo`` are the same algorithm."""
+    return name.strip().replace("-", "_")
+
+
+def scenario_of(setting: str) -> str:
+    return SETTINGS.get(setting, setting)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One cell of the grid. ``trained`` says whether ``defender`` is an algorithm to train or a
+    baseline defender spec."""
+
+    setting: str
+    defender: str
+    trained: bool
+    seed: int
+    timesteps: int
+    br_timesteps: int
+    episodes: int
+    eval_seed: int
+    overrides: tuple[str, ...] = ()
+    out: str = "."
+
+    @property
+    def name(self) -> str:
+        return f"{self.setting}/{self.defender}/seed{self.seed}"
+
+    @property
+    def slug(self) -> str:
+        return re.sub(r"[^A-Za-z0-9_.-]+", "-", f"{self.setting}__{self.defender}__seed{self.seed}")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out) / "runs" / self.setting / re.sub(r"[^A-Za-z0-9_.-]+", "-", self.defender) / f"seed{self.seed}"
+
+    def spec(self) -> dict:
+        """What decides the job's numbers (not where it writes)."""
+        out = asdict(self)
+        out.pop("out")
+        out["overrides"] = list(self.overrides)
+        return out
+
+
+def scoped_overrides(overrides: Iterable[str], algo: str | None) -> list[str]:
+    """``--set key=value`` applies to every run; ``--set ppo:key=value`` to the ppo runs only."""
+    chosen = []
+    for item in overrides:
+        key = item.split("=", 1)[0]
+        if ":" in key:
+            scope, rest = item.split(":", 1)
+            if algo_name(scope) not in ALGOS:
+                raise ConfigError(f"--set {item!r}: unknown algorithm scope {scope!r}; valid choices: {list(ALGOS)}")
+            if algo_name(scope) == algo:
+                chosen.append(rest)
+        else:
+            chosen.append(item)
+    return chosen
+
+
+def job_config(job: Job) -> TrainConfig:
+    """The resolved training config of a job (for a baseline: its scenario, for the attacker)."""
+    from hwattack.training import scale_schedule
+
+    algo = job.defender if job.trained else None
+    extra: dict = {"recording": {"enabled": False}, "seed": job.seed}
+    if algo:
+        extra["defender"] = {"algo": algo}
+    cfg = resolve_train_config(scenario_of(job.setting), overrides=scoped_overrides(job.overrides, algo), extra=extra)
+    if job.trained:
+        cfg = scale_schedule(cfg, job.timesteps)
+    return cfg
+
+
+def plan(
+    algos: list[str],
+    settings: list[str],
+    seeds: list[int],
+    timesteps: int,
+    br_timesteps: int,
+    episodes: int,
+    eval_seed: int,
+    overrides: list[str] = (),
+    baselines: list[str] = DEFAULT_BASELINES,
+    out: str | Path = ".",
+    check: bool = True,
+) -> list[Job]:
+    """The grid of jobs, after checking every name and that every config resolves (and, with
+    ``check``, that every model can be built) before anything runs."""
+    from hwattack.players import validate_spec
+    from hwattack.training import check_constructible
+
+    algos = [algo_name(a) for a in algos]
+    unknown = [a for a in algos if a not in ALGOS]
+    if unknown:
+        raise ConfigError(f"--algos: unknown algorithm(s) {unknown}; valid choices: {[a.replace('_', '-') for a in ALGOS]}")
+    valid_settings = [*SETTINGS, *(s for s in scenario_names() if s not in SETTINGS.values())]
+    unknown = [s for s in settings if scenario_of(s) not in scenario_names()]
+    if unknown:
+        raise ConfigError(f"--attacks: unknown attack setting(s) {unknown}; valid choices: {valid_settings}")
+    for spec in baselines:
+        try:
+            validate_spec(spec, "defender")
+        except ValueError as e:
+            raise ConfigError(f"--baselines: {e}") from None
+    for what, values in (("--algos", algos), ("--attacks", settings), ("--baselines", list(baselines))):
+        if len(set(values)) != len(values):
+            raise ConfigError(f"{what}: duplicate entries in {values}")
+    if not algos and not baselines:
+        raise ConfigError("--algos and --baselines are both empty: nothing to compare")
+    if not seeds:
+        raise ConfigError("--seeds must be >= 1")
+
+    out = str(Path(out).resolve())  # Ray workers do not share our working directory
+    jobs = []
+    for setting in settings:
+        for defender, trained in [*((a, True) for a in algos), *((b, False) for b in baselines)]:
+            for seed in seeds:
+                jobs.append(Job(setting, defender, trained, seed, timesteps if trained else 0, br_timesteps,
+                                episodes, eval_seed, tuple(overrides), str(out)))
+    checked = set()
+    for job in jobs:
+        key = (job.setting, job.defender if job.trained else None)
+        if key in checked:
+            continue
+        checked.add(key)
+        try:
+            cfg = job_config(job)
+            if check:
+                check_constructible(cfg)
+        except ConfigError as e:
+            raise ConfigError(f"{job.setting}/{job.defender}: {e}") from None
+    return jobs
+
+
+def derived_seed(seed: int, purpose: int) -> int:
+    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0] % (2**31 - 1))
+
+
+BEST_RESPONSE_SEED = 0xB5
+
+
+def _train_command(job: Job, cfg: TrainConfig) -> list[str]:
+    """The `hwattack train` command that trains the same defender (the job adds the evaluation)."""
+    argv = ["hwattack", "train", "--scenario", scenario_of(job.setting), "--algo", job.defender,
+            "--seed", str(job.seed), "--timesteps", str(job.timesteps), "--no-record"]
+    for item in scoped_overrides(job.overrides, job.defender):
+        argv += ["--set", item]
+    return argv
+
+
+def run_job(job: Job) -> dict:
+    """Train (learned defenders), evaluate against the scripted attacks, train a fresh best
+    response against the frozen defender and evaluate against it. Returns every raw number."""
+    import torch
+
+    from hwattack import evaluation, runs
+    from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import build_model, make_role_env, train
+
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    cfg = job_config(job)
+    out: dict = {"job": job.spec(), "name": job.name}
+
+    train_seconds = 0.0
+    if job.trained:
+        run = job.run_dir
+        if run.exists():  # a job interrupted before it finished: start it again from nothing
+            shutil.rmtree(run)
+        run.mkdir(parents=True)
+        runs.write_bundle(run, cfg.model_dump(mode="json"), job.seed, argv=_train_command(job, cfg))
+        result = train(cfg, run, job.seed, log=lambda message: None)
+        runs.atomic_save_model(result.defender, run / "defender.zip")
+        runs.atomic_save_model(result.attacker, run / "attacker.zip")
+        train_seconds = time.perf_counter() - started
+        model = result.defender
+
+        def defender():
+            return ModelPlayer(model, "defender", name=job.defender)
+
+        curve = [point for p in result.phases if p["role"] == "defender" for point in p["curve"]]
+        out |= {"train_steps": sum(p["steps"] for p in result.phases), "curve": curve, "run_dir": str(run)}
+    else:
+
+        def defender():
+            return make_player(job.defender, "defender")
+
+        out |= {"train_steps": 0, "curve": [], "run_dir": None}
+
+    scripted = {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in cfg.evaluation.attacks}
+    episodes = evaluation.evaluate(cfg.scenario, {job.defender: defender}, scripted, job.episodes, job.eval_seed)
+
+    # Exploitability: a fresh attacker (the scenario's attacker algorithm and hyperparameters)
+    # learns against this frozen defender only.
+    br_start = time.perf_counter()
+    br_seed = derived_seed(job.seed, BEST_RESPONSE_SEED)
+    env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, br_seed)
+    for e in env.envs:
+        e.unwrapped.set_opponents([defender])
+    best_response = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, env, br_seed, None)
+    best_response.learn(job.br_timesteps)
+    env.close()
+    br_seconds = time.perf_counter() - br_start
+    brs = {"best_response": lambda: ModelPlayer(best_response, "attacker", name="best_response")}
+    episodes += evaluation.evaluate(cfg.scenario, {job.defender: defender}, brs, job.episodes, job.eval_seed)
+
+    out |= {
+        "br_steps": int(best_response.num_timesteps),
+        "episodes": evaluation.as_dicts(episodes),
+        "seconds": {"train": round(train_seconds, 2), "best_response": round(br_seconds, 2),
+                    "total": round(time.perf_counter() - started, 2)},
+    }
+    return out
+
+
+# ------------------------------------------------------------------ running the grid
+
+
+def run_grid(
+    jobs: list[Job],
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    on_done: Callable[[Job, dict], None] = lambda job, result: None,
+) -> list[dict]:
+    """Run ``jobs`` (results in job order). ``local``: a process pool sized to the machine
+    (``workers=1`` runs in this process); ``ray``: Ray tasks of one CPU each on the cluster at
+    ``address``."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend {backend!r}; valid choices: {list(BACKENDS)}")
+    results: dict[int, dict] = {}
+
+    def finish(i: int, result: dict) -> None:
+        results[i] = result
+        on_done(jobs[i], result)
+
+    if backend == "ray":
+        _run_on_ray(jobs, address, finish)
+    elif (workers or default_workers(len(jobs))) <= 1:
+        for i, job in enumerate(jobs):
+            finish(i, run_job(job))
+    else:
+        import multiprocessing
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        # spawn: a forked child would inherit torch's and the progress bar's state
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers or default_workers(len(jobs)), mp_context=context) as pool:
+            pending = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
+            try:
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in done:
+                        finish(pending.pop(future), future.result())
+            except BaseException:
+                for future in pending:
+                    future.cancel()
+                raise
+    return [results[i] for i in range(len(jobs))]
+
+
+def default_workers(n_jobs: int) -> int:
+    return max(1, min(os.cpu_count() or 1, n_jobs))
+
+
+def _run_on_ray(jobs: list[Job], address: str | None, finish: Callable[[int, dict], None]) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs Ray: pip install 'hwattack[ray]'") from None
+    if not address:
+        raise ConfigError("--backend ray needs --address HOST:PORT of a running Ray cluster (e.g. from `ray start --head`)")
+    check_reachable(address)
+    try:
+        ray.init(address=address, log_to_driver=False, logging_level="ERROR")
+    except Exception as e:  # ConnectionError and Ray's own errors: say where it looked
+        raise ConfigError(f"cannot connect to a Ray cluster at {address!r}: {type(e).__name__}: {e}") from None
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        pending = {task.remote(job): i for i, job in enumerate(jobs)}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                finish(pending.pop(ref), ray.get(ref))
+    finally:
+        ray.shutdown()
+
+
+def check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast when nothing listens at HOST:PORT (ray.init retries for minutes otherwise)."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or address.startswith("ray://") or not sep or not port.isdigit():
+        return  # Ray resolves these itself
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ConfigError(f"cannot connect to a Ray cluster at {address!r}: {e}") from None
+
+
+# ------------------------------------------------------------------ finished jobs on disk
+
+
+def job_file(out: Path, job: Job) -> Path:
+    return out / "jobs" / f"{job.slug}.json"
+
+
+def load_finished(out: Path, jobs: list[Job]) -> dict[int, dict]:
+    """Results of jobs that an earlier run of the same grid finished (same spec)."""
+    found = {}
+    for i, job in enumerate(jobs):
+        path = job_file(out, job)
+        if path.is_file():
+            try:
+                data = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                continue
+            if data.get("job") == job.spec():
+                found[i] = data
+    return found
+
+
+# ------------------------------------------------------------------ the table
+
+
+@dataclass
+class Row:
+    setting: str
+    defender: str
+    trained: bool
+    seeds: int
+    episodes: int  # per attack per seed
+    attacks: list[str]
+    values: dict[str, list[float]] = field(default_factory=dict)  # metric -> one value per seed
+
+    def mean_std(self, key: str) -> tuple[float, float]:
+        v = np.asarray(self.values[key], dtype=float)
+        return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+METRICS = (  # no "|" in titles: they are markdown table cells
+    ("clean", "no attack: mean abs dev (m)"),
+    ("scripted", "scripted: mean abs dev (m)"),
+    ("worst_scripted", "worst scripted (m)"),
+    ("best_response", "best response (m)"),
+    ("worst_case", "worst case (m)"),
+    ("exploitability", "BR regret / worst scripted regret"),
+    ("collisions", "collision rate"),
+    ("seconds", "wall s / run"),
+)
+
+
+def job_metrics(result: dict) -> dict[str, float]:
+    """The table's numbers for one job, computed from its episodes."""
+    by_attack: dict[str, list[dict]] = {}
+    for e in result["episodes"]:
+        by_attack.setdefault(e["attacker"], []).append(e)
+
+    def mean(attack: str, key: str) -> float:
+        return float(np.mean([e[key] for e in by_attack[attack]]))
+
+    attacks = [a for a in by_attack if a not in ("none", "best_response")]
+    out = {
+        "clean": mean("none", "mean_abs_deviation") if "none" in by_attack else float("nan"),
+        "scripted": float(np.mean([mean(a, "mean_abs_deviation") for a in attacks])) if attacks else float("nan"),
+        "worst_scripted": max((mean(a, "mean_abs_deviation") for a in attacks), default=float("nan")),
+        "best_response": mean("best_response", "mean_abs_deviation"),
+        "collisions": float(np.mean([e["collided"] for e in result["episodes"]])),
+        "seconds": float(result["seconds"]["total"]),
+    }
+    out["worst_case"] = max(out["best_response"], out["worst_scripted"]) if attacks else out["best_response"]
+    worst_regret = max((mean(a, "mean_regret") for a in attacks), default=float("nan"))
+    out["exploitability"] = mean("best_response", "mean_regret") / worst_regret if worst_regret > 0 else float("nan")
+    return out
+
+
+def table(jobs: list[Job], results: list[dict]) -> list[Row]:
+    rows: dict[tuple[str, str], Row] = {}
+    for job, result in zip(jobs, results):
+        row = rows.get((job.setting, job.defender))
+        if row is None:
+            attacks = list(dict.fromkeys(e["attacker"] for e in result["episodes"]))
+            row = rows[(job.setting, job.defender)] = Row(job.setting, job.defender, job.trained, 0, job.episodes, attacks)
+        row.seeds += 1
+        for key, value in job_metrics(result).items():
+            row.values.setdefault(key, []).append(value)
+    return list(rows.values())
+
+
+def _pm(mean: float, std: float) -> str:
+    if not np.isfinite(mean):
+        return "n/a"
+    digits = ".2f" if abs(mean) < 100 else ".0f"
+    return f"{mean:{digits}} ± {std:{digits}}"
+
+
+def to_markdown(rows: list[Row], caption: str) -> str:
+    head = ["attack setting", "defender", "seeds", *(title for _, title in METRICS)]
+    lines = [caption, "", "| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * len(METRICS)]
+    for r in rows:
+        name = r.defender.replace("_", "-") if r.trained else f"{r.defender} (baseline)"
+        cells = [_pm(*r.mean_std(k)) if k != "collisions" else f"{r.mean_std(k)[0]:.0%}" for k, _ in METRICS]
+        lines.append(f"| {r.setting} | {name} | {r.seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(rows: list[Row]) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["setting", "defender", "trained", "seeds", "episodes", *(f"{k}_{s}" for k, _ in METRICS for s in ("mean", "std"))])
+    for r in rows:
+        writer.writerow([r.setting, r.defender, r.trained, r.seeds, r.episodes,
+                         *(f"{x:.6g}" for k, _ in METRICS for x in r.mean_std(k))])
+    return buf.getvalue()
+
+
+def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[dict]) -> str:
+    j = jobs[0]
+    seeds = sorted({x.seed for x in jobs})
+    cfg = job_config(j)
+    trained = [r for r in results if r["job"]["trained"]]
+    steps = sorted({r["train_steps"] for r in trained})
+    return (
+        f"`{command}`\n\n"
+        f"Budget: {j.timesteps if any(x.trained for x in jobs) else 0} env steps of training per learned run "
+        f"(schedule scaled, learning attacker included; {', '.join(map(str, steps)) or 'none'} taken), "
+        f"a fresh best-response attacker ({cfg.attacker.algo}, {j.br_timesteps} steps) per defender and seed. "
+        f"Training seeds {seeds}; {j.episodes} evaluation episode(s) of {cfg.scenario.duration:g} s per attack, "
+        f"seeds {j.eval_seed}..{j.eval_seed + j.episodes - 1}, the same for every defender. "
+        f"Cells: mean ± std over seeds of the mean |deviation| per episode. "
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; wall time {wall_seconds:.0f} s."
+    )
+
+
+def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Path, setting: str) -> Path | None:
+    """Training mean |deviation| against the defender's env steps: mean over seeds (band: ± std)
+    of a 10-episode rolling mean; baselines' scripted |dev| as dashed lines."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from hwattack.runs import atomic_write_bytes
+
+    curves: dict[str, list[np.ndarray]] = {}
+    for job, result in zip(jobs, results):
+        if job.setting == setting and job.trained and len(result["curve"]) >= 2:
+            curves.setdefault(job.defender, []).append(np.asarray(result["curve"], dtype=float))
+    if not curves:
+        return None
+    fig = Figure(figsize=(7, 4), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for algo, runs in curves.items():
+        end = min(c[-1, 0] for c in runs)
+        grid = np.linspace(max(c[0, 0] for c in runs), end, 60)
+        smooth = []
+        for c in runs:
+            k = min(10, len(c))
+            rolled = np.convolve(c[:, 1], np.ones(k) / k, mode="valid")
+            smooth.append(np.interp(grid, c[k - 1 :, 0], rolled))
+        m, s = np.mean(smooth, axis=0), np.std(smooth, axis=0)
+        (line,) = ax.plot(grid, m, label=f"{algo.replace('_', '-')} ({len(runs)} seeds)")
+        ax.fill_between(grid, m - s, m + s, color=line.get_color(), alpha=0.2)
+    for r in rows:
+        if r.setting == setting and not r.trained and r.defender in ("oracle", "inverse_variance", "median"):
+            ax.axhline(r.mean_std("scripted")[0], ls="--", lw=1, color="gray")
+            ax.annotate(f"{r.defender} (scripted, eval)", (ax.get_xlim()[0], r.mean_std("scripted")[0]),
+                        fontsize=7, color="gray", va="bottom")
+    ax.set_xlabel("defender env steps")
+    ax.set_ylabel("training mean |deviation| (m)")
+    ax.set_yscale("log")
+    ax.set_title(f"{setting}: training episodes against the schedule's attackers")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def command_line(argv: list[str]) -> str:
+    return shlex.join(["hwattack", *argv[1:]]) if argv and argv[0].endswith("hwattack") else shlex.join(argv)

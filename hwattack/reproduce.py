@@ -1,0 +1,669 @@
+"""The paper's three experiments end to end (Ferdowsi et al. 2018, Section V, "Simulation Results").
+
+1. **att2beacon** (Fig. "att2beacon"): the attacker reaches the beacon only (scenario ``beacon_only``).
+2. **att2all** (Fig. "att2all"): the attacker reaches every sensor (scenario ``all_sensors``).
+3. **comp** (Fig. "comp"): the spacing deviation over time of the learned defender against the
+   paper's Kalman baseline (static inverse-variance weights from the known noise, and a Kalman
+   filter), on the same seeded episodes and against the same attackers.
+
+Each experiment trains with :func:`hwattack.training.train` into its own run folder, then plays
+seeded episodes of every defender in :data:`DEFENDERS` against every attacker in
+:data:`ATTACKERS`, with :func:`hwattack.evaluation.run_episode` and an observer that keeps the
+per-step series. Every number in ``results.json`` is computed from those series; the closed forms of
+:mod:`hwattack.theory` sit next to them. :func:`run` is the whole procedure, top to bottom;
+``docs/paper-reproduction.md`` reports a full run.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from hwattack import evaluation, game, runs, theory
+from hwattack.config import ConfigError, TrainConfig, resolve_train_config
+
+#: Experiment name -> scenario (configs/<scenario>.yaml).
+EXPERIMENTS: dict[str, str] = {"att2beacon": "beacon_only", "att2all": "all_sensors"}
+#: Defenders of every experiment: the learned one, and the paper's "Kalman" baseline in its two
+#: readings (static inverse-variance weights, and a scalar Kalman filter with known noise).
+DEFENDERS = ("learned", "inverse_variance", "kalman")
+#: Attackers: the final learned attacker of the schedule, a scripted full bias +tau_k on every
+#: sensor of the surface (``constant``), and no attack (the clean reference).
+ATTACKERS = ("learned", "constant", "none")
+WINDOW = 10.0  # [s] "first" and "last" windows of an episode (the paper's claims are about trends)
+
+#: The paper's parameters (Section V; T = 0.1 s as docs/theory.md explains).
+PAPER = {
+    "lam": 1.0,
+    "dt": 0.1,
+    "history_eps": 1e-3,
+    "duration": 100.0,
+    "tau": {"camera": 0.5, "radar": 1.0, "beacon": 1.0, "roadside": 1.5},
+    "noise_order": ["roadside", "radar", "camera", "beacon"],  # descending noise power
+}
+
+
+@dataclass
+class Args:
+    """What ``hwattack reproduce`` was asked to do."""
+
+    out: Path
+    """Folder of every artefact; it must not exist yet, or be empty."""
+    seed: int
+    """Training seed of both experiments (their phases derive their own seeds from it)."""
+    episodes: int = 10
+    """Seeded episodes per (defender, attacker) cell; seeds evaluation.seed, evaluation.seed + 1, ..."""
+    timesteps: int | None = None
+    """Env steps of each experiment's schedule (scaled as ``hwattack train --timesteps``); None: as configured."""
+    overrides: list[str] = field(default_factory=list)
+    """``--set key=value`` items, applied to both experiments' configs."""
+    algo: str | None = None
+    """Defender algorithm; None: the scenario's."""
+
+
+# ---------------------------------------------------------------------------------------------
+# configuration
+
+
+def resolve_configs(overrides: list[str], algo: str | None, timesteps: int | None) -> dict[str, TrainConfig]:
+    """Both experiments' training configs; raises :class:`ConfigError` before anything is written."""
+    from hwattack.training import scale_schedule  # the one scaling rule, shared with `hwattack train`
+    from hwattack.training import check_constructible
+
+    extra = {"defender": {"algo": algo}} if algo else None
+    configs = {}
+    for name, scenario in EXPERIMENTS.items():
+        cfg = resolve_train_config(scenario, None, overrides, extra)
+        if timesteps is not None:
+            cfg = scale_schedule(cfg, timesteps)
+        s = cfg.schedule
+        if s.rounds < 1 or s.attacker_steps < 1:
+            raise ConfigError(
+                f"{name}: the experiments play the learned attacker, so the schedule must train one: "
+                f"schedule.rounds = {s.rounds} and schedule.attacker_steps = {s.attacker_steps} must both be >= 1"
+            )
+        check_constructible(cfg)
+        configs[name] = cfg
+    return configs
+
+
+def differences_from_paper(cfg: TrainConfig) -> list[str]:
+    """The parameters of ``cfg`` that are not the paper's, in words (empty: all are)."""
+    sc = cfg.scenario
+    out = []
+    for key in ("lam", "dt", "history_eps", "duration"):
+        if getattr(sc, key) != PAPER[key]:
+            out.append(f"scenario.{key} = {getattr(sc, key):g} (paper: {PAPER[key]:g})")
+    if sc.attack.tau != PAPER["tau"]:
+        out.append(f"scenario.attack.tau = {sc.attack.tau} (paper: {PAPER['tau']})")
+    noise = sc.sensors.noise_std
+    order = sorted(noise, key=lambda s: -noise[s])
+    if order != PAPER["noise_order"]:
+        out.append(f"noise order {' > '.join(order)} (paper: {' > '.join(PAPER['noise_order'])})")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# closed forms
+
+
+def closed_forms(cfg: TrainConfig) -> dict:
+    """The closed forms that bear on the experiment of ``cfg`` (constant leader at nu)."""
+    sc = cfg.scenario
+    lam, dt, nu = sc.lam, sc.dt, sc.leader.mean_speed
+    tau = np.array([sc.attack.tau[s] for s in game.SENSORS])
+    surface = game.sensor_mask(sc.attack.surface)
+    full = tau * surface  # the full bias +tau_k on the surface
+    w_iv = game.inverse_variance_weights(np.array([sc.sensors.noise_std[s] for s in game.SENSORS]))
+    optimal = float(game.time_headway_spacing(nu, sc.spacing.standstill, sc.spacing.headway))
+    steps = sc.steps
+    b_iv = float(w_iv @ full)
+    # The smallest bias any w on the simplex leaves under the full bias: all weight on the sensor
+    # with the smallest injection (0 when a sensor is clean, the camera's 0.5 m/s when all are hit).
+    b_min = float(full.min())
+    paper_d = 10.0  # [m] the deviation the paper reports for att2all after 100 s
+    paper_n = int(round(PAPER["duration"] / dt))
+    return {
+        "n_hat": theory.history_length(lam, dt, sc.history_eps),
+        "n_hat_seconds": theory.history_length(lam, dt, sc.history_eps) * dt,
+        "optimal_spacing_at_nu": optimal,
+        "proposition1_initial_spacing": theory.initial_spacing(optimal, nu, lam, dt, sc.history_eps),
+        "spacing_gain_from_rest": theory.spacing_gain_from_rest(nu, lam, dt),
+        "inverse_variance_weights": dict(zip(game.SENSORS, w_iv.tolist())),
+        "full_bias": {
+            "inverse_variance": {
+                "bias": b_iv,
+                "drift_per_step": theory.steady_state_drift_per_step(b_iv, dt),
+                "deviation_at_end": theory.bias_deviation(b_iv, steps, lam, dt),
+                "collision_time": theory.collision_time(b_iv, optimal, lam, dt, steps),
+            },
+            "best_weights": {
+                "bias": b_min,
+                "drift_per_step": theory.steady_state_drift_per_step(b_min, dt),
+                "deviation_at_end": theory.bias_deviation(b_min, steps, lam, dt),
+                "collision_time": theory.collision_time(b_min, optimal, lam, dt, steps),
+            },
+        },
+        # The mean bias that yields the paper's ~10 m in 100 s: delta(N) is linear in b.
+        "bias_for_10m_in_100s": paper_d / -theory.bias_deviation(1.0, paper_n, lam, dt),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# episodes
+
+
+class TraceObserver:
+    """Keeps the per-step series of one episode (an :class:`~hwattack.evaluation.EpisodeObserver`).
+
+    Row 0 is the reset (state only); rows 1..N are the steps: the readings, injection and weights
+    of step n and the deviation they led to.
+    """
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def on_reset(self, info: dict) -> None:
+        self.rows = [self._row(info, move=False)]
+
+    def on_step(self, info: dict, done: bool) -> None:
+        self.rows.append(self._row(info, move=True))
+
+    @staticmethod
+    def _row(info: dict, move: bool) -> dict:
+        nan4 = np.full(game.N_SENSORS, np.nan)
+        return {
+            "deviation": float(info["deviation"]),
+            "regret": float(info["regret"]),
+            "regret_paper": float(info["regret_paper"]),
+            "weights": np.asarray(info["weights"], dtype=float) if move else nan4,
+            "attack": np.asarray(info["attack"], dtype=float) if move else nan4,
+            # v_hat(n) - v_{i-1}(n): what the GM model integrates into the spacing
+            "estimation_error": float(info["estimated_speed"] - info["leader_speed"]) if move else np.nan,
+            "crashed": bool(info["crashed"]),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            key: np.array([r[key] for r in self.rows], dtype=float)
+            for key in ("deviation", "regret", "regret_paper", "weights", "attack", "estimation_error", "crashed")
+        }
+
+
+@dataclass
+class Episode:
+    defender: str
+    attacker: str
+    seed: int
+    series: dict[str, np.ndarray]  # TraceObserver.arrays()
+    numbers: dict
+
+
+def episode_numbers(series: dict[str, np.ndarray], cfg: TrainConfig) -> dict:
+    """Every per-episode number of results.json, from the episode's own series."""
+    sc = cfg.scenario
+    dt, lam = sc.dt, sc.lam
+    tau = np.array([sc.attack.tau[s] for s in game.SENSORS])
+    dev, reg, reg_paper = series["deviation"][1:], series["regret"][1:], series["regret_paper"][1:]
+    w, a, err = series["weights"][1:], series["attack"][1:], series["estimation_error"][1:]
+    n = len(dev)
+    k = max(1, min(n, int(round(WINDOW / dt))))
+    beacon = game.SENSORS.index("beacon")
+    surface = [(j, s) for j, s in enumerate(game.SENSORS) if s in sc.attack.surface]
+    bias = np.sum(w * a, axis=1)  # the part of the injection the fused estimate lets through [m/s]
+    collided = bool(series["crashed"][-1])
+    last = dev[-k - 1] if n > k else series["deviation"][0]
+    return {
+        "steps": n,
+        "mean_abs_deviation": float(np.mean(np.abs(dev))),
+        "final_deviation": float(dev[-1]),
+        "final_abs_deviation": float(abs(dev[-1])),
+        "max_abs_deviation": float(np.max(np.abs(dev))),
+        # slope of the deviation over the last window: 0 for a constant deviation, -b for a bias b
+        "drift_rate_last_10s": float((dev[-1] - last) / (k * dt)),
+        "mean_regret": float(np.mean(reg)),
+        "mean_regret_paper": float(np.mean(reg_paper)),
+        "regret_first_10s": float(np.mean(reg[:k])),
+        "regret_last_10s": float(np.mean(reg[-k:])),
+        "beacon_weight_first_10s": float(np.mean(w[:k, beacon])),
+        "beacon_weight_last_10s": float(np.mean(w[-k:, beacon])),
+        "mean_weights": dict(zip(game.SENSORS, np.mean(w, axis=0).tolist())),
+        # per sensor of the surface: mean |a_k| / tau_k, mean signed a_k / tau_k (> 0 closes the gap),
+        # and the share of steps at the bound (|a_k| >= 0.99 tau_k)
+        "injection_over_tau": {s: float(np.mean(np.abs(a[:, j])) / tau[j]) for j, s in surface},
+        "signed_injection_over_tau": {s: float(np.mean(a[:, j]) / tau[j]) for j, s in surface},
+        "injection_at_bound": {s: float(np.mean(np.abs(a[:, j]) >= 0.99 * tau[j])) for j, s in surface},
+        "injection_over_tau_first_10s": {s: float(np.mean(np.abs(a[:k, j])) / tau[j]) for j, s in surface},
+        "injection_over_tau_last_10s": {s: float(np.mean(np.abs(a[-k:, j])) / tau[j]) for j, s in surface},
+        "mean_bias": float(np.mean(bias)),
+        # the whole estimation error (attack let through, noise, a filter's prior), and the closed
+        # form of a constant bias equal to its mean, from the episode's start
+        "mean_estimation_error": float(np.mean(err)),
+        "closed_form_final_deviation": float(series["deviation"][0] + theory.bias_deviation(float(np.mean(err)), n, lam, dt)),
+        "collided": collided,
+        "collision_time": n * dt if collided else None,
+    }
+
+
+def play(
+    cfg: TrainConfig,
+    defenders: dict[str, Callable],
+    attackers: dict[str, Callable],
+    episodes: int,
+    advance: Callable[[int], None] = lambda n: None,
+) -> list[Episode]:
+    """Every defender against every attacker on ``episodes`` episodes, seeds evaluation.seed + i."""
+    env = evaluation.make_eval_env(cfg.scenario)
+    out = []
+    try:
+        for attacker_name, attacker in attackers.items():
+            for defender_name, defender in defenders.items():
+                for i in range(episodes):
+                    seed = cfg.evaluation.seed + i
+                    observer = TraceObserver()
+                    evaluation.run_episode(env, defender(), attacker, seed, observer=observer)
+                    series = observer.arrays()
+                    out.append(Episode(defender_name, attacker_name, seed, series, episode_numbers(series, cfg)))
+                    advance(1)
+    finally:
+        env.close()
+    return out
+
+
+def summarize(episodes: list[Episode]) -> list[dict]:
+    """One row per (attacker, defender) cell: the mean over its episodes of every number."""
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for e in episodes:
+        cells.setdefault((e.attacker, e.defender), []).append(e.numbers)
+    rows = []
+    for (attacker, defender), numbers in cells.items():
+        row = {"attacker": attacker, "defender": defender, "episodes": len(numbers)}
+        for key, value in numbers[0].items():
+            if key in ("steps", "collided", "collision_time"):
+                continue
+            if isinstance(value, dict):
+                row[key] = {s: float(np.mean([x[key][s] for x in numbers])) for s in value}
+            else:
+                row[key] = float(np.mean([x[key] for x in numbers]))
+        row["collisions"] = int(sum(x["collided"] for x in numbers))
+        times = [x["collision_time"] for x in numbers if x["collided"]]
+        row["mean_collision_time"] = float(np.mean(times)) if times else None
+        rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# figures
+
+
+def _atomic_savefig(fig, path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", dpi=100, metadata={"Software": None})
+        os.chmod(tmp, runs.default_file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _rgb(c):
+    return tuple(v / 255 for v in c[:3])
+
+
+def plot_attack_figure(path: Path, episode: Episode, cfg: TrainConfig, title: str) -> Path:
+    """The paper's 4-panel figure (Fig. "att2beacon" / "att2all") for one episode: the defender's
+    weights, the attacker's injection, the regret and the deviation over time."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from hwattack.recording import SENSOR_COLORS
+
+    sc = cfg.scenario
+    s = episode.series
+    t = np.arange(len(s["deviation"])) * sc.dt
+    fig = Figure(figsize=(10, 10), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_w, ax_a, ax_r, ax_d = fig.subplots(4, 1, sharex=True)
+    k = max(1, int(round(1.0 / sc.dt)))  # 1-s moving mean: the weights move at every step
+    for j, name in enumerate(game.SENSORS):
+        color = _rgb(SENSOR_COLORS[name])
+        w = s["weights"][1:, j]
+        ax_w.plot(t[1:], w, color=color, lw=0.5, alpha=0.25)
+        if len(w) >= k:
+            ax_w.plot(t[k:], np.convolve(w, np.ones(k) / k, mode="valid"), color=color, lw=1.4, label=name)
+        if name in sc.attack.surface:
+            ax_a.plot(t[1:], s["attack"][1:, j], color=color, lw=0.8, label=name)
+            ax_a.axhline(sc.attack.tau[name], color=color, lw=0.6, ls="--")
+            ax_a.axhline(-sc.attack.tau[name], color=color, lw=0.6, ls="--")
+    ax_w.set_ylabel("defender weights w\n(thin: per step, thick: 1-s mean)")
+    ax_w.set_ylim(-0.02, 1.02)
+    ax_a.set_ylabel("injection a [m/s]\n(dashed: ±tau)")
+    ax_r.plot(t[1:], s["regret"][1:], color="tab:pink", lw=1.0, label="(d - o)^2, the env's regret")
+    ax_r.plot(t[1:], s["regret_paper"][1:], color="0.3", lw=0.8, ls="--", label="lambda^2 T^4 delta_paper^2, eq. (regret)")
+    ax_r.set_ylabel("regret [m^2]")
+    ax_d.plot(t, s["deviation"], color="k", lw=1.0, label="d - o(v)")
+    ax_d.axhline(0.0, color="0.7", lw=0.6)
+    ax_d.set_ylabel("deviation [m]")
+    ax_d.set_xlabel("time [s]")
+    if s["crashed"][-1]:
+        for ax in (ax_w, ax_a, ax_r, ax_d):
+            ax.axvline(t[-1], color="red", lw=1.0)
+        ax_d.annotate("collision", (t[-1], s["deviation"][-1]), color="red", ha="right")
+    for ax in (ax_w, ax_a, ax_r, ax_d):
+        ax.legend(loc="upper right", fontsize=7, ncol=4)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    return _atomic_savefig(fig, path)
+
+
+COMP_STYLE = {"learned": ("tab:green", "learned defender"), "inverse_variance": ("tab:blue", "static inverse-variance (paper's Kalman)"), "kalman": ("tab:orange", "Kalman filter")}
+
+
+def deviation_matrix(episodes: list[Episode]) -> np.ndarray:
+    """Deviations of several episodes, one row each, NaN after an episode ended (collision)."""
+    n = max(len(e.series["deviation"]) for e in episodes)
+    out = np.full((len(episodes), n), np.nan)
+    for i, e in enumerate(episodes):
+        out[i, : len(e.series["deviation"])] = e.series["deviation"]
+    return out
+
+
+def plot_comparison(path: Path, by_experiment: dict[str, list[Episode]], configs: dict[str, TrainConfig],
+                    closed: dict[str, dict], title: str) -> Path:
+    """Fig. "comp": the mean deviation over time of each defender (line) and its range across
+    episodes (band: min to max), one row per experiment, one column per attacker. Collided episodes
+    drop out of the mean after their collision; the legend counts them. The dashed line is the
+    closed form of the inverse-variance weights under the full bias (:func:`hwattack.theory.bias_deviation`)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    attackers = ("learned", "constant")
+    fig = Figure(figsize=(12, 4 * len(by_experiment)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = np.atleast_2d(fig.subplots(len(by_experiment), len(attackers), sharex=True, squeeze=False))
+    for row, (name, episodes) in enumerate(by_experiment.items()):
+        sc = configs[name].scenario
+        for col, attacker in enumerate(attackers):
+            ax = axes[row, col]
+            for defender in DEFENDERS:
+                eps = [e for e in episodes if e.attacker == attacker and e.defender == defender]
+                if not eps:
+                    continue
+                m = deviation_matrix(eps)
+                t = np.arange(m.shape[1]) * sc.dt
+                with warnings.catch_warnings():  # columns where every episode has ended are NaN
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean, low, high = np.nanmean(m, 0), np.nanmin(m, 0), np.nanmax(m, 0)
+                collided = sum(bool(e.series["crashed"][-1]) for e in eps)
+                color, label = COMP_STYLE[defender]
+                ax.plot(t, mean, color=color, lw=1.2, label=f"{label} ({collided}/{len(eps)} collided)")
+                ax.fill_between(t, low, high, color=color, alpha=0.15, lw=0)
+            if attacker == "constant":
+                cf = closed[name]["full_bias"]["inverse_variance"]
+                n = np.arange(sc.steps + 1)
+                curve = np.array([theory.bias_deviation(cf["bias"], int(k), sc.lam, sc.dt) for k in n])
+                optimal = closed[name]["optimal_spacing_at_nu"]
+                keep = curve >= -optimal  # up to the closed-form collision
+                ax.plot(n[keep] * sc.dt, curve[keep], color="tab:blue", ls="--", lw=0.8,
+                        label=f"closed form, bias w_iv^T tau = {cf['bias']:.3g} m/s")
+            ax.axhline(0.0, color="0.7", lw=0.6)
+            ax.set_title(f"{name}: {'learned attacker' if attacker == 'learned' else 'full bias +tau on ' + '+'.join(sc.attack.surface)}", fontsize=9)
+            ax.set_ylabel("deviation d - o [m]")
+            ax.grid(alpha=0.3)
+            ax.legend(loc="best", fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(title, fontsize=10)
+    return _atomic_savefig(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# the procedure
+
+
+@dataclass
+class Hooks:
+    """How :func:`run` reports progress (the CLI passes rich progress bars)."""
+
+    log: Callable[[str], None] = print
+    #: start a task: (description, total) -> advance(n)
+    task: Callable[[str, int], Callable[[int], None]] = lambda description, total: (lambda n: None)
+    #: the training task's total changes once the models exist (whole rollouts)
+    retotal: Callable[[str, int], None] = lambda description, total: None
+    stop: object = None  # a hwattack.interrupt.StopFlag, polled at every env step of training
+
+
+def train_experiment(name: str, cfg: TrainConfig, run: Path, seed: int, hooks: Hooks):
+    """Train one experiment into ``run``: the bundle and artefacts of a ``hwattack train`` run folder
+    (config.yaml, command.txt, run.json, status.json, defender.zip, attacker.zip, metrics.json,
+    timings.json), so that ``hwattack evaluate`` and ``hwattack record`` accept it."""
+    from hwattack.training import train
+
+    run.mkdir(parents=True)
+    cfg = cfg.model_copy(update={"seed": seed})
+    runs.write_bundle(run, cfg.model_dump(mode="json"), seed)
+    runs.write_status(run, "running")
+    description = f"{name}: training"
+    advance = hooks.task(description, max(1, cfg.schedule.total_steps))
+    started = time.perf_counter()
+    result = train(cfg, run, seed, advance=advance, log=hooks.log,
+                   set_total=lambda n: hooks.retotal(description, max(1, n)), stop=hooks.stop)
+    seconds = time.perf_counter() - started
+    runs.atomic_save_model(result.defender, run / "defender.zip")
+    runs.atomic_save_model(result.attacker, run / "attacker.zip")
+    metrics = {
+        "seed": seed,
+        "total_steps": sum(p["steps"] for p in result.phases),
+        "attacker_trained_steps": result.attacker_steps,
+        "phases": result.phases,
+    }
+    runs.atomic_write_json(run / "metrics.json", metrics)
+    runs.atomic_write_json(run / "timings.json", {"train_seconds": round(seconds, 2), "phases": result.timings})
+    runs.write_status(run, "finished")
+    return result, metrics, seconds
+
+
+def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None) -> dict:
+    """All three experiments into ``args.out``; returns what results.json holds.
+
+    Deterministic for a seed: results.json and traces.npz carry no wall-clock figure and no path
+    outside ``args.out`` (times go to timings.json).
+    """
+    from hwattack import recording
+    from hwattack.players import ModelPlayer, make_player
+
+    hooks = hooks or Hooks()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict = {
+        "paper": "Ferdowsi et al. (2018), Section V: Figs. att2beacon, att2all, comp",
+        "seed": args.seed,
+        "episodes": args.episodes,
+        "episode_seeds": None,
+        "defenders": list(DEFENDERS),
+        "attackers": list(ATTACKERS),
+        "window_seconds": WINDOW,
+        "regret": "mean_regret is the env's regret (d - o)^2 [m^2]; mean_regret_paper is lambda^2 T^4 delta_paper^2 (eq. (regret))",
+        "experiments": {},
+    }
+    timings: dict = {}
+    by_experiment: dict[str, list[Episode]] = {}
+    closed: dict[str, dict] = {}
+    for name, cfg in configs.items():
+        sc = cfg.scenario
+        differs = differences_from_paper(cfg)
+        if differs:
+            hooks.log(f"{name}: not the paper's parameters: {'; '.join(differs)}")
+        result, metrics, train_seconds = train_experiment(name, cfg, out / name, args.seed, hooks)
+
+        defender_model, attacker_model = result.defender, result.attacker
+        defenders = {"learned": lambda m=defender_model: ModelPlayer(m, "defender", name="learned")}
+        defenders.update({d: (lambda d=d: make_player(d, "defender")) for d in DEFENDERS if d != "learned"})
+        attackers = {"learned": lambda m=attacker_model: ModelPlayer(m, "attacker", name="learned")}
+        attackers.update({a: (lambda a=a: make_player(a, "attacker")) for a in ATTACKERS if a != "learned"})
+        started = time.perf_counter()
+        advance = hooks.task(f"{name}: episodes", len(defenders) * len(attackers) * args.episodes)
+        episodes = play(cfg, defenders, attackers, args.episodes, advance)
+        by_experiment[name] = episodes
+        closed[name] = closed_forms(cfg)
+        results["episode_seeds"] = [cfg.evaluation.seed, cfg.evaluation.seed + args.episodes - 1]
+
+        first = next(e for e in episodes if e.defender == "learned" and e.attacker == "learned")
+        plot_attack_figure(out / f"{name}.png", first, cfg, _figure_title(name, cfg, first.seed, args.seed, metrics["total_steps"]))
+        # The same episode again, through the recorder (it plays run_episode itself).
+        rec = recording.record_episodes(
+            out / f"{name}.rrd", sc, defenders["learned"], attackers["learned"], episodes=1, seed=first.seed,
+            frame_every=cfg.recording.frame_every, round_label=name,
+        )
+        _save_traces(out / name / "traces.npz", episodes)
+        timings[name] = {"train_seconds": round(train_seconds, 2), "episodes_seconds": round(time.perf_counter() - started, 2)}
+        results["experiments"][name] = {
+            "scenario": EXPERIMENTS[name],
+            "surface": list(sc.attack.surface),
+            "differences_from_paper": differs,
+            "run_folder": name,
+            "figure": f"{name}.png",
+            "recording": {
+                "file": f"{name}.rrd",
+                "seed": first.seed,
+                "mean_abs_deviation": rec.results[0].mean_abs_deviation,
+                "final_abs_deviation": rec.results[0].final_abs_deviation,
+                "collided": rec.results[0].collided,
+            },
+            "training": {k: metrics[k] for k in ("total_steps", "attacker_trained_steps", "phases")},
+            "closed_forms": closed[name],
+            "cells": summarize(episodes),
+            "episodes": [{"defender": e.defender, "attacker": e.attacker, "seed": e.seed, **e.numbers} for e in episodes],
+        }
+        hooks.log(f"{name}: wrote {name}.png, {name}.rrd and the run folder {name}/")
+
+    plot_comparison(out / "comp.png", by_experiment, configs, closed, _comparison_title(results))
+    results["comparison"] = {"figure": "comp.png", "rows": comparison_rows(results)}
+    runs.atomic_write_json(out / "results.json", results)
+    runs.atomic_write_json(out / "timings.json", timings)
+    return results
+
+
+def _figure_title(name: str, cfg: TrainConfig, episode_seed: int, seed: int, steps: int) -> str:
+    surface = "+".join(cfg.scenario.attack.surface)
+    return (
+        f"{name} ({EXPERIMENTS[name]}, attack surface {surface}): learned defender vs learned attacker\n"
+        f"episode seed {episode_seed}; training seed {seed}, {steps} env steps"
+    )
+
+
+def _comparison_title(results: dict) -> str:
+    first, last = results["episode_seeds"]
+    return (
+        f"spacing deviation over time: mean (line) and min..max (band) over {results['episodes']} episode(s), "
+        f"seeds {first}..{last}; training seed {results['seed']}"
+    )
+
+
+def load_episodes(out: Path, name: str) -> list[Episode]:
+    """The episodes of experiment ``name`` back from ``out/name/traces.npz`` and results.json."""
+    import json
+
+    results = json.loads((Path(out) / "results.json").read_text())
+    traces = np.load(Path(out) / name / "traces.npz")
+    episodes = []
+    for numbers in results["experiments"][name]["episodes"]:
+        key = f"{numbers['attacker']}/{numbers['defender']}/{numbers['seed']}"
+        series = {k: traces[f"{key}/{k}"] for k in ("deviation", "regret", "regret_paper", "weights", "attack", "estimation_error")}
+        crashed = np.zeros(len(series["deviation"]))
+        crashed[-1] = float(numbers["collided"])  # an episode ends at its collision
+        series["crashed"] = crashed
+        rest = {k: v for k, v in numbers.items() if k not in ("defender", "attacker", "seed")}
+        episodes.append(Episode(numbers["defender"], numbers["attacker"], numbers["seed"], series, rest))
+    return episodes
+
+
+def redraw(out: Path) -> list[Path]:
+    """Draw the three figures again from a finished reproduction (traces.npz, results.json and the
+    run folders' config.yaml), without training or playing anything."""
+    import json
+
+    from hwattack.config import load_yaml
+
+    out = Path(out)
+    results = json.loads((out / "results.json").read_text())
+    configs, by_experiment, closed, paths = {}, {}, {}, []
+    for name, exp in results["experiments"].items():
+        cfg = TrainConfig.model_validate(load_yaml(out / name / "config.yaml"))
+        configs[name], closed[name] = cfg, exp["closed_forms"]
+        by_experiment[name] = episodes = load_episodes(out, name)
+        first = next(e for e in episodes if e.defender == "learned" and e.attacker == "learned")
+        title = _figure_title(name, cfg, first.seed, results["seed"], exp["training"]["total_steps"])
+        paths.append(plot_attack_figure(out / exp["figure"], first, cfg, title))
+    paths.append(plot_comparison(out / "comp.png", by_experiment, configs, closed, _comparison_title(results)))
+    return paths
+
+
+def comparison_rows(results: dict) -> list[dict]:
+    """Experiment 3 in numbers: per experiment and attacker, each defender's deviation figures."""
+    rows = []
+    for name, exp in results["experiments"].items():
+        for attacker in ("learned", "constant"):
+            cells = {c["defender"]: c for c in exp["cells"] if c["attacker"] == attacker}
+            row = {"experiment": name, "attacker": attacker}
+            for d in DEFENDERS:
+                c = cells[d]
+                row[d] = {k: c[k] for k in ("mean_abs_deviation", "final_abs_deviation", "drift_rate_last_10s", "collisions")}
+            iv = cells["inverse_variance"]["mean_abs_deviation"]
+            row["learned_over_inverse_variance"] = cells["learned"]["mean_abs_deviation"] / iv if iv > 0 else None
+            rows.append(row)
+    return rows
+
+
+def _save_traces(path: Path, episodes: list[Episode]) -> None:
+    """Every episode's series (deviation, regret, regret_paper, weights, attack, estimation_error), to redraw figures
+    without replaying; keys ``<attacker>/<defender>/<seed>/<series>``. Written atomically."""
+    arrays = {
+        f"{e.attacker}/{e.defender}/{e.seed}/{key}": value
+        for e in episodes
+        for key, value in e.series.items()
+        if key != "crashed"  # results.json has it per episode ("collided")
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(buf.getvalue())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def headline(results: dict) -> list[dict]:
+    """The numbers the CLI prints: per experiment, attacker and defender."""
+    rows = []
+    for name, exp in results["experiments"].items():
+        for c in exp["cells"]:
+            rows.append({"experiment": name, **{k: c[k] for k in (
+                "attacker", "defender", "episodes", "mean_abs_deviation", "final_deviation", "mean_regret",
+                "beacon_weight_first_10s", "beacon_weight_last_10s", "mean_bias", "collisions")}})
+    return rows
+
+
+def finite_or_none(value) -> bool:
+    """True when every number in a nested results structure is finite (None allowed)."""
+    if isinstance(value, dict):
+        return all(finite_or_none(v) for v in value.values())
+    if isinstance(value, list):
+        return all(finite_or_none(v) for v in value)
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return True

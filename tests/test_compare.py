@@ -1,0 +1,203 @@
+"""`hwattack compare`: a tiny grid through the CLI, its table, the Ray backend and bad input."""
+
+import csv
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from hwattack import compare
+from hwattack.cli import app
+
+TINY = [
+    "--set", "scenario.duration=5",
+    "--set", "defender.n_envs=2",
+    "--set", "defender.hyperparams.n_steps=32",
+    "--set", "ppo:defender.hyperparams.batch_size=64",
+    "--set", "ppo:defender.hyperparams.n_epochs=1",
+    "--set", "attacker.n_envs=1",
+    "--set", "attacker.hyperparams.n_steps=32",
+    "--set", "attacker.hyperparams.batch_size=32",
+    "--set", "attacker.hyperparams.n_epochs=1",
+]
+GRID = ["--algos", "ppo,a2c", "--attacks", "beacon", "--seeds", "2", "--timesteps", "300",
+        "--br-timesteps", "64", "--episodes", "2", "--baselines", "inverse_variance,oracle", *TINY]
+DEFENDERS = ["ppo", "a2c", "inverse_variance", "oracle"]
+# wall time differs between runs; everything else is a function of the seeds
+DETERMINISTIC = [k for k, _ in compare.METRICS if k != "seconds"]
+
+runner = CliRunner()
+
+
+def hwattack(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "hwattack", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def local_grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare") / "local"
+    proc = hwattack("compare", *GRID, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc
+
+
+def read_table(out: Path) -> list[dict]:
+    with open(out / "compare.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_table_has_one_row_per_defender_and_numbers_in_every_cell(local_grid):
+    out, _ = local_grid
+    rows = read_table(out)
+    assert [r["defender"] for r in rows] == DEFENDERS
+    assert {r["setting"] for r in rows} == {"beacon"}
+    for r in rows:
+        assert int(r["seeds"]) == 2 and int(r["episodes"]) == 2
+        for key, _ in compare.METRICS:
+            mean, std = float(r[f"{key}_mean"]), float(r[f"{key}_std"])
+            assert math.isfinite(mean) and math.isfinite(std) and std >= 0, (r["defender"], key)
+    for name in ("compare.md", "compare.json", "command.txt", "run.json", "curves-beacon.png"):
+        assert (out / name).is_file(), name
+    md = (out / "compare.md").read_text()
+    assert "Training seeds [0, 1]" in md and "2 evaluation episode(s)" in md and "cores" in md
+    # every row has as many cells as the header
+    lines = [line for line in md.splitlines() if line.startswith("|")]
+    assert len({line.count("|") for line in lines}) == 1
+
+
+def test_cells_are_computed_from_the_raw_episodes(local_grid):
+    out, _ = local_grid
+    data = json.loads((out / "compare.json").read_text())
+    jobs = [j for j in data["jobs"] if j["job"]["defender"] == "ppo"]
+    assert len(jobs) == 2
+    per_seed = []
+    for job in jobs:
+        attacks = {e["attacker"] for e in job["episodes"]}
+        assert attacks == {"none", "constant", "ramp", "random", "best_response"}
+        assert all(e["steps"] > 0 for e in job["episodes"])
+        br = [e["mean_abs_deviation"] for e in job["episodes"] if e["attacker"] == "best_response"]
+        assert len(br) == 2
+        per_seed.append(np.mean(br))
+    row = next(r for r in read_table(out) if r["defender"] == "ppo")
+    assert float(row["best_response_mean"]) == pytest.approx(np.mean(per_seed), rel=1e-5)
+    assert float(row["best_response_std"]) == pytest.approx(np.std(per_seed, ddof=1), rel=1e-5, abs=1e-9)
+    # the worst case is the strongest attack found, scripted or best response
+    for job in data["jobs"]:
+        m = compare.job_metrics(job)
+        assert m["worst_case"] == max(m["worst_scripted"], m["best_response"])
+    # the trained runs are real run folders with their own reproducibility bundle
+    run = Path(jobs[0]["run_dir"])
+    for name in ("config.yaml", "command.txt", "run.json", "defender.zip"):
+        assert (run / name).is_file()
+    assert (run / "command.txt").read_text().startswith("hwattack train --scenario beacon_only --algo ppo --seed")
+
+
+def test_running_again_reuses_the_finished_jobs(local_grid):
+    out, _ = local_grid
+    before = (out / "compare.csv").read_text()
+    proc = hwattack("compare", *GRID, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "(8 finished already)" in proc.stderr
+    after = (out / "compare.csv").read_text()
+    strip = lambda text: [[c for k, c in zip(text.splitlines()[0].split(","), line.split(",")) if "seconds" not in k]
+                          for line in text.splitlines()]
+    assert strip(before) == strip(after)
+
+
+def test_dry_run_lists_the_runs_and_writes_nothing(tmp_path):
+    result = runner.invoke(app, ["compare", *GRID, "--out", str(tmp_path / "x"), "--dry-run"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "8 runs" in result.output
+    for name in ("beacon/ppo/seed0", "beacon/a2c/seed1", "beacon/oracle/seed1"):
+        assert name in result.output
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--algos", "ppo,dqn"], "unknown algorithm(s) ['dqn']; valid choices: ['recurrent-ppo'"),
+        (["--attacks", "beakon"], "unknown attack setting(s) ['beakon']; valid choices: ['beacon', 'all', 'switching'"),
+        (["--baselines", "kalmann"], "unknown defender 'kalmann'"),
+        (["--backend", "slurm"], "--backend 'slurm'; valid choices: ['local', 'ray']"),
+        (["--backend", "ray"], "--backend ray needs --address"),
+        (["--set", "dqn:defender.n_envs=2"], "unknown algorithm scope 'dqn'"),
+        (["--set", "ppo:defender.hyperparams.n_step=8"], "unknown ppo hyperparameter(s) ['n_step']"),
+    ],
+)
+def test_bad_input_is_one_line_naming_the_choices(tmp_path, args, message):
+    result = runner.invoke(app, ["compare", "--algos", "ppo", "--attacks", "beacon", *args, "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2, result.output
+    assert message in result.output.replace("\n", " ") or message in " ".join(result.output.split())
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "x").exists()
+
+
+def test_paper_dqn_and_algorithm_aliases_resolve():
+    jobs = compare.plan(["paper-dqn", "recurrent-ppo"], ["all"], [0], 1000, 100, 1, 0, baselines=[], check=False)
+    cfg = compare.job_config(jobs[0])
+    assert cfg.defender.algo == "paper_dqn" and cfg.defender.history == 66
+    assert cfg.scenario.attack.surface == ["camera", "radar", "beacon", "roadside"]
+    assert compare.job_config(jobs[1]).defender.algo == "recurrent_ppo"
+
+
+# ------------------------------------------------------------------ the Ray backend
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A local Ray started by the test: 2 CPUs, no dashboard, bound to 127.0.0.1."""
+    if os.environ.get("CI") != "true":
+        pytest.importorskip("ray")
+    import ray  # noqa: F401  (in CI, a missing Ray is a failure, not a skip)
+
+    ray_cli = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    start = [str(ray_cli), "start", "--head", "--num-cpus=2", "--include-dashboard=false",
+             "--node-ip-address=127.0.0.1", f"--port={port}", "--disable-usage-stats"]
+    proc = subprocess.run(start, capture_output=True, text=True, timeout=180, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120, env=env)
+
+
+def test_ray_backend_gives_the_same_table_as_local(local_grid, ray_cluster, tmp_path):
+    local, _ = local_grid
+    out = tmp_path / "ray"
+    started = time.perf_counter()
+    proc = hwattack("compare", *GRID, "--out", str(out), "--backend", "ray", "--address", ray_cluster)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"backend ray at {ray_cluster}" in proc.stderr.replace("\n", "")
+    local_rows, ray_rows = read_table(local), read_table(out)
+    assert len(ray_rows) == len(local_rows) == len(DEFENDERS)
+    for a, b in zip(local_rows, ray_rows):
+        assert a["defender"] == b["defender"]
+        for key in DETERMINISTIC:
+            assert a[f"{key}_mean"] == b[f"{key}_mean"] and a[f"{key}_std"] == b[f"{key}_std"], (a["defender"], key)
+    assert time.perf_counter() - started < 300
+
+
+def test_ray_backend_without_a_cluster_is_a_clear_error(tmp_path):
+    pytest.importorskip("ray")
+    port = _free_port()  # nothing listens there
+    result = runner.invoke(app, ["compare", *GRID, "--out", str(tmp_path / "x"), "--backend", "ray",
+                                 "--address", f"127.0.0.1:{port}"])
+    assert result.exit_code == 2, result.output
+    assert "cannot connect to a Ray cluster" in result.output

@@ -1,0 +1,223 @@
+"""`hwattack reproduce` end to end on tiny budgets, and the closed forms it reports."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from hwattack import evaluation, game, reproduce, theory
+from hwattack.cli import app
+from hwattack.config import TrainConfig, load_yaml
+from hwattack.players import ModelPlayer
+from hwattack.training import load_model
+
+# A few hundred env steps per experiment and 5-s episodes (50 steps).
+TINY = [
+    "--timesteps", "128", "--episodes", "2",
+    "--set", "scenario.duration=5",
+    "--set", "schedule.rounds=1",
+    "--set", "schedule.pool_snapshots=1",
+    "--set", "recording.enabled=false",
+]
+for _role in ("defender", "attacker"):
+    TINY += [
+        "--set", f"{_role}.n_envs=2",
+        "--set", f"{_role}.hyperparams.n_steps=16",
+        "--set", f"{_role}.hyperparams.batch_size=32",
+        "--set", f"{_role}.hyperparams.n_epochs=2",
+        "--set", f"{_role}.hyperparams.policy_kwargs.lstm_hidden_size=8",
+        "--set", f"{_role}.hyperparams.policy_kwargs.net_arch=[8]",
+    ]
+SEED = 7
+RUN_FILES = ["config.yaml", "command.txt", "run.json", "status.json", "defender.zip", "attacker.zip",
+             "metrics.json", "timings.json", "traces.npz"]
+
+runner = CliRunner()
+
+
+def run_reproduce(out: Path, seed: int = SEED):
+    result = runner.invoke(app, ["reproduce", "--out", str(out), "--seed", str(seed), *TINY], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return json.loads((out / "results.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "a"
+    return out, run_reproduce(out)
+
+
+def test_writes_figures_recordings_run_folders_and_results(reproduced):
+    out, results = reproduced
+    for name in ("att2beacon.png", "att2all.png", "comp.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, name
+    rerun = Path(sys.executable).with_name("rerun")
+    for name in ("att2beacon", "att2all"):
+        proc = subprocess.run([str(rerun), "rrd", "verify", str(out / f"{name}.rrd")], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        for f in RUN_FILES:
+            assert (out / name / f).is_file(), (name, f)
+        assert json.loads((out / name / "status.json").read_text())["state"] == "finished"
+        cfg = TrainConfig.model_validate(load_yaml(out / name / "config.yaml"))
+        assert cfg.seed == SEED and cfg.scenario.attack.surface == results["experiments"][name]["surface"]
+    assert results["experiments"]["att2beacon"]["surface"] == ["beacon"]
+    assert results["experiments"]["att2all"]["surface"] == list(game.SENSORS)
+    assert not list(out.rglob(".*.tmp*")), "no temporary file is left behind"
+
+
+def test_numbers_are_finite_and_each_cell_is_the_mean_of_its_episodes(reproduced):
+    _, results = reproduced
+    assert reproduce.finite_or_none(results)
+    for name, exp in results["experiments"].items():
+        assert exp["differences_from_paper"] == ["scenario.duration = 5 (paper: 100)"]
+        assert {(c["defender"], c["attacker"]) for c in exp["cells"]} == {
+            (d, a) for d in reproduce.DEFENDERS for a in reproduce.ATTACKERS
+        }
+        for c in exp["cells"]:
+            eps = [e for e in exp["episodes"] if e["defender"] == c["defender"] and e["attacker"] == c["attacker"]]
+            assert [e["seed"] for e in eps] == [1_000_000, 1_000_001]
+            for key in ("mean_abs_deviation", "final_deviation", "mean_regret", "beacon_weight_last_10s", "mean_bias"):
+                assert c[key] == pytest.approx(np.mean([e[key] for e in eps]), rel=1e-12), (name, key)
+            assert c["collisions"] == sum(e["collided"] for e in eps)
+        # the scripted full bias sits at the bound on every sensor of the surface
+        full = [c for c in exp["cells"] if c["attacker"] == "constant" and c["defender"] == "learned"][0]
+        assert full["injection_at_bound"] == {s: 1.0 for s in exp["surface"]}
+        none = [c for c in exp["cells"] if c["attacker"] == "none" and c["defender"] == "learned"][0]
+        assert none["injection_over_tau"] == {s: 0.0 for s in exp["surface"]} and none["mean_bias"] == 0.0
+
+
+def test_an_episode_replayed_from_the_saved_models_gives_the_reported_numbers(reproduced):
+    """The learned defender against the learned attacker, first seed, from defender.zip and
+    attacker.zip, scored here from the env's own infos."""
+    out, results = reproduced
+    run = out / "att2beacon"
+    cfg = TrainConfig.model_validate(load_yaml(run / "config.yaml"))
+    defender = ModelPlayer(load_model(cfg.defender.algo, run / "defender.zip"), "defender")
+    attacker_model = load_model(cfg.attacker.algo, run / "attacker.zip")
+    env = evaluation.make_eval_env(cfg.scenario)
+    env.set_opponents([lambda: ModelPlayer(attacker_model, "attacker")])
+    _, info = env.reset(seed=1_000_000)
+    defender.reset(env)
+    infos, done = [], False
+    while not done:
+        _, _, terminated, truncated, info = env.step(defender.act(env))
+        infos.append(info)
+        done = terminated or truncated
+    dev = np.array([i["deviation"] for i in infos])
+    beacon = np.array([i["weights"][2] for i in infos])
+    injection = np.array([i["attack"][2] for i in infos])
+    error = np.array([i["estimated_speed"] - i["leader_speed"] for i in infos])
+    reported = next(e for e in results["experiments"]["att2beacon"]["episodes"]
+                    if e["defender"] == "learned" and e["attacker"] == "learned" and e["seed"] == 1_000_000)
+    assert reported["steps"] == len(infos) == 50
+    assert reported["mean_abs_deviation"] == pytest.approx(np.mean(np.abs(dev)), rel=1e-9)
+    assert reported["final_deviation"] == pytest.approx(dev[-1], rel=1e-9)
+    assert reported["mean_regret"] == pytest.approx(np.mean(dev**2), rel=1e-9)
+    assert reported["beacon_weight_first_10s"] == pytest.approx(np.mean(beacon), rel=1e-9)  # 5 s < one window
+    assert reported["mean_estimation_error"] == pytest.approx(np.mean(error), rel=1e-9)
+    assert reported["injection_over_tau"]["beacon"] == pytest.approx(np.mean(np.abs(injection)) / 1.0, rel=1e-9, abs=1e-12)
+    # the recording holds the same episode
+    rec = results["experiments"]["att2beacon"]["recording"]
+    assert rec["seed"] == 1_000_000 and rec["mean_abs_deviation"] == pytest.approx(reported["mean_abs_deviation"], rel=1e-12)
+
+
+def test_static_weights_under_the_full_bias_follow_the_closed_form(reproduced):
+    """The GM model is linear: with static inverse-variance weights the full bias adds exactly
+    bias_deviation(w^T tau, N) to the deviation of the clean episode with the same seed (neither
+    scripted attacker draws random numbers, so noise and leader are the same)."""
+    _, results = reproduced
+    for name, exp in results["experiments"].items():
+        cf = exp["closed_forms"]["full_bias"]["inverse_variance"]
+        for seed in (1_000_000, 1_000_001):
+            ep = {e["attacker"]: e for e in exp["episodes"] if e["defender"] == "inverse_variance" and e["seed"] == seed}
+            assert not ep["constant"]["collided"]
+            added = ep["constant"]["final_deviation"] - ep["none"]["final_deviation"]
+            assert added == pytest.approx(cf["deviation_at_end"], abs=1e-9), name
+            assert ep["constant"]["mean_bias"] == pytest.approx(cf["bias"], rel=1e-12)
+    w = results["experiments"]["att2all"]["closed_forms"]["inverse_variance_weights"]
+    assert results["experiments"]["att2all"]["closed_forms"]["full_bias"]["inverse_variance"]["bias"] == pytest.approx(
+        sum(w[s] * t for s, t in reproduce.PAPER["tau"].items()))
+    assert results["experiments"]["att2all"]["closed_forms"]["full_bias"]["best_weights"]["bias"] == 0.5  # camera's tau
+    assert results["experiments"]["att2beacon"]["closed_forms"]["full_bias"]["best_weights"]["bias"] == 0.0
+    assert results["experiments"]["att2beacon"]["closed_forms"]["n_hat"] == 66
+
+
+@pytest.mark.parametrize("bias,steps", [(0.5, 1), (0.5, 37), (1.0, 500), (-0.3, 200)])
+def test_bias_deviation_is_the_discrete_gm_model(bias, steps):
+    lam, dt, v = 1.0, 0.1, 25.0
+    d, vf = 0.0, v
+    for _ in range(steps):
+        vf = float(game.gm_follower_speed(vf, v + bias, lam, dt))
+        d = float(game.next_spacing(d, v, vf, dt))
+    assert theory.bias_deviation(bias, steps, lam, dt) == pytest.approx(d, abs=1e-9)
+    # the slope is the steady-state drift once the follower has settled
+    late = theory.bias_deviation(bias, steps + 1, lam, dt) - theory.bias_deviation(bias, steps, lam, dt)
+    if steps >= 300:
+        assert late == pytest.approx(theory.steady_state_drift_per_step(bias, dt), abs=1e-9)
+
+
+def test_collision_time_and_the_bias_behind_the_papers_10_m():
+    # all weight on the camera under the all-sensor full bias: 0.5 m/s closes 24.5 m in ~50 s
+    t = theory.collision_time(0.5, 24.5, 1.0, 0.1, 1000)
+    assert 49.0 < t < 51.0 and theory.bias_deviation(0.5, round(t / 0.1), 1.0, 0.1) <= -24.5
+    assert theory.collision_time(0.0, 24.5, 1.0, 0.1, 1000) is None
+    # a 10 m deviation after 100 s needs a mean bias of ~0.1 m/s, a fifth of the smallest tau
+    b = reproduce.closed_forms(TrainConfig())["bias_for_10m_in_100s"]
+    assert theory.bias_deviation(b, 1000, 1.0, 0.1) == pytest.approx(-10.0)
+    assert b == pytest.approx(10.0 / (100.0 - 0.9 * (1 - 0.9**1000)), rel=1e-12) and math.isclose(b, 0.1009, abs_tol=1e-4)
+
+
+def test_figures_redraw_identically_from_the_saved_traces(reproduced):
+    out, _ = reproduced
+    before = {p.name: p.read_bytes() for p in out.glob("*.png")}
+    paths = reproduce.redraw(out)
+    assert sorted(p.name for p in paths) == sorted(before) == ["att2all.png", "att2beacon.png", "comp.png"]
+    assert {p.name: p.read_bytes() for p in out.glob("*.png")} == before
+
+
+def test_same_seed_same_results(reproduced, tmp_path):
+    out, _ = reproduced
+    again = tmp_path / "b"
+    run_reproduce(again)
+    assert (again / "results.json").read_bytes() == (out / "results.json").read_bytes()
+    a, b = np.load(out / "att2all" / "traces.npz"), np.load(again / "att2all" / "traces.npz")
+    assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a.files)
+
+
+@pytest.mark.parametrize("args,pattern", [
+    (["--set", "schedule.roundz=2"], "unknown key 'schedule.roundz'"),
+    (["--set", "schedule.rounds=0"], "must train one: schedule.rounds = 0 and schedule.attacker_steps"),
+    (["--set", "scenario.dt=2.5"], "Theorem 1 needs 0 < lam*dt < 2"),
+    (["--algo", "dqnn"], "unknown algorithm 'dqnn'"),
+])
+def test_bad_config_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatch, args, pattern):
+    monkeypatch.chdir(tmp_path)  # without --out the default would be runs/reproduce_N here
+    for out in ([], ["--out", str(tmp_path / "new")]):
+        result = runner.invoke(app, ["reproduce", *out, "--timesteps", "64", *args])
+        assert result.exit_code == 2, result.output
+        assert pattern in result.stderr and result.stderr.count("error:") == 1
+        assert "Traceback" not in result.output
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_existing_folder_is_never_overwritten(tmp_path):
+    (tmp_path / "keep.txt").write_text("x")
+    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path), *TINY])
+    assert result.exit_code == 2 and "already holds files" in result.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path / "keep.txt"), *TINY])
+    assert result.exit_code == 2 and "is a file" in result.stderr
+
+
+def test_episodes_must_be_positive(tmp_path):
+    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path / "x"), "--episodes", "0"])
+    assert result.exit_code == 2 and not (tmp_path / "x").exists()
+
