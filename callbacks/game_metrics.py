@@ -11,10 +11,15 @@ class GameMetricsCallback(BaseCallback):
     :param prefix: logger namespace, e.g. ``"game"`` or ``"attack"``
     """
 
-    def __init__(self, prefix: str = "game", verbose: int = 0):
+    def __init__(self, prefix: str = "game", curve_every: int = 2048, verbose: int = 0):
         super().__init__(verbose)
         self.prefix = prefix
+        self.curve_every = curve_every
         self.episodes: list[dict[str, float]] = []
+        # The learning curve: [learner's env steps, mean |deviation| per step over the last
+        # curve_every steps]. Per step, not per episode: short phases of many envs may end no
+        # 100-s episode at all.
+        self.curve: list[list[float]] = []
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
@@ -22,16 +27,27 @@ class GameMetricsCallback(BaseCallback):
         self._regret = np.zeros(n)
         self._steps = np.zeros(n)
         self._ended: list[dict[str, float]] = []
+        self._chunk_sum, self._chunk_steps, self._chunk_start = 0.0, 0, self.num_timesteps
+
+    def _on_training_end(self) -> None:
+        self._close_chunk()
+
+    def _close_chunk(self) -> None:
+        if self._chunk_steps:
+            self.curve.append([int(self.num_timesteps), round(self._chunk_sum / self._chunk_steps, 4)])
+            self.logger.record(f"{self.prefix}/step_abs_deviation", self.curve[-1][1])
+        self._chunk_sum, self._chunk_steps, self._chunk_start = 0.0, 0, self.num_timesteps
 
     def _on_step(self) -> bool:
         for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"])):
+            self._chunk_sum += abs(info["deviation"])
+            self._chunk_steps += 1
             self._abs_dev[i] += abs(info["deviation"])
             self._regret[i] += info["regret"]
             self._steps[i] += 1
             if done:
                 self._ended.append(
                     {
-                        "step": float(self.num_timesteps),  # the learner's steps when it ended
                         "mean_abs_deviation": self._abs_dev[i] / self._steps[i],
                         "final_abs_deviation": abs(info["deviation"]),
                         "mean_regret": self._regret[i] / self._steps[i],
@@ -39,6 +55,8 @@ class GameMetricsCallback(BaseCallback):
                     }
                 )
                 self._abs_dev[i] = self._regret[i] = self._steps[i] = 0.0
+        if self.num_timesteps - self._chunk_start >= self.curve_every:
+            self._close_chunk()
         return True
 
     def _on_rollout_end(self) -> None:

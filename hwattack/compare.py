@@ -475,8 +475,11 @@ def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[di
 
 
 def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Path, setting: str) -> Path | None:
-    """Training mean |deviation| against the defender's env steps: mean over seeds (band: ± std)
-    of a 10-episode rolling mean; baselines' scripted |dev| as dashed lines."""
+    """Mean |deviation| per training step (in chunks of 2048 of the defender's steps, against the
+    schedule's attackers) over the defender's env steps: mean over seeds, band ± std; the
+    baselines' scripted mean |dev| in evaluation as dashed lines."""
+    import io
+
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -492,29 +495,22 @@ def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Pat
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     for algo, runs in curves.items():
-        end = min(c[-1, 0] for c in runs)
-        grid = np.linspace(max(c[0, 0] for c in runs), end, 60)
-        smooth = []
-        for c in runs:
-            k = min(10, len(c))
-            rolled = np.convolve(c[:, 1], np.ones(k) / k, mode="valid")
-            smooth.append(np.interp(grid, c[k - 1 :, 0], rolled))
-        m, s = np.mean(smooth, axis=0), np.std(smooth, axis=0)
+        grid = np.linspace(max(c[0, 0] for c in runs), min(c[-1, 0] for c in runs), 60)
+        values = np.array([np.interp(grid, c[:, 0], c[:, 1]) for c in runs])
+        m, s = values.mean(axis=0), values.std(axis=0)
         (line,) = ax.plot(grid, m, label=f"{algo.replace('_', '-')} ({len(runs)} seeds)")
         ax.fill_between(grid, m - s, m + s, color=line.get_color(), alpha=0.2)
     for r in rows:
         if r.setting == setting and not r.trained and r.defender in ("oracle", "inverse_variance", "median"):
-            ax.axhline(r.mean_std("scripted")[0], ls="--", lw=1, color="gray")
-            ax.annotate(f"{r.defender} (scripted, eval)", (ax.get_xlim()[0], r.mean_std("scripted")[0]),
-                        fontsize=7, color="gray", va="bottom")
+            y = r.mean_std("scripted")[0]
+            ax.axhline(y, ls="--", lw=1, color="gray")
+            ax.annotate(f"{r.defender} (scripted attacks, evaluation)", (ax.get_xlim()[0], y), fontsize=7, color="gray", va="bottom")
     ax.set_xlabel("defender env steps")
-    ax.set_ylabel("training mean |deviation| (m)")
+    ax.set_ylabel("mean |deviation| per training step (m)")
     ax.set_yscale("log")
-    ax.set_title(f"{setting}: training episodes against the schedule's attackers")
+    ax.set_title(f"{setting}: training against the schedule's attackers (chunks of 2048 steps)", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return atomic_write_bytes(path, buf.getvalue())

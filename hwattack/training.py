@@ -187,6 +187,7 @@ class Phase:
     steps: int
     seconds: float
     episodes: list[dict] = field(default_factory=list)
+    curve: list[list[float]] = field(default_factory=list)
 
     def summary(self) -> dict:
         """What the phase did: deterministic for a given seed (wall-clock figures are in timing())."""
@@ -194,8 +195,7 @@ class Phase:
         for key in ("mean_abs_deviation", "mean_regret", "collided"):
             if self.episodes:
                 out[f"train/{key}"] = float(np.mean([e[key] for e in self.episodes]))
-        # The learning curve: (learner's env steps, mean |deviation|) of every training episode.
-        out["curve"] = [[int(e["step"]), round(float(e["mean_abs_deviation"]), 4)] for e in self.episodes]
+        out["curve"] = self.curve  # [learner's env steps, mean |deviation| per step of the chunk]
         return out
 
     def timing(self) -> dict:
@@ -360,7 +360,7 @@ def train(
         model.learn(phase.steps, callback=[progress, metrics], reset_num_timesteps=False, tb_log_name=phase.role)
         stop.check(phase.name)
         taken = model.num_timesteps - before
-        done = Phase(phase.name, phase.role, taken, time.perf_counter() - start, metrics.episodes)
+        done = Phase(phase.name, phase.role, taken, time.perf_counter() - start, metrics.episodes, metrics.curve)
         phases.append(done.summary())
         timings.append(done.timing())
         dev = phases[-1].get("train/mean_abs_deviation")
