@@ -37,6 +37,7 @@ LEADER_COLOR = (220, 120, 40)  # orange
 FOLLOWER_COLOR = (50, 200, 0)  # highway-env's ego green
 CRASH_COLOR = (255, 100, 100)  # highway-env's red
 FEATURES_PER_STEP = game.N_SENSORS + 1  # own last action (4) + last deviation
+MAX_HISTORY = 1000  # steps, as ObservationConfig.history allows
 
 
 class GameObservation(ObservationType):
@@ -110,9 +111,9 @@ class FollowEnv(AbstractEnv):
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
-        # Kept long enough for an embedded opponent that observes Theorem 1's n_hat steps while the
-        # learner observes fewer (the history is a per-player choice, AlgoConfig.history).
-        self.history_buffer = max(p.observation.history, self.n_hat)
+        # Steps of history kept; an embedded model that observes more (the history is a per-player
+        # choice, AlgoConfig.history) lengthens it at its reset (history_steps).
+        self.history_buffer = p.observation.history
         self.max_steps = p.steps
         self.role = p.player
         self.opponent_role = "attacker" if self.role == "defender" else "defender"
@@ -145,13 +146,17 @@ class FollowEnv(AbstractEnv):
         entries (an embedded model may observe more steps than the learner)."""
         extra = game.N_SENSORS if role == "defender" and self.params.observation.readings != "none" else 0
         steps, rest = divmod(observation_size - extra, FEATURES_PER_STEP)
-        if rest or not 1 <= steps <= self.history_buffer:
+        if rest or not 1 <= steps <= MAX_HISTORY:
             raise ValueError(
                 f"a {role} model with {observation_size} observation entries does not fit this scenario: "
-                f"it observes 5 per history step (up to {self.history_buffer})"
+                f"it observes 5 per history step (up to {MAX_HISTORY})"
                 + (f" plus {extra} readings" if extra else "")
                 + f"; this scenario's {role} observes {self.observation_size(role)}"
             )
+        if steps > self.history_buffer:  # called at reset: the older rows are zeros anyway
+            grow = steps - self.history_buffer
+            self._history = {r: np.vstack([np.zeros((grow, FEATURES_PER_STEP)), h]) for r, h in self._history.items()}
+            self.history_buffer = steps
         return steps
 
     # ------------------------------------------------------------------ scene
