@@ -11,6 +11,7 @@ inside the env (the RARL / ATLA pattern):
 
 from __future__ import annotations
 
+import copy
 import inspect
 import json
 import math
@@ -108,7 +109,7 @@ def check_constructible(cfg: TrainConfig) -> None:
 
 def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: str | None):
     cls = algo_class(algo)
-    hp = dict(hyperparams)
+    hp = copy.deepcopy(hyperparams)  # SB3 writes into policy_kwargs (A2C adds its optimizer class)
     policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
     try:
         return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)

@@ -217,3 +217,13 @@ def test_other_sb3_algorithms_train_as_the_defender(tmp_path, algo, hyper):
         assert (run / "checkpoint" / "defender_replay.pkl").is_file()
     result = run_cli("evaluate", str(run), "--json")
     assert result.exit_code == 0 and json.loads(result.stdout)
+
+
+@pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo", "a2c", "sac", "td3", "tqc", "ddpg", "paper_dqn"])
+def test_every_algorithm_resolves_builds_and_dumps_its_config(algo, tmp_path):
+    """--dry-run builds both models first: the resolved config must survive that (SB3's A2C writes
+    its optimizer class into the policy_kwargs it is given)."""
+    result = runner.invoke(app, ["train", "--algo", algo, "--dry-run", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert f"algo: {algo}" in result.output
+    assert not any(tmp_path.iterdir())
