@@ -41,8 +41,6 @@ def compare(
 ) -> None:
     """Compare defender algorithms and baselines under the same attacks: mean ± std over seeds,
     scripted attacks and a fresh best response per defender (the strongest attack decides)."""
-    import sys
-
     from hwattack import compare as cmp
     from hwattack import runs
     from hwattack.cli import PICKLE_WARNING, _progress, console, fail, out
@@ -81,7 +79,7 @@ def compare(
         out.print(t)
         return
 
-    command = cmp.command_line(sys.argv)
+    command = runs.command_line()
     (out_path / "jobs").mkdir(parents=True, exist_ok=True)
     runs.atomic_write_text(out_path / "command.txt", command + "\n")
     runs.atomic_write_json(out_path / "run.json", {"command": command, "versions": runs.versions(),

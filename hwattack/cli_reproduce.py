@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 from typing import Optional
@@ -53,7 +52,7 @@ def reproduce(
         cli.console.print(f"drew seed [bold]{seed}[/] (repeat with --seed {seed})")
     args = rp.Args(out=out_dir, seed=seed, episodes=episodes, timesteps=timesteps, overrides=list(set_), algo=algo)
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs.atomic_write_text(out_dir / "command.txt", " ".join(["hwattack", *sys.argv[1:]]) + "\n")
+    runs.atomic_write_text(out_dir / "command.txt", runs.command_line() + "\n")
     cli.console.print(f"reproducing into [bold]{out_dir}[/]  seed [bold]{seed}[/]  (warning: {cli.PICKLE_WARNING})")
     for name, cfg in configs.items():
         s = cfg.schedule

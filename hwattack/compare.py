@@ -17,7 +17,6 @@ import json
 import os
 import platform
 import re
-import shlex
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -170,11 +169,7 @@ def plan(
     return jobs
 
 
-def derived_seed(seed: int, purpose: int) -> int:
-    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0] % (2**31 - 1))
-
-
-BEST_RESPONSE_SEED = 0xB5
+BEST_RESPONSE_SEED = 0xB5  # the best response's seed: training.phase_seed(seed, this)
 
 
 def _train_command(job: Job, cfg: TrainConfig) -> list[str]:
@@ -193,7 +188,7 @@ def run_job(job: Job) -> dict:
 
     from hwattack import evaluation, runs
     from hwattack.players import ModelPlayer, make_player
-    from hwattack.training import build_model, make_role_env, train
+    from hwattack.training import build_model, make_role_env, phase_seed, train
 
     torch.set_num_threads(1)
     started = time.perf_counter()
@@ -231,7 +226,7 @@ def run_job(job: Job) -> dict:
     # Exploitability: a fresh attacker (the scenario's attacker algorithm and hyperparameters)
     # learns against this frozen defender only.
     br_start = time.perf_counter()
-    br_seed = derived_seed(job.seed, BEST_RESPONSE_SEED)
+    br_seed = phase_seed(job.seed, BEST_RESPONSE_SEED)
     env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, br_seed)
     for e in env.envs:
         e.unwrapped.set_opponents([defender])
@@ -478,12 +473,10 @@ def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Pat
     """Mean |deviation| per training step (in chunks of 2048 of the defender's steps, against the
     schedule's attackers) over the defender's env steps: mean over seeds, band ± std; the
     baselines' scripted mean |dev| in evaluation as dashed lines."""
-    import io
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from hwattack.runs import atomic_write_bytes
+    from hwattack.runs import atomic_savefig
 
     curves: dict[str, list[np.ndarray]] = {}
     for job, result in zip(jobs, results):
@@ -511,10 +504,4 @@ def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Pat
     ax.set_title(f"{setting}: training against the schedule's attackers (chunks of 2048 steps)", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return atomic_write_bytes(path, buf.getvalue())
-
-
-def command_line(argv: list[str]) -> str:
-    return shlex.join(["hwattack", *argv[1:]]) if argv and argv[0].endswith("hwattack") else shlex.join(argv)
+    return atomic_savefig(fig, path)

@@ -39,7 +39,7 @@ from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FOLLOWER_COLOR, LEADER_COLOR
 from hwattack.evaluation import EpisodeResult
 from hwattack.players import Player
-from hwattack.runs import default_file_mode
+from hwattack.runs import atomic_savefig, default_file_mode
 
 SENSORS = game.SENSORS
 #: One colour per sensor, the same in the viewer and in the PNG summary.
@@ -558,16 +558,7 @@ def write_png_summary(path_png: str | Path, trace: EpisodeTrace, title: str | No
     fig.suptitle(
         title or f"episode {trace.index}: defender {trace.defender} vs attacker {trace.attacker}, seed {trace.seed}"
     )
-    fd, tmp = tempfile.mkstemp(dir=path_png.parent, prefix=f".{path_png.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=100)
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path_png)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path_png
+    return atomic_savefig(fig, path_png, dpi=100)
 
 
 # ---------------------------------------------------------------------------------------------

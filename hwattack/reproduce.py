@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -305,19 +303,6 @@ def summarize(episodes: list[Episode]) -> list[dict]:
 # figures
 
 
-def _atomic_savefig(fig, path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=100, metadata={"Software": None})
-        os.chmod(tmp, runs.default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _rgb(c):
     return tuple(v / 255 for v in c[:3])
 
@@ -365,7 +350,7 @@ def plot_attack_figure(path: Path, episode: Episode, cfg: TrainConfig, title: st
         ax.legend(loc="upper right", fontsize=7, ncol=4)
         ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
-    return _atomic_savefig(fig, path)
+    return runs.atomic_savefig(fig, path, dpi=100, metadata={"Software": None})
 
 
 COMP_STYLE = {"learned": ("tab:green", "learned defender"), "inverse_variance": ("tab:blue", "static inverse-variance (paper's Kalman)"), "kalman": ("tab:orange", "Kalman filter")}
@@ -426,7 +411,7 @@ def plot_comparison(path: Path, by_experiment: dict[str, list[Episode]], configs
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")
     fig.suptitle(title, fontsize=10)
-    return _atomic_savefig(fig, path)
+    return runs.atomic_savefig(fig, path, dpi=100, metadata={"Software": None})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -638,13 +623,7 @@ def _save_traces(path: Path, episodes: list[Episode]) -> None:
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_bytes(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    runs.atomic_write_bytes(path, buf.getvalue())
 
 
 def headline(results: dict) -> list[dict]:

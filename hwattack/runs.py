@@ -101,10 +101,24 @@ def new_run_dir(root: str | Path, name: str) -> Path:
             n += 1
 
 
+def command_line(argv: list[str] | None = None) -> str:
+    """The command as a user would type it again (``hwattack ...``), shell-quoted."""
+    argv = sys.argv if argv is None else argv
+    return shlex.join(["hwattack", *argv[1:]]) if argv and argv[0].endswith("hwattack") else shlex.join(argv)
+
+
+def atomic_savefig(fig, path: str | Path, **savefig_kwargs) -> Path:
+    """Save a matplotlib figure as PNG, atomically."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", **savefig_kwargs)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = None) -> None:
     """The reproducibility bundle: resolved config, the exact command, seed and versions."""
-    argv = sys.argv if argv is None else argv
-    command = shlex.join(["hwattack", *argv[1:]]) if argv and argv[0].endswith("hwattack") else shlex.join(argv)
+    command = command_line(argv)
     atomic_write_text(run / "config.yaml", yaml.safe_dump(config, sort_keys=False))
     atomic_write_text(run / "command.txt", command + "\n")
     atomic_write_json(

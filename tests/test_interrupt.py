@@ -2,7 +2,6 @@
 uninterrupted run ends."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
