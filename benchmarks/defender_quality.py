@@ -7,7 +7,13 @@ Evaluates on --episodes (default 20) seeded 100-s episodes whose seeds (from 2,0
 neither in training nor in the run's own evaluation, under
   (a) the constant beacon-only attack, (b) the switching-target attack, (c) the all-sensor attack,
   (d) a fresh best-response attacker trained (--br-steps env steps, the run's attacker algorithm and
-      hyperparameters) against the frozen learned defender.
+      hyperparameters) against the frozen learned defender, twice: over the scenario's attack
+      surface (all four sensors by default, where it can find the shared bias of (c) that no
+      defender removes) and over the beacon alone (the surface of (a), where a defender can win).
+      Exploitability is the best response's mean regret over the worst of the scripted attacks the
+      defender trained against (schedule.warmup_attackers and pool_scripted); the beacon-only best
+      response is also set against the constant beacon attack. Both best responses are trained
+      against the learned defender only; the baselines' rows under them are transfer attacks.
 Prints a table of mean |deviation| and collision rate per defender and attack, then the ratios of
 the targets in its last lines. Numbers are what this run measured; nothing is cached.
 """
@@ -21,7 +27,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 ATTACKS = {"a": "constant:beacon", "b": "switching", "c": "constant"}
 BASELINES = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle", "static:camera"]
@@ -46,7 +51,7 @@ def main() -> None:
 
     from hwattack import theory
     from hwattack.cli import _load_run_config
-    from hwattack.config import resolve_train_config
+    from hwattack.config import TrainConfig, deep_merge, resolve_train_config
     from hwattack.evaluation import evaluate, summarize
     from hwattack.players import ModelPlayer, make_player
     from hwattack.training import build_model, frozen_player, load_model, make_role_env, train
@@ -63,20 +68,36 @@ def main() -> None:
         defender_model = load_model(cfg.defender.algo, args.run / "defender.zip")
         source = f"run folder {args.run} (training seed {cfg.seed})"
 
-    # (d): a fresh best response against the frozen learned defender
+    # (d): fresh best responses against the frozen learned defender, over the full and the beacon surface
+    beacon_cfg = TrainConfig.model_validate(deep_merge(cfg.model_dump(), {"scenario": {"attack": {"surface": ["beacon"]}},
+               "schedule": {"warmup_attackers": ["constant"], "pool_scripted": ["constant"]}}))
     br_start = time.perf_counter()
-    attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, args.eval_seed + 77)
-    for env in attacker_env.envs:
-        env.unwrapped.set_opponents([frozen_player(defender_model, "defender", "learned")])
-    best_response = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, args.eval_seed + 78, None)
-    best_response.learn(args.br_steps)
+    best_responses = {}
+    for name, br_cfg, offset in (("best_response", cfg, 77), ("best_response:beacon", beacon_cfg, 79)):
+        attacker_env = make_role_env(br_cfg, "attacker", br_cfg.attacker.n_envs, args.eval_seed + offset)
+        for env in attacker_env.envs:
+            env.unwrapped.set_opponents([frozen_player(defender_model, "defender", "learned")])
+        model = build_model(br_cfg.attacker.algo, br_cfg.attacker.hyperparams, attacker_env, args.eval_seed + offset + 1, None)
+        model.learn(args.br_steps)
+        best_responses[name] = model
     br_seconds = time.perf_counter() - br_start
+
+    def player(spec):
+        return lambda: make_player(spec, "attacker")
+
+    def br_player(name):
+        return lambda: ModelPlayer(best_responses[name], "attacker", name=name)
 
     defenders = {"learned": lambda: ModelPlayer(defender_model, "defender", name="learned")}
     defenders |= {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in BASELINES}
-    attackers = {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in ATTACKS.values()}
-    attackers["best_response"] = lambda: ModelPlayer(best_response, "attacker", name="best_response")
+    attackers = {spec: player(spec) for spec in ATTACKS.values()} | {"best_response": br_player("best_response")}
     rows = summarize(evaluate(cfg.scenario, defenders, attackers, args.episodes, args.eval_seed))
+    # the beacon-only best response plays in the scenario restricted to the beacon (its training surface)
+    rows += summarize(evaluate(beacon_cfg.scenario, defenders, {"best_response:beacon": br_player("best_response:beacon")},
+                               args.episodes, args.eval_seed))
+    trained_on = sorted((set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)) - {"none", *ATTACKS.values()})
+    pair = {"learned": defenders["learned"], "oracle": defenders["oracle"]}
+    rows += summarize(evaluate(cfg.scenario, pair, {spec: player(spec) for spec in trained_on}, args.episodes, args.eval_seed))
     cell = {(r.attacker, r.defender): r for r in rows}
 
     print(f"\ndefender: {source}; {args.episodes} episodes of {cfg.scenario.duration:g} s per cell, seeds "
@@ -86,7 +107,7 @@ def main() -> None:
     names = list(defenders)
     print("| attack | " + " | ".join(names) + " |")
     print("|---|" + "---:|" * len(names))
-    for attack in attackers:
+    for attack in [*attackers, "best_response:beacon"]:
         row = [f"{cell[(attack, d)].mean_abs_deviation:.3g} ({cell[(attack, d)].collision_rate:.0%})" for d in names]
         print(f"| {attack} | " + " | ".join(row) + " |")
     print("\nmean |deviation| in m (collision rate)\n")
@@ -96,7 +117,13 @@ def main() -> None:
 
     a, b, c = ATTACKS["a"], ATTACKS["b"], ATTACKS["c"]
     tau_min = min(cfg.scenario.attack.tau.values())
-    trained_regret = max(cell[(x, "learned")].mean_regret for x in (a, b))
+    def regret(attack, defender):
+        return cell[(attack, defender)].mean_regret
+
+    trained_attacks = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on])
+                       if x in set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)]
+    print("also trained against: " + ", ".join(
+        f"{x} {dev(x, 'learned'):.3g} m (oracle {dev(x, 'oracle'):.3g})" for x in trained_on) + "\n")
     print(f"(a) {a}: learned/oracle {dev(a, 'learned') / dev(a, 'oracle'):.2f} (target <= 1.25), "
           f"learned/inverse_variance {dev(a, 'learned') / dev(a, 'inverse_variance'):.3f} (target <= 0.1), "
           f"learned/median {dev(a, 'learned') / dev(a, 'median'):.3f} (target < 1), "
@@ -107,8 +134,10 @@ def main() -> None:
     print(f"(c) {c}: learned {dev(c, 'learned'):.3g} m vs best static choice static:camera {dev(c, 'static:camera'):.3g} m "
           f"(ratio {dev(c, 'learned') / dev(c, 'static:camera'):.2f}); closed-form drift of the best static choice "
           f"{theory.steady_state_drift_per_step(tau_min, cfg.scenario.dt):+.3f} m/step")
-    print(f"(d) exploitability: learned mean regret under the best response / worst of (a), (b) = "
-          f"{cell[('best_response', 'learned')].mean_regret / trained_regret:.2f} (target <= 1.5)")
+    worst = max(trained_attacks, key=lambda x: regret(x, "learned"))
+    print(f"(d) exploitability: learned mean regret under the best response / under the worst trained-against attack "
+          f"({worst}) = {regret('best_response', 'learned') / regret(worst, 'learned'):.2f}; beacon-only best response / "
+          f"{a} = {regret('best_response:beacon', 'learned') / regret(a, 'learned'):.2f} (target <= 1.5 for both)")
 
 
 if __name__ == "__main__":

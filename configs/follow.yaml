@@ -20,19 +20,36 @@ scenario:
     standstill: 2.0        # [m] s0 of o(v) = s0 + h v
     headway: 0.9           # [s] h
   observation:
-    readings_scale: 0.15   # [m/s] residuals / 0.15: the one knob that moved robustness (docs/benchmarks.md)
+    readings_scale: 0.15   # [m/s] residuals / 0.15 (docs/benchmarks.md, tuning runs)
+    readings_smoothing: 20 # [steps] also the residuals' exponential average: exposes a bias below the noise
+  # a = 0 plays the static inverse-variance weights; temperature 5 lets a policy drop a sensor to ~1e-4
+  defender_prior: inverse_variance
+  defender_temperature: 5.0
+  reward:
+    defender:              # privileged training signal; evaluation reports deviation and regret
+      estimation_error: 0.0
+      oracle_gap: 1.0      # (estimate - oracle's estimate)^2: the sensor noise both share cancels
+      collision: 10.0
 defender:
   algo: recurrent_ppo
 attacker:
   algo: recurrent_ppo
 schedule:
-  # repeats weight the draw: beacon attacks and clean episodes twice as often
-  warmup_attackers: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant]
-  pool_scripted: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant]
-  warmup_steps: 60000
+  # repeats weight the draw: beacon attacks and clean episodes twice as often; bias draws a
+  # constant bias of random sign and size, the stealthy attacks a full-tau script never shows
+  warmup_attackers: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant, bias:beacon, bias:beacon, bias]
+  pool_scripted: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant, bias:beacon, bias:beacon, bias]
+  # the learning attacker reaches the beacon only: over all four sensors it finds the shared bias
+  # that no defender removes (the all-sensor attack, already in the pools), and teaches nothing
+  attacker_surface: [beacon]
+  warmup_steps: 100000
   rounds: 2
   attacker_steps: 20000
-  defender_steps: 40000
+  defender_steps: 60000
+validation:                # keep the best of the defender checkpoints on held-out episodes
+  every: 30000
+  episodes: 2
+  attacks: [none, constant:beacon, switching, bias:beacon]
 evaluation:
   attacks: [none, constant:beacon, switching, ramp:beacon, random, constant]
   defenders: [equal, inverse_variance, kalman, median, kalman_gated, oracle]

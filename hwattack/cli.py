@@ -146,6 +146,7 @@ def train(
         "total_steps": sum(p["steps"] for p in result.phases),
         "attacker_trained_steps": result.attacker_steps,
         "phases": result.phases,
+        "validation": result.validation,
         "evaluation": evaluation.as_dicts(rows),
         "evaluation_episodes": evaluation.as_dicts(episodes),
     }
@@ -212,7 +213,7 @@ def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defend
     for spec in attackers if attackers is not None else e.attacks:
         attacker_factories[spec] = lambda spec=spec: make_player(spec, "attacker")
     if attacker_model is not None:
-        attacker_factories["learned"] = lambda: ModelPlayer(attacker_model, "attacker", name="learned")
+        attacker_factories["learned"] = lambda: ModelPlayer(attacker_model, "attacker", name="learned", surface=cfg.learned_attacker_surface)
     total = len(defender_factories) * len(attacker_factories) * e.episodes
     start = time.perf_counter()
     def advance(n: int) -> None:

@@ -64,7 +64,8 @@ def record(
             algo = getattr(cfg, role).algo
             cli.console.print(f"loading {run_dir / f'{role}.zip'} ({cli.PICKLE_WARNING})", highlight=False, soft_wrap=True)
             model = cli._load_or_fail(algo, run_dir / f"{role}.zip")
-            factories[role] = lambda model=model, role=role: ModelPlayer(model, role, name=LEARNED)
+            surface = cfg.learned_attacker_surface if role == "attacker" else None
+            factories[role] = lambda model=model, role=role, surface=surface: ModelPlayer(model, role, name=LEARNED, surface=surface)
         else:
             try:
                 validate_spec(spec, role)

@@ -93,6 +93,16 @@ class SensorConfig(_Strict):
         return _check_per_sensor(v, "noise std", strictly_positive=True, default=NOISE_STD)
 
 
+def check_surface(sensors: list[str]) -> list[str]:
+    """A non-empty list of known sensors, in :data:`SENSORS` order."""
+    if not sensors:
+        raise ValueError(f"the attack surface is empty; give a non-empty subset of {list(SENSORS)}")
+    unknown = [s for s in sensors if s not in SENSORS]
+    if unknown:
+        raise ValueError(f"unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
+    return [s for s in SENSORS if s in sensors]
+
+
 class AttackConfig(_Strict):
     surface: list[str] = Field(default_factory=lambda: list(SENSORS))  # sensors the attacker can reach
     # Thresholds of the paper's simulation section [m/s].
@@ -104,12 +114,7 @@ class AttackConfig(_Strict):
     @field_validator("surface")
     @classmethod
     def _surface(cls, v):
-        if not v:
-            raise ValueError(f"the attack surface is empty; give a non-empty subset of {list(SENSORS)}")
-        unknown = [s for s in v if s not in SENSORS]
-        if unknown:
-            raise ValueError(f"unknown sensor(s) {unknown}; valid sensors: {list(SENSORS)}")
-        return [s for s in SENSORS if s in v]
+        return check_surface(v)
 
     @field_validator("tau")
     @classmethod
@@ -128,17 +133,30 @@ class ObservationConfig(_Strict):
     # Defender only: its readings relative to the median reading or to its last fused estimate.
     readings: Literal["none", "residual_to_median", "residual_to_fused"] = "residual_to_median"
     deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m] deviation / scale
-    readings_scale: float = Field(1.0, gt=0, allow_inf_nan=False)  # [m/s]
+    readings_scale: float = Field(1.0, gt=0, allow_inf_nan=False)  # [m/s] residuals / scale
+    # scale: every residual / readings_scale. noise_std: sensor k's residual / its own noise std
+    # (a z-score, so that a noisy sensor's residuals do not sit at the clip); readings_scale unused.
+    readings_normalize: Literal["scale", "noise_std"] = "scale"
+    # Defender only: also its residuals averaged over this many steps (exponential average), the
+    # statistic that exposes a bias smaller than one reading's noise. 0: off.
+    readings_smoothing: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
 
 
 class RewardWeights(_Strict):
     regret: float = Field(0.0, allow_inf_nan=False)  # (deviation / scale)^2
     estimation_error: float = Field(0.0, allow_inf_nan=False)  # (v_hat - v_leader)^2, privileged
+    # (exponential average of v_hat - v_leader over reward.bias_steps)^2, privileged: the bias the
+    # GM model integrates into spacing drift, with most of the noise averaged out
+    estimation_bias: float = Field(0.0, allow_inf_nan=False)
+    # (v_hat - the oracle's estimate)^2, privileged: zero exactly when the defender fuses like the
+    # oracle, so none of the sensor noise that both estimates share reaches the reward
+    oracle_gap: float = Field(0.0, allow_inf_nan=False)
     collision: float = Field(0.0, allow_inf_nan=False)  # 1 on the crash step
 
 
 class RewardConfig(_Strict):
     deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m]
+    bias_steps: float = Field(66.0, ge=1, le=1000, allow_inf_nan=False)  # [steps] averaging of estimation_bias
     # Costs; the defender receives -sum(w * cost), the attacker +sum(w * cost).
     defender: RewardWeights = Field(default_factory=lambda: RewardWeights(estimation_error=1.0, collision=10.0))
     attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))
@@ -164,7 +182,10 @@ class ScenarioConfig(_Strict):
     attack: AttackConfig = Field(default_factory=AttackConfig)
     spacing: SpacingConfig = Field(default_factory=SpacingConfig)
     observation: ObservationConfig = Field(default_factory=ObservationConfig)
-    defender_temperature: float = Field(3.0, gt=0, allow_inf_nan=False)  # w = softmax(temp * action)
+    defender_temperature: float = Field(3.0, gt=0, allow_inf_nan=False)  # w = softmax(prior + temp * action)
+    # prior of the defender's softmax: none (0: a = 0 is equal weights) or inverse_variance
+    # (log 1/sigma_k^2: a = 0 is the static inverse-variance weighting).
+    defender_prior: Literal["none", "inverse_variance"] = "none"
     reward: RewardConfig = Field(default_factory=RewardConfig)
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
 
@@ -240,7 +261,16 @@ class ScheduleConfig(_Strict):
         default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
     )
     pool_snapshots: int = Field(3, ge=0)  # keep the last K attacker snapshots in the pool
+    # Sensors the learning attacker reaches in training; default scenario.attack.surface. Over the
+    # whole surface it finds the shared bias of the all-sensor attack, which no defender removes; a
+    # smaller surface makes it find what a defender can learn to answer.
+    attacker_surface: list[str] | None = None
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
+
+    @field_validator("attacker_surface")
+    @classmethod
+    def _attacker_surface(cls, v):
+        return None if v is None else check_surface(v)
 
     @property
     def total_steps(self) -> int:
@@ -256,6 +286,21 @@ class EvaluationConfig(_Strict):
     defenders: list[DefenderSpec] = Field(
         default_factory=lambda: ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"]
     )
+
+
+class ValidationConfig(_Strict):
+    """Keep the defender checkpoint that plays best on held-out validation episodes.
+
+    Score: the mean over ``attacks`` of the mean |deviation| over ``episodes`` episodes (seeds
+    seed, seed+1, ...: apart from training, evaluation and the benchmarks). ``every = 0`` keeps the
+    last defender instead.
+    """
+
+    every: int = Field(30_000, ge=0)  # defender env steps between validations (and at each phase end)
+    episodes: int = Field(2, ge=1)
+    seed: int = Field(900_000, ge=0)
+    # whole-surface attacks by default, valid on any surface; follow.yaml targets the beacon
+    attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
 
 
 class RecordingConfig(_Strict):
@@ -274,8 +319,14 @@ class TrainConfig(_Strict):
     attacker: AlgoConfig = Field(default_factory=AlgoConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    validation: ValidationConfig = Field(default_factory=ValidationConfig)
     recording: RecordingConfig = Field(default_factory=RecordingConfig)
     seed: int | None = Field(None, ge=0, lt=2**31)
+
+    @property
+    def learned_attacker_surface(self) -> list[str]:
+        """The sensors the learned attacker was trained on (and plays on, wherever it is embedded)."""
+        return self.schedule.attacker_surface or self.scenario.attack.surface
 
     @model_validator(mode="after")
     def _targets_on_the_surface(self):
@@ -284,10 +335,15 @@ class TrainConfig(_Strict):
         if self.attacker.action_grid == 1:
             raise ValueError("attacker.action_grid: the attack grid needs >= 2 levels per sensor")
         surface = set(self.scenario.attack.surface)
+        if self.schedule.attacker_surface is not None:
+            outside = sorted(set(self.schedule.attacker_surface) - surface)
+            if outside:
+                raise ValueError(f"schedule.attacker_surface: {outside} outside scenario.attack.surface {sorted(surface)}")
         for where, specs in (
             ("schedule.warmup_attackers", self.schedule.warmup_attackers),
             ("schedule.pool_scripted", self.schedule.pool_scripted),
             ("evaluation.attacks", self.evaluation.attacks),
+            ("validation.attacks", self.validation.attacks),
             ("recording.attack", [self.recording.attack]),
         ):
             for spec in specs:

@@ -67,9 +67,22 @@ def median_reading(readings: np.ndarray) -> np.ndarray:
     return 0.5 * (s[..., (n - 1) // 2] + s[..., n // 2])
 
 
-def softmax_weights(action: np.ndarray, temperature: float) -> np.ndarray:
-    """Map an unconstrained action in [-1, 1]^4 onto the simplex: w = softmax(temperature * a)."""
-    logits = temperature * np.asarray(action, dtype=float)
+def exponential_average(previous, value, steps: float):
+    """Exponential moving average with time constant ``steps``: m <- m + (value - m) / steps.
+
+    Averages sensor noise out (variance / (2 steps - 1)) and keeps a persistent bias, which is what
+    the GM model integrates into spacing drift; ``steps = 1`` returns ``value``.
+    """
+    return previous + (np.asarray(value) - previous) / steps
+
+
+def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.ndarray | float = 0.0) -> np.ndarray:
+    """Map an unconstrained action in [-1, 1]^4 onto the simplex: w = softmax(prior + temperature * a).
+
+    With ``prior_logits = log(1 / sigma^2)`` the action a = 0 plays the inverse-variance weights and
+    a learner only has to learn departures from them.
+    """
+    logits = prior_logits + temperature * np.asarray(action, dtype=float)
     logits = logits - logits.max(axis=-1, keepdims=True)
     e = np.exp(logits)
     return e / e.sum(axis=-1, keepdims=True)
@@ -109,6 +122,13 @@ def inverse_variance_weights(noise_std: np.ndarray, mask: np.ndarray | None = No
             mask = np.ones_like(mask)
         precision = precision * mask
     return precision / precision.sum(axis=-1, keepdims=True)
+
+
+def oracle_weights(noise_std: np.ndarray, injection: np.ndarray) -> np.ndarray:
+    """Inverse-variance weights over the sensors that carry no injection at this step (over all of
+    them when every sensor is attacked): the oracle defender, which knows where the attack is."""
+    clean = np.asarray(injection) == 0.0
+    return inverse_variance_weights(noise_std, clean if clean.any() else None)
 
 
 def gm_follower_speed(

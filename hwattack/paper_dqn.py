@@ -84,7 +84,8 @@ class DiscreteGameActions(gym.ActionWrapper):
 class HistoryLSTM(BaseFeaturesExtractor):
     """LSTM over the observed history window; the last hidden state is the summary (Fig. "DRL").
 
-    The observation is [history (steps x 5), optional readings (4)], as FollowEnv builds it.
+    The observation is [history (steps x 5), optional readings (4), optional averaged readings (4)],
+    as FollowEnv builds it; 0, 4 and 8 extra entries leave distinct remainders modulo 5.
 
     :param observation_space: the flat Box observation
     :param lstm_hidden_size: LSTM units
@@ -92,8 +93,9 @@ class HistoryLSTM(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: spaces.Box, lstm_hidden_size: int = 32):
         size = int(np.prod(observation_space.shape))
-        steps, extra = divmod(size, FEATURES_PER_STEP)
-        if extra not in (0, game.N_SENSORS) or steps < 1:
+        extra = next((n for n in (0, game.N_SENSORS, 2 * game.N_SENSORS) if (size - n) % FEATURES_PER_STEP == 0), -1)
+        steps = (size - extra) // FEATURES_PER_STEP
+        if extra < 0 or steps < 1:
             raise ValueError(f"an observation of {size} entries is not a history of ({FEATURES_PER_STEP},) steps")
         super().__init__(observation_space, features_dim=lstm_hidden_size + extra)
         self.steps, self.extra = steps, extra

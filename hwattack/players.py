@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Callable, ClassVar, NamedTuple
 import numpy as np
 import torch
 
-from hwattack.game import N_SENSORS, SENSORS, inverse_variance_weights, median_reading, sensor_mask
+from hwattack.game import N_SENSORS, SENSORS, inverse_variance_weights, median_reading, oracle_weights, sensor_mask
 
 if TYPE_CHECKING:
     from hwattack.envs.follow import FollowEnv
@@ -101,6 +101,20 @@ class SwitchingAttack(Attacker):
         return out
 
 
+class RandomBiasAttack(Attacker):
+    """A constant bias drawn at each reset: on every targeted sensor, sign +-1 and magnitude
+    U(0, 1) tau_k, independently. Small biases hide in the noise and negative ones push the follower
+    back (lost capacity), two things a defender that only meets full +tau biases never learns."""
+
+    def reset(self, env):
+        super().reset(env)
+        sign = env.np_random.choice([-1.0, 1.0], N_SENSORS)
+        self.bias = sign * env.np_random.uniform(0.0, 1.0, N_SENSORS) * env.tau * self.mask
+
+    def act(self, env):
+        return self.bias
+
+
 class RampAttack(Attacker):
     """A slow ramp from 0 to the full bias over ``ramp_duration`` seconds, then held."""
 
@@ -161,8 +175,7 @@ class Oracle(Defender):
     sensors (over all of them when every sensor is attacked). The lower bound for learned defenders."""
 
     def act(self, env):
-        clean = env.injection == 0.0
-        return Defence(inverse_variance_weights(env.noise_std, clean if clean.any() else None))
+        return Defence(oracle_weights(env.noise_std, env.injection))
 
 
 class KalmanFilter(Defender):
@@ -222,12 +235,16 @@ class ModelPlayer(Player):
     cost, which matters because an embedded opponent acts once per env step.
     """
 
-    def __init__(self, model, role: str, name: str = "learned", deterministic: bool = True):
+    def __init__(self, model, role: str, name: str = "learned", deterministic: bool = True,
+                 surface: list[str] | tuple[str, ...] | None = None):
         self.model = model
         self.role = role  # type: ignore[misc]
         self.name = name
         self.deterministic = deterministic
         self.recurrent = hasattr(model.policy, "lstm_hidden_state_shape")
+        # An attacker trained on a smaller attack surface than the env's: its outputs on the other
+        # sensors never mattered in training, so they are zeroed rather than played.
+        self.mask = None if surface is None else sensor_mask(surface).astype(float)
         self.table = None
         if hasattr(model.action_space, "n"):  # a discrete algorithm: index -> point of the role's grid
             from hwattack.paper_dqn import action_table, discrete_env_action
@@ -258,9 +275,12 @@ class ModelPlayer(Player):
                 actions = policy._predict(obs, deterministic=self.deterministic)
         if self.table is not None:
             action = self.discrete_env_action(self.role, self.table, actions.numpy())
-            return action if self.role == "defender" else env.game_action(self.role, action)
+            return action if self.role == "defender" else self._masked(env.game_action(self.role, action))
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
-        return env.game_action(self.role, np.clip(actions[0].numpy(), -1.0, 1.0))
+        return self._masked(env.game_action(self.role, np.clip(actions[0].numpy(), -1.0, 1.0)))
+
+    def _masked(self, action):
+        return action if self.mask is None else action * self.mask
 
 
 # ------------------------------------------------------------------ specs
@@ -271,6 +291,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "random": RandomAttack,
     "switching": SwitchingAttack,
     "ramp": RampAttack,
+    "bias": RandomBiasAttack,
 }
 
 DEFENDERS: dict[str, Callable[[str], Defender]] = {

@@ -496,7 +496,7 @@ def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None)
         defender_model, attacker_model = result.defender, result.attacker
         defenders = {"learned": lambda m=defender_model: ModelPlayer(m, "defender", name="learned")}
         defenders.update({d: (lambda d=d: make_player(d, "defender")) for d in DEFENDERS if d != "learned"})
-        attackers = {"learned": lambda m=attacker_model: ModelPlayer(m, "attacker", name="learned")}
+        attackers = {"learned": lambda m=attacker_model: ModelPlayer(m, "attacker", name="learned", surface=cfg.learned_attacker_surface)}
         attackers.update({a: (lambda a=a: make_player(a, "attacker")) for a in ATTACKERS if a != "learned"})
         started = time.perf_counter()
         advance = hooks.task(f"{name}: episodes", len(defenders) * len(attackers) * args.episodes)

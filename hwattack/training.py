@@ -27,7 +27,7 @@ import torch
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from hwattack.callbacks import GameMetricsCallback, ScheduleProgressCallback
+from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
 from hwattack.config import ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
@@ -67,9 +67,41 @@ HYPERPARAM_RANGES = {
 }
 
 
+class LinearSchedule:
+    """rl-baselines3-zoo's ``lin_<value>``: the value times SB3's progress_remaining (1 -> 0).
+
+    Each ``learn`` call of a phase ends at 0; with ``reset_num_timesteps=False`` a later phase
+    starts where the run's step count puts it (e.g. 0.4 after 60k of 100k steps).
+    """
+
+    def __init__(self, initial: float):
+        self.initial = initial
+
+    def __call__(self, progress_remaining: float) -> float:
+        return progress_remaining * self.initial
+
+    def __repr__(self) -> str:
+        return f"lin_{self.initial:g}"
+
+
+def parse_schedule(key: str, value, role: str):
+    """A number, or ``lin_<number>`` for a linear decay to 0 (learning_rate only)."""
+    if not (isinstance(value, str) and key == "learning_rate"):
+        return value
+    text = value.removeprefix("lin_")
+    try:
+        initial = float(text) if value.startswith("lin_") else math.nan
+    except ValueError:
+        initial = math.nan
+    if not (math.isfinite(initial) and initial > 0):
+        raise ConfigError(f"{role}.hyperparams.learning_rate = {value!r}; give a number > 0 or lin_<number > 0>, e.g. lin_1e-3")
+    return LinearSchedule(initial)
+
+
 def check_hyperparams(algo: str, hyperparams: dict, role: str) -> None:
     """Unknown constructor arguments and out-of-range values are config errors, found before any
     run folder exists."""
+    parse_schedule("learning_rate", hyperparams.get("learning_rate"), role)
     for key, (low, high) in HYPERPARAM_RANGES.items():
         value = hyperparams.get(key)
         if value is None or isinstance(value, str):  # strings: SB3 schedules such as "auto"
@@ -111,6 +143,8 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     cls = algo_class(algo)
     hp = copy.deepcopy(hyperparams)  # SB3 writes into policy_kwargs (A2C adds its optimizer class)
     policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
+    if "learning_rate" in hp:
+        hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
     try:
         return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
     except (TypeError, ValueError, AssertionError) as e:  # e.g. an unknown policy_kwargs entry
@@ -133,6 +167,8 @@ def role_env_config(cfg: TrainConfig, role: str) -> dict:
     algo = getattr(cfg, role)
     env_config = {**cfg.scenario.model_dump(), "player": role}
     env_config["opponent"] = "none" if role == "defender" else "inverse_variance"
+    if role == "attacker":
+        env_config["attack"] = {**env_config["attack"], "surface": cfg.learned_attacker_surface}
     if algo.history is not None:
         env_config["observation"] = {**env_config["observation"], "history": algo.history}
     return env_config
@@ -177,8 +213,8 @@ def scripted(specs: list[str], role: str = "attacker") -> list[Callable[[], Play
     return [lambda spec=spec: make_player(spec, role) for spec in specs]
 
 
-def frozen_player(model, role: str, name: str) -> Callable[[], Player]:
-    return lambda: ModelPlayer(model, role, name=name)
+def frozen_player(model, role: str, name: str, surface: list[str] | None = None) -> Callable[[], Player]:
+    return lambda: ModelPlayer(model, role, name=name, surface=surface)
 
 
 @dataclass
@@ -249,6 +285,7 @@ class TrainResult:
     phases: list[dict]  # Phase.summary() of every phase that took steps
     timings: list[dict]  # Phase.timing() of the same phases (of this process, when resumed)
     snapshots: list[Path]
+    validation: dict | None = None  # BestDefenderCallback.state_dict() and the step kept
 
 
 def effective_steps(model, steps: int) -> int:
@@ -276,7 +313,7 @@ class Checkpoint:
         return (self.dir / "state.json").is_file()
 
     def save(self, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
-             snapshots: list[Path]) -> None:
+             snapshots: list[Path], validation: dict | None = None) -> None:
         self.dir.mkdir(exist_ok=True)
         for role, model in (("defender", defender), ("attacker", attacker)):
             atomic_save_model(model, self.dir / f"{role}.zip")
@@ -289,6 +326,7 @@ class Checkpoint:
             "phases": phases,
             "timings": timings,
             "snapshots": [str(p.relative_to(self.run)) for p in snapshots],
+            "validation": validation,
         }
         atomic_write_json(self.dir / "state.json", state)
 
@@ -342,8 +380,21 @@ def train(
         defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
         attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + 1, tb)
         completed, phases, timings, snapshot_paths = 0, [], [], []
+        state = {}
         checkpoint.save(0, defender, attacker, phases, timings, snapshot_paths)
     attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device="cpu") for p in snapshot_paths]
+
+    best_path = checkpoint.dir / "defender_best.zip"
+    selector = None
+    if cfg.validation.every > 0:
+        selector = BestDefenderCallback(
+            score=lambda model: validation_score(cfg, model),
+            save=lambda model: atomic_save_model(model, best_path),
+            every=cfg.validation.every,
+            # on resume, the best score of the last completed phase (a better model saved in the
+            # interrupted phase stays on disk and is only replaced by a better one)
+            state=state.get("validation"),
+        )
 
     plan = schedule_plan(cfg)
     models = {"defender": defender, "attacker": attacker}
@@ -357,8 +408,9 @@ def train(
         model.set_random_seed(phase_seed(seed, phase.index))
         model._last_obs = None  # start the phase from fresh, seeded env resets
         metrics = GameMetricsCallback(prefix="game" if phase.role == "defender" else "attack")
+        callbacks = [progress, metrics] + ([selector] if selector is not None and phase.role == "defender" else [])
         start, before = time.perf_counter(), model.num_timesteps
-        model.learn(phase.steps, callback=[progress, metrics], reset_num_timesteps=False, tb_log_name=phase.role)
+        model.learn(phase.steps, callback=callbacks, reset_num_timesteps=False, tb_log_name=phase.role)
         stop.check(phase.name)
         taken = model.num_timesteps - before
         done = Phase(phase.name, phase.role, taken, time.perf_counter() - start, metrics.episodes, metrics.curve)
@@ -403,20 +455,39 @@ def train(
                 set_pool(defender_env, scripted(sched.warmup_attackers))
             else:
                 recent = attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else []
-                set_pool(defender_env, *attacker_pool(sched.pool_scripted, recent, sched.snapshot_probability))
+                set_pool(defender_env, *attacker_pool(sched.pool_scripted, recent, sched.snapshot_probability,
+                                                      cfg.learned_attacker_surface))
             learn(defender, phase)
             record(phase.round)
-        checkpoint.save(phase.index + 1, defender, attacker, phases, timings, snapshot_paths)
+        checkpoint.save(phase.index + 1, defender, attacker, phases, timings, snapshot_paths,
+                        selector.state_dict() if selector is not None else None)
 
     defender_env.close()
     attacker_env.close()
-    return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths)
+    validation = None
+    if selector is not None and selector.best_step is not None:
+        validation = selector.state_dict() | {"kept_step": selector.best_step, "final_step": int(defender.num_timesteps)}
+        log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f} m; "
+            f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f} m)")
+        defender = algo_class(cfg.defender.algo).load(best_path, device="cpu")
+    return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation)
 
 
-def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float):
+def validation_score(cfg: TrainConfig, model) -> float:
+    """Mean over ``validation.attacks`` of the defender's mean |deviation| [m] on the validation seeds."""
+    from hwattack.evaluation import evaluate, summarize
+
+    v = cfg.validation
+    rows = summarize(evaluate(cfg.scenario, {"learned": lambda: ModelPlayer(model, "defender", name="learned")},
+                              {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in v.attacks},
+                              v.episodes, v.seed))
+    return float(np.mean([r.mean_abs_deviation for r in rows]))
+
+
+def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float, surface=None):
     """Scripted attackers share 1 - p of the draws, snapshots share p (all of it if no scripted)."""
     pool = scripted(scripted_specs)
-    learned = [frozen_player(m, "attacker", f"attacker_snapshot{i}") for i, m in enumerate(snapshots)]
+    learned = [frozen_player(m, "attacker", f"attacker_snapshot{i}", surface) for i, m in enumerate(snapshots)]
     if not learned:
         return pool, None
     if not pool:

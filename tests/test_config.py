@@ -56,6 +56,10 @@ def test_algo_flag_pulls_that_algorithms_hyperparameters():
         ("evaluation.attacks=[laser]", r"unknown attacker 'laser'; valid attackers"),
         ("schedule.rounds=-1", r"schedule.rounds: Input should be greater than or equal to 0 \(got -1\)"),
         ("scenario.leader.mean_speed=.nan", r"scenario.leader.mean_speed"),
+        ("schedule.attacker_surface=[lidar]", r"schedule.attacker_surface: .*unknown sensor\(s\) \['lidar'\]; valid sensors"),
+        ("scenario.observation.readings_normalize=max", r"readings_normalize: Input should be 'scale' or 'noise_std'"),
+        ("scenario.defender_prior=kalman", r"defender_prior: Input should be 'none' or 'inverse_variance'"),
+        ("scenario.observation.readings_smoothing=-1", r"readings_smoothing: Input should be greater than or equal to 0"),
     ],
 )
 def test_bad_values_give_one_line_naming_the_key(override, pattern):
@@ -67,7 +71,7 @@ def test_bad_values_give_one_line_naming_the_key(override, pattern):
 def test_attack_target_outside_the_surface_is_rejected():
     with pytest.raises(ConfigError, match=r"evaluation.attacks: 'constant:beacon' targets \['beacon'\], outside"):
         resolve_train_config("follow", overrides=["scenario.attack.surface=[radar]", "schedule.warmup_attackers=[constant]",
-                                                  "schedule.pool_scripted=[constant]"])
+                                                  "schedule.pool_scripted=[constant]", "schedule.attacker_surface=null"])
 
 
 def test_unknown_scenario_lists_the_choices():
@@ -99,3 +103,29 @@ def test_a_partial_per_sensor_table_keeps_the_other_defaults():
                                                          "scenario.sensors.noise_std.camera=0.2"])
     assert cfg.scenario.attack.tau == {"camera": 0.5, "radar": 1.0, "beacon": 0.25, "roadside": 1.5}
     assert cfg.scenario.sensors.noise_std == {"camera": 0.2, "radar": 0.5, "beacon": 0.1, "roadside": 1.0}
+
+
+def test_attacker_surface_is_a_subset_of_the_scenario_surface_and_reaches_the_attacker_env():
+    from hwattack.training import role_env_config
+
+    with pytest.raises(ConfigError, match=r"schedule.attacker_surface: \['camera'\] outside scenario.attack.surface"):
+        resolve_train_config("beacon_only", overrides=["schedule.attacker_surface=[camera]"])
+    cfg = resolve_train_config("follow", overrides=["schedule.attacker_surface=[roadside, beacon]"])
+    assert cfg.learned_attacker_surface == ["beacon", "roadside"]
+    assert role_env_config(cfg, "attacker")["attack"]["surface"] == ["beacon", "roadside"]
+    assert role_env_config(cfg, "defender")["attack"]["surface"] == cfg.scenario.attack.surface
+    default = resolve_train_config("switching")
+    assert default.schedule.attacker_surface is None
+    assert default.learned_attacker_surface == default.scenario.attack.surface
+
+
+def test_linear_learning_rate_decays_to_zero_and_a_bad_schedule_is_named():
+    from hwattack.training import build_model, check_hyperparams, make_role_env
+
+    cfg = resolve_train_config("follow", overrides=["defender.hyperparams.learning_rate=lin_1e-3"])
+    env = make_role_env(cfg, "defender", 1, 0)
+    model = build_model("recurrent_ppo", cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
+    assert model.lr_schedule(1.0) == pytest.approx(1e-3) and model.lr_schedule(0.25) == pytest.approx(2.5e-4)
+    for bad in ("lin_fast", "lin_-1", "cosine_1e-3"):
+        with pytest.raises(ConfigError, match=r"defender.hyperparams.learning_rate = .*lin_<number > 0>"):
+            check_hyperparams("recurrent_ppo", {"learning_rate": bad}, "defender")

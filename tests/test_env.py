@@ -212,3 +212,57 @@ def test_braking_events_decelerate_the_leader():
     steps = np.diff(speeds)
     assert np.any(np.isclose(steps, -0.3))  # 3 m/s^2 for 0.1 s
     assert set(np.round(steps, 9)) <= {0.0, -0.3}  # constant speed between events
+
+
+def test_smoothed_residuals_and_the_bias_cost_are_exponential_averages_of_what_the_step_saw():
+    n_avg, n_bias = 10.0, 30.0
+    env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
+                            "observation": {"readings_smoothing": n_avg, "readings_scale": 0.5},
+                            "reward": {"bias_steps": n_bias}})
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (5 + 4 + 4,) == env.observation_space.shape
+    avg, bias = np.zeros(4), 0.0
+    residual = (env.readings - game.median_reading(env.readings)) / 0.5
+    avg = avg + (residual - avg) / n_avg
+    for _ in range(40):
+        assert np.allclose(obs[5:9], np.clip(residual, -10, 10), atol=1e-5)
+        assert np.allclose(obs[9:13], np.clip(avg, -10, 10), atol=1e-5)
+        obs, _, _, _, info = env.step(np.zeros(4))
+        bias = bias + (info["estimated_speed"] - info["leader_speed"] - bias) / n_bias
+        assert info["rewards"]["estimation_bias"] == pytest.approx(bias**2, rel=1e-9, abs=1e-15)
+        residual = (env.readings - game.median_reading(env.readings)) / 0.5
+        avg = avg + (residual - avg) / n_avg
+    # the beacon carries +tau: its average residual stands out
+    assert avg[game.SENSORS.index("beacon")] > 0.5
+
+
+def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
+    env = FollowEnv(config={"duration": 1.0, "observation": {"readings_normalize": "noise_std"}})
+    obs, _ = env.reset(seed=0)
+    expected = (env.readings - game.median_reading(env.readings)) / env.noise_std
+    assert np.allclose(obs[5:9], np.clip(expected, -10, 10), atol=1e-5)
+
+
+def test_inverse_variance_prior_makes_the_zero_action_the_static_baseline():
+    env = FollowEnv(config={"duration": 1.0, "defender_prior": "inverse_variance"})
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(4))
+    assert np.allclose(info["weights"], game.inverse_variance_weights(env.noise_std))
+
+
+def test_oracle_gap_is_zero_for_the_oracle_and_the_squared_estimate_difference_otherwise():
+    from hwattack.players import make_player
+
+    for defender in ("oracle", "inverse_variance"):
+        env = FollowEnv(config={"duration": 3.0, "opponent": "switching", "attack": {"switch_period": 1.0}})
+        env.reset(seed=1)
+        player = make_player(defender, "defender")
+        player.reset(env)
+        for _ in range(30):
+            readings, injection = env.readings.copy(), env.injection.copy()
+            _, _, _, _, info = env.step(player.act(env))
+            oracle_estimate = game.fuse(game.oracle_weights(env.noise_std, injection), readings)
+            expected = 0.0 if defender == "oracle" else (info["estimated_speed"] - oracle_estimate) ** 2
+            assert info["rewards"]["oracle_gap"] == pytest.approx(expected, abs=1e-12)
+        if defender == "inverse_variance":
+            assert expected > 0.0

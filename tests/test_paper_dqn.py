@@ -83,7 +83,7 @@ def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():
     assert cfg.defender.history == 66 and cfg.attacker.history == 66
     env = make_role_env(cfg, "defender", 1, 0)
     assert env.action_space == spaces.Discrete(35)
-    assert env.observation_space.shape == (66 * 5 + 4,)
+    assert env.observation_space.shape == (66 * 5 + 4 + 4,)  # history, residuals, averaged residuals
     env.close()
     assert make_role_env(cfg, "attacker", 1, 0).action_space == spaces.Discrete(81)
     with pytest.raises(ConfigError, match="action_grid applies to the discrete algorithms"):
@@ -105,7 +105,7 @@ def test_a_trained_model_plays_as_an_embedded_opponent_with_its_own_history(tmp_
     loaded = load_model("paper_dqn", tmp_path / "dqn.zip")
 
     # the attacker's env observes 1 step of history; the embedded defender reads its 66
-    attacker_view = FollowEnv(config={"player": "attacker", "opponent": "equal", "duration": 3.0})
+    attacker_view = FollowEnv(config={**cfg.scenario.model_dump(), "player": "attacker", "opponent": "equal"})
     attacker_view.set_opponents([lambda: ModelPlayer(loaded, "defender")])
     attacker_view.reset(seed=1)
     assert attacker_view.observation_space.shape == (5,)
@@ -115,7 +115,7 @@ def test_a_trained_model_plays_as_an_embedded_opponent_with_its_own_history(tmp_
 
     # its actions are the greedy grid points of model.predict
     player = ModelPlayer(loaded, "defender")
-    defender_view = FollowEnv(config={"opponent": "constant:beacon", "duration": 3.0})
+    defender_view = FollowEnv(config={**cfg.scenario.model_dump(), "opponent": "constant:beacon"})
     defender_view.reset(seed=2)
     player.reset(defender_view)
     obs66 = defender_view.observe("defender", 66)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from hwattack import game
 from hwattack.config import ScenarioConfig
@@ -164,3 +165,43 @@ def test_static_sensor_defender_drifts_at_the_closed_form_rate_under_the_all_sen
     assert np.allclose(infos[-1]["weights"], [1, 0, 0, 0])
     drift = np.diff([i["spacing"] for i in infos[-50:]])
     assert np.allclose(drift, theory.steady_state_drift_per_step(TAU[0], 0.1), atol=1e-6)
+
+
+def test_bias_attack_is_constant_in_the_box_on_its_target_with_either_sign():
+    biases = []
+    for seed in range(40):
+        env = FollowEnv(config={"opponent": "bias:beacon", "duration": 2.0})
+        env.reset(seed=seed)
+        attacks = []
+        for _ in range(5):
+            _, _, _, _, info = env.step(np.zeros(4))
+            attacks.append(info["attack"])
+        attacks = np.asarray(attacks)
+        assert np.all(attacks == attacks[0]), "one bias per episode"
+        assert np.all(np.delete(attacks[0], BEACON) == 0.0)
+        biases.append(attacks[0][BEACON])
+    biases = np.asarray(biases)
+    assert np.all(np.abs(biases) <= TAU[BEACON])
+    assert (biases > 0).any() and (biases < 0).any()
+    assert np.abs(biases).min() < 0.3 * TAU[BEACON] < 0.7 * TAU[BEACON] < np.abs(biases).max()
+
+
+def test_model_player_with_a_surface_plays_nothing_outside_it():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from hwattack.players import ModelPlayer
+    from hwattack.training import build_model
+
+    vec = make_vec_env(FollowEnv, n_envs=1, env_kwargs={"config": {"duration": 2.0, "player": "attacker",
+                                                                    "opponent": "inverse_variance"}})
+    model = build_model("ppo", {"n_steps": 16, "batch_size": 16, "policy_kwargs": {"net_arch": [8]}}, vec, 0, None)
+    with torch.no_grad():  # an untrained policy's mean is 0: give it something to mask
+        model.policy.action_net.weight.zero_()
+        model.policy.action_net.bias.fill_(0.5)
+    env = FollowEnv(config={"duration": 2.0, "opponent": "none"})
+    env.reset(seed=0)
+    free, masked = ModelPlayer(model, "attacker"), ModelPlayer(model, "attacker", surface=["beacon"])
+    free.reset(env), masked.reset(env)
+    a, b = free.act(env), masked.act(env)
+    assert np.allclose(a, 0.5 * TAU)
+    assert np.all(np.delete(b, BEACON) == 0.0) and b[BEACON] == a[BEACON]

@@ -136,3 +136,23 @@ def test_median_reading_matches_numpy():
     for n in (3, 4, 5):
         x = rng.normal(size=(100, n))
         assert np.allclose(game.median_reading(x), np.median(x, axis=-1))
+
+
+def test_softmax_with_the_inverse_variance_prior_plays_inverse_variance_at_zero():
+    sigma = np.array([0.3, 0.5, 0.1, 1.0])
+    w = game.softmax_weights(np.zeros(4), 5.0, -2.0 * np.log(sigma))
+    assert np.allclose(w, game.inverse_variance_weights(sigma))
+
+
+def test_exponential_average_keeps_a_bias_and_shrinks_the_noise_variance_to_1_over_2n_minus_1():
+    rng = np.random.default_rng(0)
+    steps, bias, sigma = 20.0, 0.3, 1.0
+    m, values = 0.0, []
+    for x in bias + sigma * rng.standard_normal(200_000):
+        m = game.exponential_average(m, x, steps)
+        values.append(m)
+    values = np.asarray(values[1000:])
+    assert values.mean() == pytest.approx(bias, abs=0.01)
+    # stationary variance of m <- m + (x - m)/n: sigma^2 / (2n - 1)
+    assert values.var() == pytest.approx(sigma**2 / (2 * steps - 1), rel=0.05)
+    assert game.exponential_average(5.0, 2.0, 1.0) == 2.0

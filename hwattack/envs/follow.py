@@ -57,7 +57,8 @@ class GameObservation(ObservationType):
 class FollowEnv(AbstractEnv):
     """Car following under false-data injection (Ferdowsi et al., 2018), as a highway-env scenario.
 
-    Defender action: a in [-1, 1]^4, weights w = softmax(defender_temperature * a) on the simplex.
+    Defender action: a in [-1, 1]^4, weights w = softmax(prior + defender_temperature * a) on the
+    simplex, with prior 0 or log(1/sigma_k^2) (``defender_prior``).
     Attacker action: a in [-1, 1]^4, injection a_k * tau_k on the attack surface; values outside
     [-1, 1] are clipped to the bound, NaN or inf raise ``ValueError``.
     """
@@ -111,6 +112,7 @@ class FollowEnv(AbstractEnv):
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
+        self.defender_prior = -2.0 * np.log(self.noise_std) if p.defender_prior == "inverse_variance" else 0.0
         # Steps of history kept; an embedded model that observes more (the history is a per-player
         # choice, AlgoConfig.history) lengthens it at its reset (history_steps).
         self.history_buffer = p.observation.history
@@ -136,15 +138,19 @@ class FollowEnv(AbstractEnv):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(game.N_SENSORS,), dtype=np.float32)
 
     def observation_size(self, role: str, steps: int | None = None) -> int:
-        size = (steps or self.params.observation.history) * FEATURES_PER_STEP
-        if role == "defender" and self.params.observation.readings != "none":
-            size += game.N_SENSORS
-        return size
+        return (steps or self.params.observation.history) * FEATURES_PER_STEP + self._readings_size(role)
+
+    def _readings_size(self, role: str) -> int:
+        """Entries after the history: the defender's current residuals, then their average."""
+        obs = self.params.observation
+        if role != "defender" or obs.readings == "none":
+            return 0
+        return game.N_SENSORS * (2 if obs.readings_smoothing > 0 else 1)
 
     def history_steps(self, role: str, observation_size: int) -> int:
         """The history length of a policy whose observation of ``role`` has ``observation_size``
         entries (an embedded model may observe more steps than the learner)."""
-        extra = game.N_SENSORS if role == "defender" and self.params.observation.readings != "none" else 0
+        extra = self._readings_size(role)
         steps, rest = divmod(observation_size - extra, FEATURES_PER_STEP)
         if rest or not 1 <= steps <= MAX_HISTORY:
             raise ValueError(
@@ -188,8 +194,10 @@ class FollowEnv(AbstractEnv):
         self.braking_left = 0
         self.filtered_error = 0.0
         self.paper_deviation = 0.0
+        self.error_average = 0.0
+        self.residual_average = np.zeros(game.N_SENSORS)
         self.crashed = False
-        self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
+        self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "oracle_gap": 0.0, "collision": 0.0}
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
         self._push_history()
 
@@ -236,12 +244,16 @@ class FollowEnv(AbstractEnv):
         injection = _finite_vector(injection, "attacker injection")
         self.injection = game.bound_injection(injection, self.tau, self.surface)
         self.readings = game.attacked_readings(self.clean_readings, self.injection)
+        smoothing = self.params.observation.readings_smoothing
+        if smoothing > 0:  # once per step, when the readings the defender will see are final
+            self.residual_average = game.exponential_average(self.residual_average, self._residuals(), smoothing)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
         action = _finite_vector(action, f"{role} action")
         if role == "defender":
-            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature))
+            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature,
+                                                self.defender_prior))
         return game.clip(action, -1.0, 1.0) * self.tau
 
     def _simulate(self, action=None) -> None:
@@ -265,6 +277,7 @@ class FollowEnv(AbstractEnv):
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
         error = self.estimated_speed - self.leader_speed
+        oracle_gap = self.estimated_speed - float(game.fuse(game.oracle_weights(self.noise_std, self.injection), self.readings))
 
         self.follower_speed = float(
             game.gm_follower_speed(
@@ -279,6 +292,7 @@ class FollowEnv(AbstractEnv):
         self.deviation = self.spacing - self.optimal_spacing
         self.filtered_error = theory.filtered_estimation_error(self.filtered_error, error, p.lam, p.dt)
         self.paper_deviation = theory.paper_deviation_step(self.paper_deviation, self.filtered_error)
+        self.error_average = float(game.exponential_average(self.error_average, error, p.reward.bias_steps))
         self.step_count += 1
         self.steps = self.step_count
         self.played_readings, self.played_injection = self.readings, self.injection
@@ -291,6 +305,8 @@ class FollowEnv(AbstractEnv):
         self._costs = {
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
             "estimation_error": float(error**2),
+            "estimation_bias": self.error_average**2,
+            "oracle_gap": oracle_gap**2,
             "collision": float(self.crashed),
         }
         self._push_history()
@@ -339,15 +355,21 @@ class FollowEnv(AbstractEnv):
     def observe(self, role: str, steps: int | None = None) -> np.ndarray:
         """The observation of ``role``: its own last actions and the deviations (the paper's state,
         ``steps`` of it, by default ``observation.history``), plus for the defender its current
-        readings relative to the median reading or to its last estimate."""
+        readings relative to the median reading or to its last estimate, and with
+        ``observation.readings_smoothing`` their exponential average."""
         steps = steps or self.params.observation.history
         parts = [self._history[role][-steps:].ravel()]
-        if role == "defender":
-            mode = self.params.observation.readings
-            if mode != "none":
-                ref = game.median_reading(self.readings) if mode == "residual_to_median" else self.estimated_speed
-                parts.append((self.readings - ref) / self.params.observation.readings_scale)
+        if role == "defender" and self.params.observation.readings != "none":
+            parts.append(self._residuals())
+            if self.params.observation.readings_smoothing > 0:
+                parts.append(self.residual_average)
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+    def _residuals(self) -> np.ndarray:
+        """The current readings relative to the median reading or to the last estimate, scaled."""
+        obs = self.params.observation
+        ref = game.median_reading(self.readings) if obs.readings == "residual_to_median" else self.estimated_speed
+        return (self.readings - ref) / (self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale)
 
     def _rewards(self, action=None) -> dict[str, float]:
         return dict(self._costs)

@@ -1,0 +1,56 @@
+from __future__ import annotations
+
+from typing import Callable
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+class BestDefenderCallback(BaseCallback):
+    """Score the defender on held-out validation episodes every ``every`` env steps and at the end
+    of every ``learn`` call, and save it whenever it beats the best score so far (SB3's
+    EvalCallback keeps ``best_model.zip`` the same way). One instance spans every defender phase.
+
+    A policy's quality swings from update to update; the last one is a draw from that spread, the
+    best validated one much less so.
+
+    :param score: model -> validation score (lower is better), e.g. mean |deviation| in m
+    :param save: model -> None, writes the new best model
+    :param every: env steps between validations
+    :param state: ``state_dict()`` of an earlier instance, to continue a resumed run
+    """
+
+    def __init__(self, score: Callable[[object], float], save: Callable[[object], None], every: int,
+                 state: dict | None = None, verbose: int = 0):
+        super().__init__(verbose)
+        self.score = score
+        self.save = save
+        self.every = every
+        state = state or {}
+        self.best_score: float | None = state.get("best_score")
+        self.best_step: int | None = state.get("best_step")
+        self.history: list[list[float]] = state.get("history", [])  # [env steps, score]
+        self._last = state.get("last_step", 0)
+
+    def state_dict(self) -> dict:
+        return {"best_score": self.best_score, "best_step": self.best_step, "history": self.history,
+                "last_step": self._last}
+
+    def _validate(self) -> None:
+        self._last = self.num_timesteps
+        value = float(self.score(self.model))
+        self.history.append([int(self.num_timesteps), value])
+        self.logger.record("validation/score", value)
+        if self.best_score is None or value < self.best_score:
+            self.best_score, self.best_step = value, int(self.num_timesteps)
+            self.save(self.model)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.num_timesteps - self._last >= self.every:
+            self._validate()
+
+    def _on_training_end(self) -> None:
+        if self.num_timesteps != self._last:
+            self._validate()

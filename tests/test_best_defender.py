@@ -1,0 +1,63 @@
+"""BestDefenderCallback keeps the best validated defender; train() returns it."""
+
+import json
+
+import numpy as np
+
+from hwattack.callbacks import BestDefenderCallback
+from hwattack.config import resolve_train_config
+from hwattack.training import train
+
+
+class FakeLogger:
+    def record(self, key, value):
+        pass
+
+
+class FakeModel:
+    num_timesteps = 0
+    logger = FakeLogger()
+
+
+def drive(callback, steps_and_phase_ends):
+    callback.model = FakeModel()
+    for steps, phase_end in steps_and_phase_ends:
+        callback.model.num_timesteps = steps
+        callback.num_timesteps = steps
+        callback._on_training_end() if phase_end else callback._on_rollout_end()
+
+
+def test_it_validates_every_n_steps_and_at_phase_ends_and_saves_only_improvements():
+    scores = iter([3.0, 2.0, 2.5, 1.0])
+    saved = []
+    cb = BestDefenderCallback(score=lambda m: next(scores), save=lambda m: saved.append(m.num_timesteps), every=100)
+    drive(cb, [(50, False), (100, False), (150, False), (200, False), (230, True), (230, True), (300, False),
+               (330, False)])
+    # validations at 100, 200, the phase end at 230 (once), then 100 steps after it
+    assert [h[0] for h in cb.history] == [100, 200, 230, 330]
+    assert saved == [100, 200, 330]
+    assert (cb.best_step, cb.best_score) == (330, 1.0)
+    resumed = BestDefenderCallback(score=lambda m: 1.5, save=lambda m: saved.append("x"), every=100, state=cb.state_dict())
+    drive(resumed, [(430, False)])
+    assert resumed.history[-1] == [430, 1.5]
+    assert resumed.best_score == 1.0 and saved[-1] == 330  # worse than the kept best: not saved
+
+
+def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path):
+    cfg = resolve_train_config("follow", overrides=[
+        "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
+        "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
+        "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
+        "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
+    ])
+    result = train(cfg, tmp_path, seed=0, log=lambda s: None)
+    v = result.validation
+    scores = [s for _, s in v["history"]]
+    assert len(scores) >= 4 and v["best_score"] == min(scores)
+    assert v["kept_step"] == v["history"][int(np.argmin(scores))][0]
+    state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
+    assert state["validation"]["best_score"] == v["best_score"]
+    # the defender returned is the one saved at the best validation: it scores the same again
+    from hwattack.training import validation_score
+
+    assert validation_score(cfg, result.defender) == v["best_score"]
