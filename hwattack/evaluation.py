@@ -12,10 +12,11 @@ from dataclasses import asdict, dataclass
 from typing import Callable, Iterable, Protocol
 
 import numpy as np
+import torch
 
 from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FollowEnv
-from hwattack.players import Player
+from hwattack.players import ModelPlayer, Player
 
 
 @dataclass
@@ -85,6 +86,45 @@ def run_episode(
         mean_regret=regret_sum / n,
         collided=bool(info["crashed"]),
     )
+
+
+def mean_abs_deviation_batched(
+    scenario: ScenarioConfig,
+    defender: ModelPlayer,
+    attackers: dict[str, Callable[[], Player]],
+    episodes: int,
+    seed: int,
+) -> dict[str, float]:
+    """Mean |deviation| of a learned defender against each attacker over ``episodes`` seeded
+    episodes, all of them played in lockstep with one batched policy forward per step.
+
+    The same episodes as :func:`evaluate` (one env per episode, seeds seed, seed+1, ...), at a
+    fraction of its cost: validation during training calls it. Finished episodes stop stepping.
+    """
+    jobs = [(name, seed + i) for name in attackers for i in range(episodes)]
+    envs = [make_eval_env(scenario) for _ in jobs]
+    steps = None
+    for env, (name, episode_seed) in zip(envs, jobs):
+        env.set_opponents([attackers[name]])
+        env.reset(seed=episode_seed)
+        defender.reset(env)  # the model's history length; the batch keeps the LSTM state below
+        steps = defender.steps
+    abs_dev = np.zeros(len(jobs))
+    alive = np.ones(len(jobs), dtype=bool)
+    state, start = None, torch.ones(len(jobs))
+    obs = np.stack([env.observe("defender", steps) for env in envs])
+    while alive.any():
+        actions, state = defender.forward(obs, state, start)
+        start = torch.zeros(len(jobs))
+        for i in np.flatnonzero(alive):
+            _, _, terminated, truncated, info = envs[i].step(defender.game_move(envs[i], actions[i]))
+            abs_dev[i] += abs(info["deviation"])
+            if terminated or truncated:
+                alive[i] = False
+                abs_dev[i] /= envs[i].step_count
+            else:
+                obs[i] = envs[i].observe("defender", steps)
+    return {name: float(np.mean([abs_dev[j] for j, (n, _) in enumerate(jobs) if n == name])) for name in attackers}
 
 
 def evaluate(

@@ -260,24 +260,33 @@ class ModelPlayer(Player):
         self.steps = env.history_steps(self.role, int(np.prod(self.model.observation_space.shape)))
 
     def act(self, env):
-        obs = torch.as_tensor(env.observe(self.role, self.steps)[None])
+        actions, self.state = self.forward(env.observe(self.role, self.steps)[None], self.state, self.episode_start)
+        self.episode_start = torch.zeros(1)
+        return self.game_move(env, actions[0])
+
+    def forward(self, observations: np.ndarray, state=None, episode_start: torch.Tensor | None = None):
+        """One deterministic (by default) policy forward on a batch of observations, one row per env.
+        Returns the actions and the new LSTM state (None for non-recurrent policies)."""
+        obs = torch.as_tensor(observations)
         policy = self.model.policy
         with torch.no_grad():
-            if self.recurrent:
-                if self.state is None:
-                    zeros = torch.zeros(policy.lstm_hidden_state_shape)
-                    self.state = (zeros, zeros.clone())
-                actions, self.state = policy._predict(
-                    obs, lstm_states=self.state, episode_starts=self.episode_start, deterministic=self.deterministic
-                )
-                self.episode_start = torch.zeros(1)
-            else:
-                actions = policy._predict(obs, deterministic=self.deterministic)
+            if not self.recurrent:
+                return policy._predict(obs, deterministic=self.deterministic).numpy(), None
+            if state is None:
+                shape = list(policy.lstm_hidden_state_shape)
+                shape[1] = len(obs)  # (layers, envs, hidden)
+                state = (torch.zeros(shape), torch.zeros(shape))
+            starts = torch.ones(len(obs)) if episode_start is None else episode_start
+            actions, state = policy._predict(obs, lstm_states=state, episode_starts=starts, deterministic=self.deterministic)
+        return actions.numpy(), state
+
+    def game_move(self, env, action: np.ndarray):
+        """The game-level move for one env from one row of :meth:`forward`'s actions."""
         if self.table is not None:
-            action = self.discrete_env_action(self.role, self.table, actions.numpy())
-            return action if self.role == "defender" else self._masked(env.game_action(self.role, action))
+            move = self.discrete_env_action(self.role, self.table, action)
+            return move if self.role == "defender" else self._masked(env.game_action(self.role, move))
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
-        return self._masked(env.game_action(self.role, np.clip(actions[0].numpy(), -1.0, 1.0)))
+        return self._masked(env.game_action(self.role, np.clip(action, -1.0, 1.0)))
 
     def _masked(self, action):
         return action if self.mask is None else action * self.mask

@@ -475,13 +475,12 @@ def train(
 
 def validation_score(cfg: TrainConfig, model) -> float:
     """Mean over ``validation.attacks`` of the defender's mean |deviation| [m] on the validation seeds."""
-    from hwattack.evaluation import evaluate, summarize
+    from hwattack.evaluation import mean_abs_deviation_batched
 
     v = cfg.validation
-    rows = summarize(evaluate(cfg.scenario, {"learned": lambda: ModelPlayer(model, "defender", name="learned")},
-                              {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in v.attacks},
-                              v.episodes, v.seed))
-    return float(np.mean([r.mean_abs_deviation for r in rows]))
+    attackers = {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in v.attacks}
+    scores = mean_abs_deviation_batched(cfg.scenario, ModelPlayer(model, "defender"), attackers, v.episodes, v.seed)
+    return float(np.mean(list(scores.values())))
 
 
 def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float, surface=None):

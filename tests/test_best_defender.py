@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from hwattack.callbacks import BestDefenderCallback
 from hwattack.config import resolve_train_config
@@ -61,3 +62,25 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path):
     from hwattack.training import validation_score
 
     assert validation_score(cfg, result.defender) == v["best_score"]
+
+
+@pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo"])
+def test_batched_validation_plays_the_same_episodes_as_evaluate(algo):
+    from hwattack.envs.follow import FollowEnv
+    from hwattack.evaluation import evaluate, mean_abs_deviation_batched, summarize
+    from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import build_model
+    from hwattack.config import ScenarioConfig
+    from stable_baselines3.common.env_util import make_vec_env
+
+    scenario = ScenarioConfig(duration=4.0, observation={"readings_smoothing": 5})
+    hp = {"n_steps": 32, "batch_size": 32}
+    hp["policy_kwargs"] = {"lstm_hidden_size": 8, "net_arch": [8]} if algo == "recurrent_ppo" else {"net_arch": [8]}
+    vec = make_vec_env(FollowEnv, n_envs=1, env_kwargs={"config": scenario.model_dump()})
+    model = build_model(algo, hp, vec, seed=0, tensorboard_log=None)
+    model.learn(64)  # weights away from their initialisation
+    attackers = {s: (lambda s=s: make_player(s, "attacker")) for s in ("none", "switching", "constant")}
+    batched = mean_abs_deviation_batched(scenario, ModelPlayer(model, "defender"), attackers, 3, 500)
+    rows = summarize(evaluate(scenario, {"learned": lambda: ModelPlayer(model, "defender")}, attackers, 3, 500))
+    for r in rows:
+        assert batched[r.attacker] == pytest.approx(r.mean_abs_deviation, rel=1e-6)
