@@ -73,7 +73,7 @@ def exponential_average(previous, value, steps: float):
     Averages sensor noise out (variance / (2 steps - 1)) and keeps a persistent bias, which is what
     the GM model integrates into spacing drift; ``steps = 1`` returns ``value``.
     """
-    return previous + (np.asarray(value) - previous) / steps
+    return previous + (value - previous) / steps  # floats stay Python floats: this runs every step
 
 
 def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.ndarray | float = 0.0) -> np.ndarray:
@@ -124,11 +124,15 @@ def inverse_variance_weights(noise_std: np.ndarray, mask: np.ndarray | None = No
     return precision / precision.sum(axis=-1, keepdims=True)
 
 
-def oracle_weights(noise_std: np.ndarray, injection: np.ndarray) -> np.ndarray:
+def oracle_weights(precision: np.ndarray, injection: np.ndarray) -> np.ndarray:
     """Inverse-variance weights over the sensors that carry no injection at this step (over all of
-    them when every sensor is attacked): the oracle defender, which knows where the attack is."""
-    clean = np.asarray(injection) == 0.0
-    return inverse_variance_weights(noise_std, clean if clean.any() else None)
+    them when every sensor is attacked): the oracle defender, which knows where the attack is.
+
+    ``precision`` is 1 / sigma_k^2 (computed once per episode: this runs at every env step).
+    """
+    clean = injection == 0.0
+    w = precision * clean if clean.any() else precision
+    return w / w.sum()
 
 
 def gm_follower_speed(

@@ -175,7 +175,7 @@ class Oracle(Defender):
     sensors (over all of them when every sensor is attacked). The lower bound for learned defenders."""
 
     def act(self, env):
-        return Defence(oracle_weights(env.noise_std, env.injection))
+        return Defence(oracle_weights(env.precision, env.injection))
 
 
 class KalmanFilter(Defender):

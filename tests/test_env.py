@@ -254,15 +254,20 @@ def test_oracle_gap_is_zero_for_the_oracle_and_the_squared_estimate_difference_o
     from hwattack.players import make_player
 
     for defender in ("oracle", "inverse_variance"):
-        env = FollowEnv(config={"duration": 3.0, "opponent": "switching", "attack": {"switch_period": 1.0}})
+        env = FollowEnv(config={"duration": 3.0, "opponent": "switching", "attack": {"switch_period": 1.0},
+                                "reward": {"defender": {"oracle_gap": 1.0}}})
         env.reset(seed=1)
         player = make_player(defender, "defender")
         player.reset(env)
         for _ in range(30):
             readings, injection = env.readings.copy(), env.injection.copy()
             _, _, _, _, info = env.step(player.act(env))
-            oracle_estimate = game.fuse(game.oracle_weights(env.noise_std, injection), readings)
+            oracle_estimate = game.fuse(game.oracle_weights(1.0 / env.noise_std**2, injection), readings)
             expected = 0.0 if defender == "oracle" else (info["estimated_speed"] - oracle_estimate) ** 2
             assert info["rewards"]["oracle_gap"] == pytest.approx(expected, abs=1e-12)
         if defender == "inverse_variance":
             assert expected > 0.0
+    # not weighed, not computed (it costs a fusion per step)
+    env = FollowEnv(config={"duration": 1.0})
+    env.reset(seed=0)
+    assert "oracle_gap" not in env.step(np.zeros(4))[4]["rewards"]

@@ -109,6 +109,9 @@ class FollowEnv(AbstractEnv):
         p = self.params
         self.noise_std = np.array([p.sensors.noise_std[s] for s in game.SENSORS])
         self.tau = np.array([p.attack.tau[s] for s in game.SENSORS])
+        self.precision = 1.0 / np.square(self.noise_std)
+        # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
+        self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
@@ -197,7 +200,9 @@ class FollowEnv(AbstractEnv):
         self.error_average = 0.0
         self.residual_average = np.zeros(game.N_SENSORS)
         self.crashed = False
-        self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "oracle_gap": 0.0, "collision": 0.0}
+        self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "collision": 0.0}
+        if self.track_oracle_gap:
+            self._costs["oracle_gap"] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
         self._push_history()
 
@@ -277,7 +282,6 @@ class FollowEnv(AbstractEnv):
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
         error = self.estimated_speed - self.leader_speed
-        oracle_gap = self.estimated_speed - float(game.fuse(game.oracle_weights(self.noise_std, self.injection), self.readings))
 
         self.follower_speed = float(
             game.gm_follower_speed(
@@ -292,7 +296,7 @@ class FollowEnv(AbstractEnv):
         self.deviation = self.spacing - self.optimal_spacing
         self.filtered_error = theory.filtered_estimation_error(self.filtered_error, error, p.lam, p.dt)
         self.paper_deviation = theory.paper_deviation_step(self.paper_deviation, self.filtered_error)
-        self.error_average = float(game.exponential_average(self.error_average, error, p.reward.bias_steps))
+        self.error_average = game.exponential_average(self.error_average, error, p.reward.bias_steps)
         self.step_count += 1
         self.steps = self.step_count
         self.played_readings, self.played_injection = self.readings, self.injection
@@ -306,9 +310,11 @@ class FollowEnv(AbstractEnv):
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
             "estimation_error": float(error**2),
             "estimation_bias": self.error_average**2,
-            "oracle_gap": oracle_gap**2,
             "collision": float(self.crashed),
         }
+        if self.track_oracle_gap:
+            oracle_estimate = game.fuse(game.oracle_weights(self.precision, self.injection), self.readings)
+            self._costs["oracle_gap"] = float((self.estimated_speed - oracle_estimate) ** 2)
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
             self._begin_step()
