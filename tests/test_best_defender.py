@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 
 from hwattack.callbacks import BestDefenderCallback
@@ -44,24 +43,33 @@ def test_it_validates_every_n_steps_and_at_phase_ends_and_saves_only_improvement
     assert resumed.best_score == 1.0 and saved[-1] == 330  # worse than the kept best: not saved
 
 
-def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path):
+def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkeypatch):
+    import torch
+
+    from hwattack import training
+
     cfg = resolve_train_config("follow", overrides=[
         "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
         "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
         "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
         "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
     ])
+    # a score that is best at the second validation: the run must return that defender, not the last
+    scores, seen = iter([3.0, 1.0, 2.0, 2.5, 2.5, 2.5, 2.5]), []
+
+    def fake_score(cfg, model):
+        seen.append([p.detach().clone() for p in model.policy.parameters()])
+        return next(scores)
+
+    monkeypatch.setattr(training, "validation_score", fake_score)
     result = train(cfg, tmp_path, seed=0, log=lambda s: None)
     v = result.validation
-    scores = [s for _, s in v["history"]]
-    assert len(scores) >= 4 and v["best_score"] == min(scores)
-    assert v["kept_step"] == v["history"][int(np.argmin(scores))][0]
+    assert len(v["history"]) >= 4 and v["best_score"] == 1.0 and v["kept_step"] == v["history"][1][0]
+    returned = [p.detach() for p in result.defender.policy.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(returned, seen[1]))
+    assert not all(torch.equal(a, b) for a, b in zip(returned, seen[-1]))
     state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
-    assert state["validation"]["best_score"] == v["best_score"]
-    # the defender returned is the one saved at the best validation: it scores the same again
-    from hwattack.training import validation_score
-
-    assert validation_score(cfg, result.defender) == v["best_score"]
+    assert state["validation"]["best_score"] == 1.0
 
 
 @pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo"])
