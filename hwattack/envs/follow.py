@@ -199,6 +199,7 @@ class FollowEnv(AbstractEnv):
         self.paper_deviation = 0.0
         self.error_average = 0.0
         self.residual_average = np.zeros(game.N_SENSORS)
+        self._residual_cache = None
         self.crashed = False
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "collision": 0.0}
         if self.track_oracle_gap:
@@ -372,10 +373,19 @@ class FollowEnv(AbstractEnv):
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
-        """The current readings relative to the median reading or to the last estimate, scaled."""
+        """The current readings relative to the median reading or to the last estimate, scaled.
+
+        Kept until the readings or the estimate change: with readings_smoothing the step's average
+        and the defender's observation both need them.
+        """
+        cached = self._residual_cache
+        if cached is not None and cached[0] is self.readings and cached[1] == self.estimated_speed:
+            return cached[2]
         obs = self.params.observation
         ref = game.median_reading(self.readings) if obs.readings == "residual_to_median" else self.estimated_speed
-        return (self.readings - ref) / (self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale)
+        value = (self.readings - ref) / (self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale)
+        self._residual_cache = (self.readings, self.estimated_speed, value)
+        return value
 
     def _rewards(self, action=None) -> dict[str, float]:
         return dict(self._costs)
