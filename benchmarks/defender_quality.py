@@ -51,10 +51,10 @@ def main() -> None:
 
     from hwattack import theory
     from hwattack.cli import _load_run_config
-    from hwattack.config import TrainConfig, deep_merge, resolve_train_config
+    from hwattack.config import resolve_train_config
     from hwattack.evaluation import evaluate, summarize
     from hwattack.players import ModelPlayer, make_player
-    from hwattack.training import build_model, frozen_player, load_model, make_role_env, train
+    from hwattack.training import best_response_config, frozen_player, load_model, train, train_best_response
 
     started = time.perf_counter()
     if args.train:
@@ -68,18 +68,16 @@ def main() -> None:
         defender_model = load_model(cfg.defender.algo, args.run / "defender.zip")
         source = f"run folder {args.run} (training seed {cfg.seed})"
 
-    # (d): fresh best responses against the frozen learned defender, over the full and the beacon surface
-    beacon_cfg = TrainConfig.model_validate(deep_merge(cfg.model_dump(), {"scenario": {"attack": {"surface": ["beacon"]}},
-               "schedule": {"warmup_attackers": ["constant"], "pool_scripted": ["constant"]}}))
+    # (d): fresh best responses against the frozen learned defender, over the scenario's whole surface
+    # (not the run's schedule.attacker_surface) and over the beacon alone
+    beacon_cfg = best_response_config(cfg, ["beacon"])
     br_start = time.perf_counter()
-    best_responses = {}
-    for name, br_cfg, offset in (("best_response", cfg, 77), ("best_response:beacon", beacon_cfg, 79)):
-        attacker_env = make_role_env(br_cfg, "attacker", br_cfg.attacker.n_envs, args.eval_seed + offset)
-        for env in attacker_env.envs:
-            env.unwrapped.set_opponents([frozen_player(defender_model, "defender", "learned")])
-        model = build_model(br_cfg.attacker.algo, br_cfg.attacker.hyperparams, attacker_env, args.eval_seed + offset + 1, None)
-        model.learn(args.br_steps)
-        best_responses[name] = model
+    learned = frozen_player(defender_model, "defender", "learned")
+    best_responses = {
+        name: train_best_response(br_cfg, learned, args.br_steps, args.eval_seed + offset, args.eval_seed + offset + 1)
+        for name, br_cfg, offset in (("best_response", best_response_config(cfg), 77),
+                                     ("best_response:beacon", beacon_cfg, 79))
+    }
     br_seconds = time.perf_counter() - br_start
 
     def player(spec):

@@ -31,10 +31,9 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from hwattack.cli import _load_run_config
-    from hwattack.config import TrainConfig, deep_merge
     from hwattack.evaluation import evaluate, summarize
     from hwattack.players import ModelPlayer, make_player
-    from hwattack.training import build_model, frozen_player, load_model, make_role_env
+    from hwattack.training import best_response_config, frozen_player, load_model, train_best_response
 
     started = time.perf_counter()
     cfg = _load_run_config(args.run)
@@ -44,17 +43,9 @@ def main() -> None:
     attackers = {a: (lambda a=a: make_player(a, "attacker")) for a in ATTACKS}
     rows = summarize(evaluate(cfg.scenario, defenders, attackers, args.episodes, args.seed))
 
-    beacon = TrainConfig.model_validate(deep_merge(cfg.model_dump(), {
-        "scenario": {"attack": {"surface": ["beacon"]}},
-        "schedule": {"warmup_attackers": ["constant"], "pool_scripted": ["constant"], "attacker_surface": None},
-        "validation": {"attacks": ["none"]}, "evaluation": {"attacks": ["none"]},
-        "recording": {"attack": "none"},
-    }))
-    env = make_role_env(beacon, "attacker", beacon.attacker.n_envs, args.seed + 77)
-    for e in env.envs:
-        e.unwrapped.set_opponents([frozen_player(model, "defender", "learned")])
-    best_response = build_model(beacon.attacker.algo, beacon.attacker.hyperparams, env, args.seed + 78, None)
-    best_response.learn(args.br_steps)
+    beacon = best_response_config(cfg, ["beacon"])
+    best_response = train_best_response(beacon, frozen_player(model, "defender", "learned"), args.br_steps,
+                                        args.seed + 77, args.seed + 78)
     rows += summarize(evaluate(beacon.scenario, {"learned": defenders["learned"]},
                                {"br_beacon": lambda: ModelPlayer(best_response, "attacker", name="br_beacon")},
                                args.episodes, args.seed))

@@ -188,7 +188,7 @@ def run_job(job: Job) -> dict:
 
     from hwattack import evaluation, runs
     from hwattack.players import ModelPlayer, make_player
-    from hwattack.training import build_model, make_role_env, phase_seed, train
+    from hwattack.training import phase_seed, train, train_best_response
 
     torch.set_num_threads(1)
     started = time.perf_counter()
@@ -226,13 +226,7 @@ def run_job(job: Job) -> dict:
     # Exploitability: a fresh attacker (the scenario's attacker algorithm and hyperparameters)
     # learns against this frozen defender only.
     br_start = time.perf_counter()
-    br_seed = phase_seed(job.seed, BEST_RESPONSE_SEED)
-    env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, br_seed)
-    for e in env.envs:
-        e.unwrapped.set_opponents([defender])
-    best_response = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, env, br_seed, None)
-    best_response.learn(job.br_timesteps)
-    env.close()
+    best_response = train_best_response(cfg, defender, job.br_timesteps, phase_seed(job.seed, BEST_RESPONSE_SEED))
     br_seconds = time.perf_counter() - br_start
     brs = {"best_response": lambda: ModelPlayer(best_response, "attacker", name="best_response")}
     episodes += evaluation.evaluate(cfg.scenario, {job.defender: defender}, brs, job.episodes, job.eval_seed)

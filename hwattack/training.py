@@ -28,7 +28,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
-from hwattack.config import ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig
+from hwattack.config import ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig, deep_merge
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
 from hwattack.interrupt import StopFlag
@@ -471,6 +471,33 @@ def train(
             f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f} m)")
         defender = algo_class(cfg.defender.algo).load(best_path, device="cpu")
     return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation)
+
+
+def best_response_config(cfg: TrainConfig, surface: list[str] | None = None) -> TrainConfig:
+    """``cfg`` with the attacker on ``surface`` (default: the scenario's whole attack surface, whatever
+    ``schedule.attacker_surface`` restricted the run's own learning attacker to). Spec lists that
+    could target sensors off a smaller surface are set to ``constant``: a best response uses none."""
+    if surface is None:
+        return TrainConfig.model_validate(deep_merge(cfg.model_dump(), {"schedule": {"attacker_surface": None}}))
+    return TrainConfig.model_validate(deep_merge(cfg.model_dump(), {
+        "scenario": {"attack": {"surface": list(surface)}},
+        "schedule": {"warmup_attackers": ["constant"], "pool_scripted": ["constant"], "attacker_surface": None},
+        "validation": {"attacks": ["constant"]}, "evaluation": {"attacks": ["constant"]},
+        "recording": {"attack": "constant"},
+    }))
+
+
+def train_best_response(cfg: TrainConfig, defender: Callable[[], Player], steps: int, env_seed: int,
+                        model_seed: int | None = None):
+    """A fresh attacker (cfg's attacker algorithm and hyperparameters, on the sensors its learning
+    attacker reaches) trained ``steps`` env steps against one frozen defender: the exploitability test."""
+    env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, env_seed)
+    for e in env.envs:
+        e.unwrapped.set_opponents([defender])
+    model = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, env, env_seed if model_seed is None else model_seed, None)
+    model.learn(steps)
+    env.close()
+    return model
 
 
 def validation_score(cfg: TrainConfig, model) -> float:
