@@ -67,8 +67,10 @@ def main() -> None:
             return sum(v for (f, n), v in cumulative.items() if n == func and f in files)
 
         rows = [
-            ("env step, embedded opponents included", seconds(("abstract.py",), "step")),
-            ("  of which players acting (learned ones dominate)", seconds(("players.py",), "act")),
+            ("env step, embedded opponents included", seconds(("follow.py",), "step")
+             + seconds(("training.py",), "_play_opponents_batched")),
+            ("  of which players acting (learned ones dominate)", seconds(("players.py",), "act")
+             + seconds(("players.py",), "act_batched")),
             ("rollout collection (collect_rollouts)", seconds(("ppo_recurrent.py", "on_policy_algorithm.py"), "collect_rollouts")),
             ("gradient updates (train)", seconds(("ppo_recurrent.py", "ppo.py"), "train")),
         ]

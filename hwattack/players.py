@@ -264,6 +264,33 @@ class ModelPlayer(Player):
         self.episode_start = torch.zeros(1)
         return self.game_move(env, actions[0])
 
+    @property
+    def batch_key(self) -> tuple:
+        """Players with equal keys can share one forward pass (:meth:`act_batched`)."""
+        return id(self.model), self.deterministic, self.role, self.steps
+
+    @staticmethod
+    def act_batched(players: list[ModelPlayer], envs: list[FollowEnv]) -> list:
+        """``[p.act(e) for p, e in zip(players, envs)]`` with one policy forward pass for all of
+        them: the players share a model (equal :attr:`batch_key`), each keeps its own LSTM state.
+        Equal to the one-by-one moves up to the float rounding of batched matrix products."""
+        lead = players[0]
+        observations = np.stack([e.observe(p.role, p.steps) for p, e in zip(players, envs)])
+        state, starts = None, None
+        if lead.recurrent:
+            shape = list(lead.model.policy.lstm_hidden_state_shape)  # (layers, 1, hidden)
+            fresh = torch.zeros(shape)
+            state = tuple(torch.cat([fresh if p.state is None else p.state[i] for p in players], dim=1) for i in (0, 1))
+            starts = torch.cat([p.episode_start for p in players])
+        actions, state = lead.forward(observations, state, starts)
+        moves = []
+        for j, (player, env) in enumerate(zip(players, envs)):
+            if state is not None:
+                player.state = (state[0][:, j : j + 1], state[1][:, j : j + 1])
+            player.episode_start = torch.zeros(1)
+            moves.append(player.game_move(env, actions[j]))
+        return moves
+
     def forward(self, observations: np.ndarray, state=None, episode_start: torch.Tensor | None = None):
         """One deterministic (by default) policy forward on a batch of observations, one row per env.
         Returns the actions and the new LSTM state (None for non-recurrent policies)."""

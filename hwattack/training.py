@@ -22,9 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
@@ -175,11 +177,43 @@ def role_env_config(cfg: TrainConfig, role: str) -> dict:
 
 
 class GameVecEnv(DummyVecEnv):
-    """SB3's DummyVecEnv without the deepcopy of the info dicts at every step (about 8 % of a
-    training step here). FollowEnv builds a fresh info dict, with copied arrays, at every step, so
-    the dicts handed out are never touched again by the env."""
+    """SB3's DummyVecEnv for the game, with two savings measured on these machines:
+
+    - embedded opponents that are the same saved model (a frozen defender in the attacker's
+      phases, an attacker snapshot in the defender's) move with one batched policy call per vec
+      step instead of one per env (``batch_opponents``; the LSTM call is most of an env step);
+    - no deepcopy of the info dicts at every step (about 8 % of a training step): FollowEnv builds
+      a fresh info dict, with copied arrays, at every step, so the dicts handed out are never
+      touched again by the env.
+    """
+
+    def __init__(self, env_fns, batch_opponents: bool = True):
+        super().__init__(env_fns)
+        self.batch_opponents = batch_opponents
+        self._action_paths = [_action_path(env) for env in self.envs]
+
+    def _play_opponents_batched(self) -> None:
+        """Start every env's step up to its opponent's move (FollowEnv.step_to_opponent), then play
+        the embedded models' moves, one forward pass per model."""
+        groups: dict[tuple, list] = {}
+        for env, action, path in zip(self.envs, self.actions, self._action_paths):
+            if path is None:
+                continue  # a wrapper we cannot see through: the env steps on its own
+            game_env = env.unwrapped
+            for wrapper in path:
+                action = wrapper.action(action)
+            game_env.step_to_opponent(action)
+            if game_env.awaiting_opponent and isinstance(game_env.opponent, ModelPlayer):
+                groups.setdefault(game_env.opponent.batch_key, []).append(game_env)
+        for game_envs in groups.values():
+            if len(game_envs) > 1:  # a lone env makes the same call inside its own step
+                moves = ModelPlayer.act_batched([e.opponent for e in game_envs], game_envs)
+                for game_env, move in zip(game_envs, moves):
+                    game_env.set_opponent_move(move)
 
     def step_wait(self):
+        if self.batch_opponents:
+            self._play_opponents_batched()
         for i, env in enumerate(self.envs):
             obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.step(self.actions[i])
             self.buf_dones[i] = terminated or truncated
@@ -189,6 +223,19 @@ class GameVecEnv(DummyVecEnv):
                 obs, self.reset_infos[i] = env.reset()
             self._save_obs(i, obs)
         return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+
+
+def _action_path(env) -> list | None:
+    """The ActionWrappers between a VecEnv's env and its FollowEnv, outermost first, or None when
+    another kind of wrapper (other than SB3's Monitor, which only keeps statistics) is in between."""
+    path = []
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.ActionWrapper):
+            path.append(env)
+        elif not isinstance(env, Monitor):
+            return None
+        env = env.env
+    return path if isinstance(env, FollowEnv) else None
 
 
 def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int) -> DummyVecEnv:

@@ -84,6 +84,8 @@ class FollowEnv(AbstractEnv):
         self._pool_probs: np.ndarray | None = None
         self._pool_from_config = True
         self.opponent: Player | None = None
+        self.awaiting_opponent = self._step_started = False
+        self._opponent_move = None
         super().__init__(config, render_mode)
 
     # ------------------------------------------------------------------ configuration
@@ -213,7 +215,11 @@ class FollowEnv(AbstractEnv):
             factory = self._pool[int(self.np_random.choice(len(self._pool), p=self._pool_probs))]
         self.opponent = factory()
         self.opponent.reset(self)
-        self._begin_step()
+        self.awaiting_opponent = self._step_started = False
+        self._opponent_move = None
+        self._draw_noise()
+        if self.role == "defender":  # the attacker's first move
+            self._apply_attack(self.opponent.act(self))
         self.played_readings, self.played_injection = self.readings, self.injection
 
     def _create_scene(self) -> None:
@@ -238,13 +244,60 @@ class FollowEnv(AbstractEnv):
 
     # ------------------------------------------------------------------ the game
 
-    def _begin_step(self) -> None:
-        """Sensor noise for the coming step; in the defender's view the attacker moves now."""
+    def step(self, action):
+        """One step of the game: the learner's move, then the embedded opponent's, then the outcome.
+
+        A VecEnv may split it to batch the opponents' policy calls across its envs: it calls
+        :meth:`step_to_opponent` on every env, hands each env its opponent's move with
+        :meth:`set_opponent_move`, then calls ``step``, which finishes the step without replaying
+        the learner's move (``action`` is then only passed on to the reward and info).
+        """
+        if not self._step_started:
+            self.step_to_opponent(action)
+        self._step_started = False
+        if self.awaiting_opponent:
+            move, self._opponent_move = self._opponent_move, None
+            self._opponent_moves(self.opponent.act(self) if move is None else move)
+        obs = self.observation_type.observe()
+        reward = self._reward(action)
+        terminated, truncated = self._is_terminated(), self._is_truncated()
+        info = self._info(obs, action)
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def step_to_opponent(self, action) -> None:
+        """The first part of :meth:`step`: the learner's move. Afterwards ``awaiting_opponent`` says
+        whether the opponent still moves in this step (the attacker's next move, in the defender's
+        view, only if the episode goes on) and :meth:`observe` gives the opponent's observation."""
+        self._step_started = True
+        self.time += 1 / self.config["policy_frequency"]
+        if self.role == "defender":
+            # A Defence passes straight through: baselines play the same step() as learned policies.
+            self._play(action if isinstance(action, Defence) else self.game_action("defender", action))
+            self.awaiting_opponent = not (self.crashed or self.step_count >= self.max_steps)
+        else:
+            self._apply_attack(self.game_action("attacker", action))
+            self.awaiting_opponent = True
+
+    def set_opponent_move(self, move) -> None:
+        """The opponent's move for the step :meth:`step_to_opponent` started, computed outside."""
+        if not (self._step_started and self.awaiting_opponent):
+            raise RuntimeError("set_opponent_move: no step is waiting for the opponent (call step_to_opponent first)")
+        self._opponent_move = move
+
+    def _opponent_moves(self, move) -> None:
+        if self.role == "defender":
+            self._apply_attack(move)  # the attack on the coming step's readings
+        else:
+            self._play(move)
+        self.awaiting_opponent = False
+
+    def _draw_noise(self) -> None:
+        """Sensor noise for the coming step (the attacker moves next)."""
         noise = self.np_random.standard_normal(game.N_SENSORS) * self.noise_std
         self.clean_readings = game.sensor_readings(self.leader_speed, noise)
         self.readings = self.clean_readings
-        if self.role == "defender":
-            self._apply_attack(self.opponent.act(self))
 
     def _apply_attack(self, injection) -> None:
         injection = _finite_vector(injection, "attacker injection")
@@ -261,15 +314,6 @@ class FollowEnv(AbstractEnv):
             return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature,
                                                 self.defender_prior))
         return game.clip(action, -1.0, 1.0) * self.tau
-
-    def _simulate(self, action=None) -> None:
-        if self.role == "defender":
-            # A Defence passes straight through: baselines play the same step() as learned policies.
-            defence = action if isinstance(action, Defence) else self.game_action("defender", action)
-        else:
-            self._apply_attack(self.game_action("attacker", action))
-            defence = self.opponent.act(self)
-        self._play(defence)
 
     def _play(self, defence: Defence) -> None:
         """Advance the game one step with the defender's move (the attack is already applied)."""
@@ -318,7 +362,7 @@ class FollowEnv(AbstractEnv):
             self._costs["oracle_gap"] = float((self.estimated_speed - oracle_estimate) ** 2)
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
-            self._begin_step()
+            self._draw_noise()
 
     def _next_leader_speed(self) -> float:
         leader = self.params.leader
