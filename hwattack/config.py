@@ -151,6 +151,9 @@ class RewardWeights(_Strict):
     # (v_hat - the oracle's estimate)^2, privileged: zero exactly when the defender fuses like the
     # oracle, so none of the sensor noise that both estimates share reaches the reward
     oracle_gap: float = Field(0.0, allow_inf_nan=False)
+    # E[oracle_gap | weights, attack] over the sensor noise (game.expected_oracle_gap), privileged:
+    # the same optimum as oracle_gap, without the sampling noise of each step's readings
+    oracle_gap_expected: float = Field(0.0, allow_inf_nan=False)
     collision: float = Field(0.0, allow_inf_nan=False)  # 1 on the crash step
 
 

@@ -135,6 +135,19 @@ def oracle_weights(precision: np.ndarray, injection: np.ndarray) -> np.ndarray:
     return w / w.sum()
 
 
+def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.ndarray, variance: np.ndarray) -> float:
+    """E[(w^T (z + a) - w_o^T (z + a))^2 | w, a] over the sensor noise, z = v 1 + e, e ~ N(0, diag(sigma^2)):
+    ((w - w_o)^T a)^2 + sum_k (w_k - w_o,k)^2 sigma_k^2.
+
+    The leader's speed cancels (both weight vectors sum to 1): the first term is the bias the
+    attack passes through w that the oracle's w_o would not pass, the second the variance w adds
+    over w_o's. The mean of the sampled oracle gap, without its sampling noise: a noise-free
+    training signal in which a small bias is not drowned by the noise of each step's readings.
+    """
+    diff = weights - oracle
+    return float((diff @ injection) ** 2 + np.square(diff) @ variance)
+
+
 def gm_follower_speed(
     follower_speed: np.ndarray | float,
     estimated_leader_speed: np.ndarray | float,

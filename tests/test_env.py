@@ -271,3 +271,40 @@ def test_oracle_gap_is_zero_for_the_oracle_and_the_squared_estimate_difference_o
     env = FollowEnv(config={"duration": 1.0})
     env.reset(seed=0)
     assert "oracle_gap" not in env.step(np.zeros(4))[4]["rewards"]
+
+
+def test_expected_oracle_gap_is_the_mean_of_the_sampled_gap():
+    """game.expected_oracle_gap against a Monte Carlo mean of (w^T (z + a) - w_o^T (z + a))^2."""
+    rng = np.random.default_rng(3)
+    sigma = np.array([0.3, 0.5, 0.1, 1.0])
+    w, oracle = np.array([0.1, 0.2, 0.6, 0.1]), game.oracle_weights(1.0 / sigma**2, np.array([0.0, 0.0, 0.7, 0.0]))
+    a = np.array([0.0, 0.0, 0.7, 0.0])
+    z = 25.0 + rng.standard_normal((400_000, 4)) * sigma + a
+    sampled = np.square(z @ w - z @ oracle)
+    expected = game.expected_oracle_gap(w, oracle, a, sigma**2)
+    assert expected == pytest.approx(((w - oracle) @ a) ** 2 + np.square(w - oracle) @ sigma**2)
+    assert sampled.mean() == pytest.approx(expected, abs=4 * sampled.std() / np.sqrt(len(sampled)))
+    assert game.expected_oracle_gap(oracle, oracle, a, sigma**2) == 0.0
+
+
+def test_env_expected_oracle_gap_per_step_and_on_average():
+    from hwattack.players import make_player
+
+    env = FollowEnv(config={"duration": 100.0, "opponent": "switching", "attack": {"switch_period": 2.0},
+                            "reward": {"defender": {"estimation_error": 0.0, "oracle_gap": 1.0, "oracle_gap_expected": 1.0}}})
+    env.reset(seed=2)
+    player = make_player("inverse_variance", "defender")
+    player.reset(env)
+    sampled, expected = [], []
+    for _ in range(1000):
+        injection = env.injection.copy()
+        _, reward, _, _, info = env.step(player.act(env))
+        oracle = game.oracle_weights(1.0 / env.noise_std**2, injection)
+        gap = info["rewards"]["oracle_gap_expected"]
+        assert gap == pytest.approx(((info["weights"] - oracle) @ injection) ** 2
+                                    + np.square(info["weights"] - oracle) @ env.noise_std**2, abs=1e-12)
+        assert reward == pytest.approx(-(gap + info["rewards"]["oracle_gap"]))
+        sampled.append(info["rewards"]["oracle_gap"]), expected.append(gap)
+    sampled = np.array(sampled)
+    assert np.mean(sampled) == pytest.approx(np.mean(expected), abs=4 * sampled.std() / np.sqrt(len(sampled)))
+    assert np.std(expected) < np.std(sampled)  # the point of it: no sampling noise

@@ -114,6 +114,8 @@ class FollowEnv(AbstractEnv):
         self.precision = 1.0 / np.square(self.noise_std)
         # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
         self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
+        self.track_expected_oracle_gap = bool(p.reward.defender.oracle_gap_expected or p.reward.attacker.oracle_gap_expected)
+        self.variance = np.square(self.noise_std)
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
@@ -206,6 +208,8 @@ class FollowEnv(AbstractEnv):
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "collision": 0.0}
         if self.track_oracle_gap:
             self._costs["oracle_gap"] = 0.0
+        if self.track_expected_oracle_gap:
+            self._costs["oracle_gap_expected"] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
         self._push_history()
 
@@ -357,9 +361,16 @@ class FollowEnv(AbstractEnv):
             "estimation_bias": self.error_average**2,
             "collision": float(self.crashed),
         }
-        if self.track_oracle_gap:
-            oracle_estimate = game.fuse(game.oracle_weights(self.precision, self.injection), self.readings)
-            self._costs["oracle_gap"] = float((self.estimated_speed - oracle_estimate) ** 2)
+        if self.track_oracle_gap or self.track_expected_oracle_gap:
+            oracle = game.oracle_weights(self.precision, self.injection)
+            if self.track_oracle_gap:
+                self._costs["oracle_gap"] = float((self.estimated_speed - game.fuse(oracle, self.readings)) ** 2)
+            if self.track_expected_oracle_gap:
+                # a defence that replaces w^T z (a filter with a prior) has no closed form: its sampled gap
+                self._costs["oracle_gap_expected"] = (
+                    game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance) if defence.estimate is None
+                    else float((self.estimated_speed - game.fuse(oracle, self.readings)) ** 2)
+                )
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
             self._draw_noise()
