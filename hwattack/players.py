@@ -101,6 +101,30 @@ class SwitchingAttack(Attacker):
         return out
 
 
+class HoppingAttack(SwitchingAttack):
+    """The switching attack with random dwell times: each target is held for a time drawn uniformly
+    from [1 s, ``switch_period``] (at least one step), then the full bias moves to another targeted
+    sensor. More switches per episode than ``switching``, at unpredictable times: for training a
+    defender to react to the switch itself."""
+
+    def reset(self, env):
+        super().reset(env)
+        self.next_switch = self._dwell(env)
+
+    def _dwell(self, env) -> int:
+        low = min(1.0, env.params.attack.switch_period)
+        return max(1, int(round(env.np_random.uniform(low, env.params.attack.switch_period) / env.params.dt)))
+
+    def act(self, env):
+        if env.step_count >= self.next_switch and len(self.candidates) > 1:
+            others = self.candidates[self.candidates != self.current]
+            self.current = int(env.np_random.choice(others))
+            self.next_switch = env.step_count + self._dwell(env)
+        out = np.zeros(N_SENSORS)
+        out[self.current] = self.full[self.current]
+        return out
+
+
 class RandomBiasAttack(Attacker):
     """A constant bias drawn at each reset: on every targeted sensor, sign +-1 and magnitude
     U(0, 1) tau_k, independently. Small biases hide in the noise and negative ones push the follower
@@ -326,6 +350,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "constant": ConstantAttack,
     "random": RandomAttack,
     "switching": SwitchingAttack,
+    "hopping": HoppingAttack,
     "ramp": RampAttack,
     "bias": RandomBiasAttack,
 }

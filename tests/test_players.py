@@ -54,6 +54,18 @@ def test_switching_attack_moves_to_another_sensor_every_period():
     assert np.array_equal(changes + 1, [50, 100, 150, 200, 250])
 
 
+def test_hopping_attack_holds_each_target_between_1_s_and_the_period():
+    _, infos = play("hopping", "oracle", steps=1000, attack={"switch_period": 5.0, "surface": ["camera", "radar", "beacon"]})
+    targets = np.array([np.flatnonzero(i["attack"]) for i in infos])
+    assert targets.shape == (1000, 1) and set(targets[:, 0]) == {0, 1, 2}  # one sensor at a time, on the surface
+    changes = np.flatnonzero(np.diff(targets[:, 0])) + 1
+    dwell = np.diff(np.concatenate([[0], changes]))
+    assert dwell.min() >= 10 and dwell.max() <= 50 and len(set(dwell)) > 3  # 1-5 s, not a fixed period
+    assert len(changes) >= 1000 // 50
+    for k in changes:
+        assert infos[k]["attack"][targets[k, 0]] == TAU[targets[k, 0]]
+
+
 def test_ramp_attack_rises_linearly_to_tau():
     _, infos = play("ramp:beacon", steps=300, attack={"ramp_duration": 20.0})
     beacon = np.array([i["attack"][BEACON] for i in infos])
