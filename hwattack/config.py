@@ -140,6 +140,15 @@ class ObservationConfig(_Strict):
     # Defender only: also its residuals averaged over this many steps (exponential average), the
     # statistic that exposes a bias smaller than one reading's noise. 0: off.
     readings_smoothing: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+    # Defender only, with readings_smoothing: a second, slower average over this many steps (a
+    # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.
+    readings_smoothing_slow: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+
+    @model_validator(mode="after")
+    def _slow_needs_fast(self):
+        if self.readings_smoothing_slow and not self.readings_smoothing:
+            raise ValueError("readings_smoothing_slow needs readings_smoothing > 0 (the slow average is the second one)")
+        return self
 
 
 class RewardWeights(_Strict):

@@ -85,7 +85,7 @@ class HistoryLSTM(BaseFeaturesExtractor):
     """LSTM over the observed history window; the last hidden state is the summary (Fig. "DRL").
 
     The observation is [history (steps x 5), optional readings (4), optional averaged readings (4)],
-    as FollowEnv builds it; 0, 4 and 8 extra entries leave distinct remainders modulo 5.
+    as FollowEnv builds it; 0, 4, 8 and 12 extra entries leave distinct remainders modulo 5.
 
     :param observation_space: the flat Box observation
     :param lstm_hidden_size: LSTM units
@@ -93,7 +93,8 @@ class HistoryLSTM(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: spaces.Box, lstm_hidden_size: int = 32):
         size = int(np.prod(observation_space.shape))
-        extra = next((n for n in (0, game.N_SENSORS, 2 * game.N_SENSORS) if (size - n) % FEATURES_PER_STEP == 0), -1)
+        extra = next((n for n in (0, game.N_SENSORS, 2 * game.N_SENSORS, 3 * game.N_SENSORS)
+                      if (size - n) % FEATURES_PER_STEP == 0), -1)
         steps = (size - extra) // FEATURES_PER_STEP
         if extra < 0 or steps < 1:
             raise ValueError(f"an observation of {size} entries is not a history of ({FEATURES_PER_STEP},) steps")

@@ -236,6 +236,21 @@ def test_smoothed_residuals_and_the_bias_cost_are_exponential_averages_of_what_t
     assert avg[game.SENSORS.index("beacon")] > 0.5
 
 
+def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
+    env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
+                            "observation": {"readings_smoothing": 5.0, "readings_smoothing_slow": 40.0}})
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (5 + 3 * 4,) == env.observation_space.shape
+    fast, slow = np.zeros(4), np.zeros(4)
+    for _ in range(30):
+        residual = env.readings - game.median_reading(env.readings)  # readings_scale 1
+        fast, slow = fast + (residual - fast) / 5.0, slow + (residual - slow) / 40.0
+        assert np.allclose(obs[9:13], fast, atol=1e-5) and np.allclose(obs[13:17], slow, atol=1e-5)
+        obs, *_ = env.step(np.zeros(4))
+    with pytest.raises(ConfigError, match="readings_smoothing_slow needs readings_smoothing"):
+        FollowEnv(config={"observation": {"readings_smoothing_slow": 40.0}})
+
+
 def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
     env = FollowEnv(config={"duration": 1.0, "observation": {"readings_normalize": "noise_std"}})
     obs, _ = env.reset(seed=0)

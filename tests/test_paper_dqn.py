@@ -76,6 +76,8 @@ def test_history_lstm_reads_the_window_in_time_order():
     assert torch.allclose(features[:, :8], h[-1])
     with pytest.raises(ValueError, match="not a history"):
         HistoryLSTM(spaces.Box(-1, 1, shape=(7,)))
+    for extra in (0, 4, 8, 12):  # none; readings; and one or two averages of them
+        assert HistoryLSTM(spaces.Box(-10, 10, shape=(steps * 5 + extra,)), lstm_hidden_size=8).steps == steps
 
 
 def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():

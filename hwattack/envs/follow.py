@@ -152,7 +152,7 @@ class FollowEnv(AbstractEnv):
         obs = self.params.observation
         if role != "defender" or obs.readings == "none":
             return 0
-        return game.N_SENSORS * (2 if obs.readings_smoothing > 0 else 1)
+        return game.N_SENSORS * (1 + (obs.readings_smoothing > 0) + (obs.readings_smoothing_slow > 0))
 
     def history_steps(self, role: str, observation_size: int) -> int:
         """The history length of a policy whose observation of ``role`` has ``observation_size``
@@ -203,6 +203,7 @@ class FollowEnv(AbstractEnv):
         self.paper_deviation = 0.0
         self.error_average = 0.0
         self.residual_average = np.zeros(game.N_SENSORS)
+        self.residual_average_slow = np.zeros(game.N_SENSORS)
         self._residual_cache = None
         self.crashed = False
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "collision": 0.0}
@@ -310,6 +311,9 @@ class FollowEnv(AbstractEnv):
         smoothing = self.params.observation.readings_smoothing
         if smoothing > 0:  # once per step, when the readings the defender will see are final
             self.residual_average = game.exponential_average(self.residual_average, self._residuals(), smoothing)
+            slow = self.params.observation.readings_smoothing_slow
+            if slow > 0:
+                self.residual_average_slow = game.exponential_average(self.residual_average_slow, self._residuals(), slow)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
@@ -418,13 +422,15 @@ class FollowEnv(AbstractEnv):
         """The observation of ``role``: its own last actions and the deviations (the paper's state,
         ``steps`` of it, by default ``observation.history``), plus for the defender its current
         readings relative to the median reading or to its last estimate, and with
-        ``observation.readings_smoothing`` their exponential average."""
+        ``observation.readings_smoothing`` (and ``readings_smoothing_slow``) their exponential averages."""
         steps = steps or self.params.observation.history
         parts = [self._history[role][-steps:].ravel()]
         if role == "defender" and self.params.observation.readings != "none":
             parts.append(self._residuals())
             if self.params.observation.readings_smoothing > 0:
                 parts.append(self.residual_average)
+            if self.params.observation.readings_smoothing_slow > 0:
+                parts.append(self.residual_average_slow)
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
