@@ -28,17 +28,21 @@ scenario:
   reward:
     defender:              # privileged training signal; evaluation reports deviation and regret
       estimation_error: 0.0
-      oracle_gap: 1.0      # (estimate - oracle's estimate)^2: the sensor noise both share cancels
+      # E[(estimate - oracle's estimate)^2] over the sensor noise, in closed form: the noise both
+      # estimates share cancels, and the noise of each step's readings never reaches the reward
+      oracle_gap_expected: 1.0
       collision: 10.0
 defender:
   algo: recurrent_ppo
 attacker:
   algo: recurrent_ppo
 schedule:
-  # repeats weight the draw: beacon attacks and clean episodes twice as often; bias draws a
-  # constant bias of random sign and size, the stealthy attacks a full-tau script never shows
-  warmup_attackers: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant, bias:beacon, bias:beacon, bias]
-  pool_scripted: [constant:beacon, constant:beacon, constant:camera, switching, switching, ramp:beacon, random, none, none, constant, bias:beacon, bias:beacon, bias]
+  # repeats weight the draw. bias draws a constant bias of random sign and size, the stealthy
+  # attacks a full-tau script never shows (x4 on the beacon: fewer and the beacon best response
+  # finds the small biases the defender lets through); hopping is switching with random dwell
+  # times, 7 switches an episode instead of 3 (docs/benchmarks.md, tuning runs v17-v24)
+  warmup_attackers: [constant:beacon, constant:beacon, constant:camera, switching, switching, hopping, hopping, ramp:beacon, random, none, none, constant, bias:beacon, bias:beacon, bias:beacon, bias:beacon, bias]
+  pool_scripted: [constant:beacon, constant:beacon, constant:camera, switching, switching, hopping, hopping, ramp:beacon, random, none, none, constant, bias:beacon, bias:beacon, bias:beacon, bias:beacon, bias]
   # the learning attacker reaches the beacon only: over all four sensors it finds the shared bias
   # that no defender removes (the all-sensor attack, already in the pools), and teaches nothing
   attacker_surface: [beacon]
