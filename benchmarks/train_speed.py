@@ -1,6 +1,7 @@
 """Training speed of the default configuration, end to end, and where the time goes.
 
     python benchmarks/train_speed.py [--timesteps 40000] [--scenario follow] [--seed 0] [--profile]
+                                     [--no-batch-opponents]
 
 Runs the default schedule of `hwattack train --scenario follow` scaled to --timesteps (warm-up,
 attacker and defender phases with their embedded opponents, rollouts and PPO updates) in a
@@ -29,11 +30,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--top", type=int, default=12, help="rows of the cProfile table")
     parser.add_argument("--profile", action="store_true", help="run under cProfile and say where the time goes")
+    parser.add_argument("--no-batch-opponents", action="store_true",
+                        help="one policy call per env for embedded learned opponents (the code before GameVecEnv batched them)")
     args = parser.parse_args()
 
     from hwattack.cli import _scale_schedule
     from hwattack.config import resolve_train_config
-    from hwattack.training import train
+    from hwattack.training import GameVecEnv, train
+
+    GameVecEnv.batch_opponents = not args.no_batch_opponents
 
     cfg = _scale_schedule(resolve_train_config(args.scenario, extra={"recording": {"enabled": False}}), args.timesteps)
     profiler = cProfile.Profile() if args.profile else None
@@ -49,7 +54,8 @@ def main() -> None:
     inside = sum(t["seconds"] for t in result.timings)
     note = " (under cProfile)" if profiler else ""
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; seed {args.seed}; "
-          f"scenario {args.scenario}, schedule scaled to {args.timesteps} steps")
+          f"scenario {args.scenario}, schedule scaled to {args.timesteps} steps; "
+          f"embedded opponents {'one call per env' if args.no_batch_opponents else 'batched'}")
     if profiler:
         stats = pstats.Stats(profiler)
         stats.sort_stats("tottime").print_stats(args.top)

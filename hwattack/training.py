@@ -187,9 +187,12 @@ class GameVecEnv(DummyVecEnv):
       touched again by the env.
     """
 
-    def __init__(self, env_fns, batch_opponents: bool = True):
+    batch_opponents = True  # class default; benchmarks/train_speed.py --no-batch-opponents turns it off
+
+    def __init__(self, env_fns, batch_opponents: bool | None = None):
         super().__init__(env_fns)
-        self.batch_opponents = batch_opponents
+        if batch_opponents is not None:
+            self.batch_opponents = batch_opponents
         self._action_paths = [_action_path(env) for env in self.envs]
 
     def _play_opponents_batched(self) -> None:
