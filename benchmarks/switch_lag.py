@@ -1,0 +1,69 @@
+"""How long a trained defender keeps trusting a sensor after the switching attack moves onto it.
+
+    python benchmarks/switch_lag.py RUN_DIR [--episodes 10] [--seed 2000000] [--attack switching] [--threshold 0.05]
+
+Plays the run's defender against ``--attack`` (``switching`` or ``hopping``) on seeded episodes and,
+for every time the attack lands on a sensor, prints the steps until the defender's weight on that
+sensor falls below ``--threshold`` and the change in spacing deviation over those steps. With no
+spacing feedback in the GM model, that change is never taken back: it is where the learned
+defender loses to the oracle, which drops the sensor at once. The last line sums it up per sensor.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", type=Path, help="a run folder of `hwattack train`")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=2_000_000)
+    parser.add_argument("--attack", default="switching", choices=["switching", "hopping"])
+    parser.add_argument("--threshold", type=float, default=0.05, help="weight below which the sensor counts as dropped")
+    args = parser.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    from hwattack.cli import _load_run_config
+    from hwattack.envs.follow import FollowEnv
+    from hwattack.game import SENSORS
+    from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import load_model
+
+    cfg = _load_run_config(args.run)
+    model = load_model(cfg.defender.algo, args.run / "defender.zip")
+    env = FollowEnv({**cfg.scenario.model_dump(), "player": "defender"})
+    env.set_opponents([lambda: make_player(args.attack, "attacker")])
+    lags: dict[str, list[tuple[int, float]]] = {s: [] for s in SENSORS}
+    print(f"defender {args.run}, attack {args.attack}, {args.episodes} episodes from seed {args.seed}, threshold {args.threshold}")
+    for episode in range(args.episodes):
+        env.reset(seed=args.seed + episode)
+        defender = ModelPlayer(model, "defender")
+        defender.reset(env)
+        weights, attacks, deviations, done = [], [], [], False
+        while not done:
+            _, _, terminated, truncated, info = env.step(defender.act(env))
+            weights.append(info["weights"]), attacks.append(info["attack"]), deviations.append(info["deviation"])
+            done = terminated or truncated
+        weights, attacked, deviations = np.array(weights), np.array(attacks) != 0, np.array(deviations)
+        for k in range(len(attacked)):
+            for sensor in np.flatnonzero(attacked[k] & (~attacked[k - 1] if k else True)):
+                dropped = np.flatnonzero(weights[k:, sensor] < args.threshold)
+                lag = int(dropped[0]) if len(dropped) else len(weights) - k
+                before = deviations[k - 1] if k else 0.0
+                change = float(deviations[min(k + lag, len(deviations) - 1)] - before)
+                lags[SENSORS[sensor]].append((lag, change))
+                print(f"episode {episode} step {k:4d}: attack onto {SENSORS[sensor]:8s} weight {weights[k, sensor]:.2f} at once, "
+                      f"below {args.threshold} after {lag:3d} steps, deviation {change:+.2f} m over them")
+    summary = [f"{s} {len(v)} switches, lag mean {np.mean([x[0] for x in v]):.1f} steps, "
+               f"deviation change mean {np.mean([x[1] for x in v]):+.2f} m" for s, v in lags.items() if v]
+    print("SUMMARY " + "; ".join(summary))
+
+
+if __name__ == "__main__":
+    main()
