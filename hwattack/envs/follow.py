@@ -111,11 +111,11 @@ class FollowEnv(AbstractEnv):
         p = self.params
         self.noise_std = np.array([p.sensors.noise_std[s] for s in game.SENSORS])
         self.tau = np.array([p.attack.tau[s] for s in game.SENSORS])
-        self.precision = 1.0 / np.square(self.noise_std)
+        self.variance = np.square(self.noise_std)
+        self.precision = 1.0 / self.variance
         # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
         self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
         self.track_expected_oracle_gap = bool(p.reward.defender.oracle_gap_expected or p.reward.attacker.oracle_gap_expected)
-        self.variance = np.square(self.noise_std)
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
