@@ -92,10 +92,17 @@ class SwitchingAttack(Attacker):
         self.period = max(1, int(round(env.params.attack.switch_period / env.params.dt)))
         self.current = int(env.np_random.choice(self.candidates))
 
+    def _switch_due(self, env) -> bool:
+        return env.step_count > 0 and env.step_count % self.period == 0
+
+    def _switched(self, env) -> None:
+        """Called after each move to another sensor."""
+
     def act(self, env):
-        if env.step_count > 0 and env.step_count % self.period == 0 and len(self.candidates) > 1:
+        if len(self.candidates) > 1 and self._switch_due(env):
             others = self.candidates[self.candidates != self.current]
             self.current = int(env.np_random.choice(others))
+            self._switched(env)
         out = np.zeros(N_SENSORS)
         out[self.current] = self.full[self.current]
         return out
@@ -115,14 +122,11 @@ class HoppingAttack(SwitchingAttack):
         low = min(1.0, env.params.attack.switch_period)
         return max(1, int(round(env.np_random.uniform(low, env.params.attack.switch_period) / env.params.dt)))
 
-    def act(self, env):
-        if env.step_count >= self.next_switch and len(self.candidates) > 1:
-            others = self.candidates[self.candidates != self.current]
-            self.current = int(env.np_random.choice(others))
-            self.next_switch = env.step_count + self._dwell(env)
-        out = np.zeros(N_SENSORS)
-        out[self.current] = self.full[self.current]
-        return out
+    def _switch_due(self, env) -> bool:
+        return env.step_count >= self.next_switch
+
+    def _switched(self, env) -> None:
+        self.next_switch = env.step_count + self._dwell(env)
 
 
 class RandomBiasAttack(Attacker):
