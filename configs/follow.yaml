@@ -21,7 +21,9 @@ scenario:
     headway: 0.9           # [s] h
   observation:
     readings_scale: 0.15   # [m/s] residuals / 0.15 (docs/benchmarks.md, tuning runs)
-    readings_smoothing: 20 # [steps] also the residuals' exponential average: exposes a bias below the noise
+    # [steps] also the residuals' exponential average: exposes a bias below the noise. 5, not 20:
+    # the policy follows the average, so a longer one is slower after a switch (tuning runs v25-v26)
+    readings_smoothing: 5
   # a = 0 plays the static inverse-variance weights; temperature 5 lets a policy drop a sensor to ~1e-4
   defender_prior: inverse_variance
   defender_temperature: 5.0

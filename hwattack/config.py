@@ -163,12 +163,19 @@ class RewardWeights(_Strict):
     # E[oracle_gap | weights, attack] over the sensor noise (game.expected_oracle_gap), privileged:
     # the same optimum as oracle_gap, without the sampling noise of each step's readings
     oracle_gap_expected: float = Field(0.0, allow_inf_nan=False)
+    # E[estimation_error | weights, attack] over the sensor noise (game.expected_estimation_error),
+    # privileged: needs no oracle, so all-sensor attacks are scored by the bias they pass through
+    estimation_error_expected: float = Field(0.0, allow_inf_nan=False)
     collision: float = Field(0.0, allow_inf_nan=False)  # 1 on the crash step
 
 
 class RewardConfig(_Strict):
     deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m]
     bias_steps: float = Field(66.0, ge=1, le=1000, allow_inf_nan=False)  # [steps] averaging of estimation_bias
+    # The oracle gap's reference at steps where every sensor carries an injection: the oracle's own
+    # fusion (inverse variance over all four, which passes the attack through) or the true speed
+    # (the gap is then the estimation error, which ranks weights by the bias they let through)
+    all_attacked_reference: Literal["inverse_variance", "true_speed"] = "inverse_variance"
     # Costs; the defender receives -sum(w * cost), the attacker +sum(w * cost).
     defender: RewardWeights = Field(default_factory=lambda: RewardWeights(estimation_error=1.0, collision=10.0))
     attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))

@@ -116,6 +116,8 @@ class FollowEnv(AbstractEnv):
         # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
         self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
         self.track_expected_oracle_gap = bool(p.reward.defender.oracle_gap_expected or p.reward.attacker.oracle_gap_expected)
+        self.track_expected_error = bool(p.reward.defender.estimation_error_expected
+                                         or p.reward.attacker.estimation_error_expected)
         self.surface = game.sensor_mask(p.attack.surface)
         self.attack_sign = float(p.attack.sign)
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
@@ -211,6 +213,8 @@ class FollowEnv(AbstractEnv):
             self._costs["oracle_gap"] = 0.0
         if self.track_expected_oracle_gap:
             self._costs["oracle_gap_expected"] = 0.0
+        if self.track_expected_error:
+            self._costs["estimation_error_expected"] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
         self._push_history()
 
@@ -366,15 +370,29 @@ class FollowEnv(AbstractEnv):
             "collision": float(self.crashed),
         }
         if self.track_oracle_gap or self.track_expected_oracle_gap:
+            # with every sensor attacked the oracle has no clean sensor left; reward.all_attacked_reference
+            # says whether its gap is then to the oracle's inverse-variance fusion or to the true speed
+            to_truth = p.reward.all_attacked_reference == "true_speed" and bool(np.all(self.injection != 0.0))
             oracle = game.oracle_weights(self.precision, self.injection)
+            sampled_gap = 0.0  # an extra fusion: only when a sampled gap is reported
+            if self.track_oracle_gap or defence.estimate is not None:
+                sampled_gap = float(error**2) if to_truth else float((self.estimated_speed - game.fuse(oracle, self.readings)) ** 2)
             if self.track_oracle_gap:
-                self._costs["oracle_gap"] = float((self.estimated_speed - game.fuse(oracle, self.readings)) ** 2)
+                self._costs["oracle_gap"] = sampled_gap
             if self.track_expected_oracle_gap:
                 # a defence that replaces w^T z (a filter with a prior) has no closed form: its sampled gap
-                self._costs["oracle_gap_expected"] = (
-                    game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance) if defence.estimate is None
-                    else float((self.estimated_speed - game.fuse(oracle, self.readings)) ** 2)
-                )
+                if defence.estimate is not None:
+                    self._costs["oracle_gap_expected"] = sampled_gap
+                elif to_truth:
+                    self._costs["oracle_gap_expected"] = game.expected_estimation_error(self.weights, self.injection, self.variance)
+                else:
+                    self._costs["oracle_gap_expected"] = game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance)
+        if self.track_expected_error:
+            # a filter's estimate is not w^T z: it is scored by its sampled error
+            self._costs["estimation_error_expected"] = (
+                game.expected_estimation_error(self.weights, self.injection, self.variance) if defence.estimate is None
+                else float(error**2)
+            )
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
             self._draw_noise()
