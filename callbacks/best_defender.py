@@ -29,7 +29,7 @@ class BestDefenderCallback(BaseCallback):
         self.best_score: float | None = state.get("best_score")
         self.best_step: int | None = state.get("best_step")
         self.history: list[list[float]] = state.get("history", [])  # [env steps, score]
-        self._last = state.get("last_step", 0)
+        self._last: int | None = state.get("last_step")  # None: counted from the first learn() it joins
 
     def state_dict(self) -> dict:
         return {"best_score": self.best_score, "best_step": self.best_step, "history": self.history,
@@ -43,6 +43,10 @@ class BestDefenderCallback(BaseCallback):
         if self.best_score is None or value < self.best_score:
             self.best_score, self.best_step = value, int(self.num_timesteps)
             self.save(self.model)
+
+    def _on_training_start(self) -> None:
+        if self._last is None:  # joined after the warm-up: the first validation comes ``every`` steps in
+            self._last = self.num_timesteps
 
     def _on_step(self) -> bool:
         return True

@@ -56,6 +56,10 @@ validation:                # keep the best of the defender checkpoints on held-o
   every: 30000
   episodes: 2
   attacks: [none, constant:beacon, switching, bias:beacon]
+  # only defenders of the rounds: a warm-up checkpoint never met a learned attacker, and in the
+  # tuning runs the run's own attacker moved 8 of 12 kept warm-up defenders more than 2 m (1 of 14
+  # kept round defenders; docs/benchmarks.md)
+  include_warmup: false
 evaluation:
   attacks: [none, constant:beacon, switching, ramp:beacon, random, constant]
   defenders: [equal, inverse_variance, kalman, median, kalman_gated, oracle]

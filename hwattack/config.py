@@ -320,6 +320,9 @@ class ValidationConfig(_Strict):
     seed: int = Field(900_000, ge=0)
     # whole-surface attacks by default, valid on any surface; follow.yaml targets the beacon
     attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
+    # false: validate (and keep) only defenders of the rounds, which have met a learned attacker;
+    # with no rounds nothing is validated and the last defender is kept
+    include_warmup: bool = True
 
 
 class RecordingConfig(_Strict):

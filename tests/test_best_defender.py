@@ -21,6 +21,8 @@ class FakeModel:
 
 def drive(callback, steps_and_phase_ends):
     callback.model = FakeModel()
+    callback.num_timesteps = 0
+    callback._on_training_start()
     for steps, phase_end in steps_and_phase_ends:
         callback.model.num_timesteps = steps
         callback.num_timesteps = steps
@@ -51,7 +53,7 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     cfg = resolve_train_config("follow", overrides=[
         "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
         "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
-        "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
+        "validation.include_warmup=true", "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
         "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
     ])
     # a score that is best at the second validation: the run must return that defender, not the last
@@ -70,6 +72,27 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     assert not all(torch.equal(a, b) for a, b in zip(returned, seen[-1]))
     state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
     assert state["validation"]["best_score"] == 1.0
+
+
+def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeypatch):
+    from hwattack import training
+
+    cfg = resolve_train_config("follow", overrides=[
+        "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
+        "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
+        "validation.include_warmup=false", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
+        "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64",
+        "attacker.hyperparams.batch_size=64",
+    ])
+    monkeypatch.setattr(training, "validation_score", lambda cfg, model: float(model.num_timesteps))  # best: the first
+    v = train(cfg, tmp_path, seed=0, log=lambda s: None).validation
+    steps = [h[0] for h in v["history"]]
+    # the first validation comes 512 steps into round 1, not at the first rollout after the warm-up
+    assert steps[0] >= 1024 + 512 and steps == sorted(steps) and v["kept_step"] == steps[0]
+    # with no rounds nothing is validated and the last defender is kept
+    cfg = cfg.model_copy(update={"schedule": cfg.schedule.model_copy(update={"rounds": 0})})
+    (tmp_path / "warmup_only").mkdir()
+    assert train(cfg, tmp_path / "warmup_only", seed=0, log=lambda s: None).validation is None
 
 
 @pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo"])
