@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -148,9 +149,13 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     if "learning_rate" in hp:
         hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
     try:
-        return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
+        model = cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
     except (TypeError, ValueError, AssertionError) as e:  # e.g. an unknown policy_kwargs entry
         raise ConfigError(f"{algo} hyperparameters {hp}: {type(e).__name__}: {e}") from None
+    if tensorboard_log is None:
+        # without it SB3's learn() makes an empty $TMPDIR/SB3-<time> folder at every call
+        model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def load_model(algo: str, path: str | Path):

@@ -129,3 +129,19 @@ def test_linear_learning_rate_decays_to_zero_and_a_bad_schedule_is_named():
     for bad in ("lin_fast", "lin_-1", "cosine_1e-3"):
         with pytest.raises(ConfigError, match=r"defender.hyperparams.learning_rate = .*lin_<number > 0>"):
             check_hyperparams("recurrent_ppo", {"learning_rate": bad}, "defender")
+
+
+def test_a_model_without_tensorboard_leaves_no_sb3_folder_in_the_temp_dir(tmp_path, monkeypatch):
+    """SB3's learn() makes an empty $TMPDIR/SB3-<time> folder when it has no log folder; build_model
+    gives such models a logger without outputs."""
+    import tempfile
+
+    from hwattack.training import build_model, make_role_env
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR
+    cfg = resolve_train_config("follow", overrides=["scenario.duration=2", "defender.hyperparams.n_steps=32",
+                                                    "defender.hyperparams.batch_size=32"])
+    env = make_role_env(cfg, "defender", 1, 0)
+    build_model("recurrent_ppo", cfg.defender.hyperparams, env, seed=0, tensorboard_log=None).learn(32)
+    assert tempfile.gettempdir() == str(tmp_path) and not list(tmp_path.glob("SB3-*"))
