@@ -257,8 +257,8 @@ def _load_run_config(run: Path) -> TrainConfig:
 def evaluate(
     run_dir: Optional[Path] = typer.Argument(None, help="A run folder written by `hwattack train`."),
     scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario, when no run folder is given."),
-    defender: list[str] = typer.Option([], "--defender", help="Baseline spec or a model .zip (repeatable)."),
-    attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec or a model .zip (repeatable)."),
+    defender: list[str] = typer.Option([], "--defender", help="Baseline spec (repeatable) or one model .zip."),
+    attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec (repeatable) or one model .zip."),
     algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker."),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="Episodes per cell."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="First evaluation seed."),
@@ -286,6 +286,10 @@ def evaluate(
         if not specs:
             continue
         named[role] = []
+        model_files = [spec for spec in specs if spec.endswith(".zip")]
+        if len(model_files) > 1:  # the table has one "learned" row per role
+            fail(f"--{role} takes one model file per run, got {len(model_files)} ({', '.join(model_files)}); "
+                 "evaluate them one at a time")
         for spec in specs:
             if spec.endswith(".zip"):
                 console.print(f"loading {spec} ({PICKLE_WARNING})")

@@ -139,6 +139,7 @@ def test_a_new_run_never_overwrites_an_existing_folder(tmp_path):
     (["train", "--set", "defender.hyperparams.gamma=1.5"], "defender.hyperparams.gamma = 1.5; it must be a number in [0, 1]"),
     (["evaluate", "/nonexistent/run"], "does not exist"),
     (["evaluate", "--defender", "oracle:beacon"], "takes no sensor target"),
+    (["evaluate", "--defender", "a.zip", "--defender", "b.zip"], "--defender takes one model file per run, got 2"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, pattern):
     if args[0] == "train":
