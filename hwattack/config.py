@@ -166,6 +166,9 @@ class RewardWeights(_Strict):
     # E[estimation_error | weights, attack] over the sensor noise (game.expected_estimation_error),
     # privileged: needs no oracle, so all-sensor attacks are scored by the bias they pass through
     estimation_error_expected: float = Field(0.0, allow_inf_nan=False)
+    # the bias term of oracle_gap_expected alone (game.oracle_gap_bias), privileged: on top of it,
+    # a held bias costs more than the noise of as many steps, as it does in the spacing
+    oracle_gap_bias: float = Field(0.0, allow_inf_nan=False)
     collision: float = Field(0.0, allow_inf_nan=False)  # 1 on the crash step
 
 

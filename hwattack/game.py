@@ -144,8 +144,18 @@ def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.n
     over w_o's. The mean of the sampled oracle gap, without its sampling noise: a noise-free
     training signal in which a small bias is not drowned by the noise of each step's readings.
     """
-    diff = weights - oracle
-    return float((diff @ injection) ** 2 + np.square(diff) @ variance)
+    return oracle_gap_bias(weights, oracle, injection) + float(np.square(weights - oracle) @ variance)
+
+
+def oracle_gap_bias(weights: np.ndarray, oracle: np.ndarray, injection: np.ndarray) -> float:
+    """((w - w_o)^T a)^2: the bias term of :func:`expected_oracle_gap` alone.
+
+    The GM model integrates an estimation error into the spacing (eq. (spacingspeed)): a bias held
+    for n steps moves the spacing by n T b, the noise of the same steps only by sqrt(n) T sigma. A
+    per-step gap weighs the two alike; weighing this term more makes a defender pay for a small
+    bias as the spacing does, not as one step's estimate does.
+    """
+    return float(((weights - oracle) @ injection) ** 2)
 
 
 def expected_estimation_error(weights: np.ndarray, injection: np.ndarray, variance: np.ndarray) -> float:

@@ -302,6 +302,55 @@ def test_expected_oracle_gap_is_the_mean_of_the_sampled_gap():
     assert game.expected_oracle_gap(oracle, oracle, a, sigma**2) == 0.0
 
 
+def test_oracle_gap_bias_is_the_squared_mean_of_the_sampled_difference():
+    """game.oracle_gap_bias: (E[w^T (z + a) - w_o^T (z + a)])^2, the part of the expected gap the
+    sensor noise does not make; with expected_oracle_gap it leaves exactly the variance term."""
+    rng = np.random.default_rng(7)
+    sigma = np.array([0.3, 0.5, 0.1, 1.0])
+    a = np.array([0.0, 0.0, 0.3, 0.0])  # a small beacon bias, below one reading's noise elsewhere
+    w, oracle = np.array([0.1, 0.2, 0.6, 0.1]), game.oracle_weights(1.0 / sigma**2, a)
+    z = 25.0 + rng.standard_normal((400_000, 4)) * sigma + a
+    difference = z @ w - z @ oracle
+    bias = game.oracle_gap_bias(w, oracle, a)
+    assert np.sqrt(bias) == pytest.approx(abs(difference.mean()), abs=4 * difference.std() / np.sqrt(len(z)))
+    assert bias == pytest.approx((0.6 * 0.3) ** 2)  # the oracle puts no weight on the attacked beacon
+    assert game.expected_oracle_gap(w, oracle, a, sigma**2) - bias == pytest.approx(np.square(w - oracle) @ sigma**2)
+    assert game.oracle_gap_bias(w, oracle, np.zeros(4)) == 0.0  # no attack: no bias, whatever the weights
+
+
+def test_env_oracle_gap_bias_per_step():
+    """reward.*.oracle_gap_bias is game.oracle_gap_bias of the step's weights, oracle and injection,
+    (w^T a)^2 where every sensor is attacked and the reference is the true speed, and weighed in."""
+    from hwattack.players import make_player
+
+    for reference in ("inverse_variance", "true_speed"):
+        env = FollowEnv(config={"duration": 20.0, "opponent": "switching", "attack": {"switch_period": 2.0},
+                                "reward": {"all_attacked_reference": reference, "defender": {
+                                    "estimation_error": 0.0, "oracle_gap_expected": 1.0, "oracle_gap_bias": 4.0}}})
+        env.reset(seed=8)
+        player = make_player("equal", "defender")
+        player.reset(env)
+        for _ in range(100):
+            injection = env.injection.copy()
+            _, reward, _, _, info = env.step(player.act(env))
+            oracle = game.oracle_weights(1.0 / env.noise_std**2, injection)
+            bias = info["rewards"]["oracle_gap_bias"]
+            assert bias == pytest.approx(((info["weights"] - oracle) @ injection) ** 2, abs=1e-12)
+            assert bias > 0.0  # equal weights pass a quarter of the switching bias
+            assert reward == pytest.approx(-(info["rewards"]["oracle_gap_expected"] + 4.0 * bias))
+    env = FollowEnv(config={"duration": 1.0, "opponent": "constant", "reward": {
+        "all_attacked_reference": "true_speed", "defender": {"oracle_gap_bias": 1.0}}})
+    env.reset(seed=8)
+    injection = env.injection.copy()
+    info = env.step(np.zeros(4))[4]
+    assert np.all(injection != 0.0)
+    assert info["rewards"]["oracle_gap_bias"] == pytest.approx((info["weights"] @ injection) ** 2)
+    # not weighed, not computed
+    env = FollowEnv(config={"duration": 1.0})
+    env.reset(seed=0)
+    assert "oracle_gap_bias" not in env.step(np.zeros(4))[4]["rewards"]
+
+
 def test_expected_estimation_error_is_the_mean_of_the_squared_error():
     """game.expected_estimation_error against a Monte Carlo mean of (w^T (z + a) - v)^2 (eq. (estimationUattack))."""
     rng = np.random.default_rng(4)

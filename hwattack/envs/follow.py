@@ -116,6 +116,7 @@ class FollowEnv(AbstractEnv):
         # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
         self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
         self.track_expected_oracle_gap = bool(p.reward.defender.oracle_gap_expected or p.reward.attacker.oracle_gap_expected)
+        self.track_oracle_gap_bias = bool(p.reward.defender.oracle_gap_bias or p.reward.attacker.oracle_gap_bias)
         self.track_expected_error = bool(p.reward.defender.estimation_error_expected
                                          or p.reward.attacker.estimation_error_expected)
         self.surface = game.sensor_mask(p.attack.surface)
@@ -213,6 +214,8 @@ class FollowEnv(AbstractEnv):
             self._costs["oracle_gap"] = 0.0
         if self.track_expected_oracle_gap:
             self._costs["oracle_gap_expected"] = 0.0
+        if self.track_oracle_gap_bias:
+            self._costs["oracle_gap_bias"] = 0.0
         if self.track_expected_error:
             self._costs["estimation_error_expected"] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
@@ -369,7 +372,7 @@ class FollowEnv(AbstractEnv):
             "estimation_bias": self.error_average**2,
             "collision": float(self.crashed),
         }
-        if self.track_oracle_gap or self.track_expected_oracle_gap:
+        if self.track_oracle_gap or self.track_expected_oracle_gap or self.track_oracle_gap_bias:
             # with every sensor attacked the oracle has no clean sensor left; reward.all_attacked_reference
             # says whether its gap is then to the oracle's inverse-variance fusion or to the true speed
             to_truth = p.reward.all_attacked_reference == "true_speed" and bool(np.all(self.injection != 0.0))
@@ -387,6 +390,12 @@ class FollowEnv(AbstractEnv):
                     self._costs["oracle_gap_expected"] = game.expected_estimation_error(self.weights, self.injection, self.variance)
                 else:
                     self._costs["oracle_gap_expected"] = game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance)
+            if self.track_oracle_gap_bias:
+                if defence.estimate is not None:  # a filter's bias is not separable from its noise
+                    self._costs["oracle_gap_bias"] = sampled_gap
+                else:  # to the true speed the bias is (w^T a)^2: the reference weights are zero
+                    reference = np.zeros_like(oracle) if to_truth else oracle
+                    self._costs["oracle_gap_bias"] = game.oracle_gap_bias(self.weights, reference, self.injection)
         if self.track_expected_error:
             # a filter's estimate is not w^T z: it is scored by its sampled error
             self._costs["estimation_error_expected"] = (
