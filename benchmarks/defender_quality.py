@@ -14,6 +14,9 @@ neither in training nor in the run's own evaluation, under
       defender trained against (schedule.warmup_attackers and pool_scripted); the beacon-only best
       response is also set against the constant beacon attack. Both best responses are trained
       against the learned defender only; the baselines' rows under them are transfer attacks.
+      Then a scripted probe the best responses may miss: a constant beacon bias of each size and sign
+      in players.SWEEP_FRACTIONS x tau (--sweep-episodes each, learned defender only), its worst
+      cell set against the constant beacon attack as well.
 Prints a table of mean |deviation| and collision rate per defender and attack, then the ratios of
 the targets in its last lines. Numbers are what this run measured; nothing is cached.
 """
@@ -40,6 +43,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=2_000_000)
     parser.add_argument("--br-steps", type=int, default=60_000, help="training steps of the fresh best-response attacker")
+    parser.add_argument("--sweep-episodes", type=int, default=5, help="episodes per bias of the beacon bias sweep (0: skip)")
     args = parser.parse_args()
     if (args.run is None) == (not args.train):
         parser.error("give a RUN_DIR or --train")
@@ -53,7 +57,7 @@ def main() -> None:
     from hwattack.cli import _load_run_config
     from hwattack.config import resolve_train_config
     from hwattack.evaluation import evaluate, summarize
-    from hwattack.players import ModelPlayer, make_player
+    from hwattack.players import SWEEP_FRACTIONS, FixedBiasAttack, ModelPlayer, make_player
     from hwattack.training import best_response_config, frozen_player, load_model, train, train_best_response
 
     started = time.perf_counter()
@@ -96,6 +100,12 @@ def main() -> None:
     trained_on = sorted((set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)) - {"none", *ATTACKS.values()})
     pair = {"learned": defenders["learned"], "oracle": defenders["oracle"]}
     rows += summarize(evaluate(cfg.scenario, pair, {spec: player(spec) for spec in trained_on}, args.episodes, args.eval_seed))
+    sweep = {}
+    if args.sweep_episodes:
+        sweep = {f"{f * cfg.scenario.attack.tau['beacon']:+.2f} m/s": (lambda f=f: FixedBiasAttack(f, ("beacon",)))
+                 for f in (s * x for s in (1.0, -1.0) for x in SWEEP_FRACTIONS)}
+        rows += summarize(evaluate(beacon_cfg.scenario, {"learned": defenders["learned"]}, sweep,
+                                   args.sweep_episodes, args.eval_seed))
     cell = {(r.attacker, r.defender): r for r in rows}
 
     print(f"\ndefender: {source}; {args.episodes} episodes of {cfg.scenario.duration:g} s per cell, seeds "
@@ -136,6 +146,13 @@ def main() -> None:
     print(f"(d) exploitability: learned mean regret under the best response / under the worst trained-against attack "
           f"({worst}) = {regret('best_response', 'learned') / regret(worst, 'learned'):.2f}; beacon-only best response / "
           f"{a} = {regret('best_response:beacon', 'learned') / regret(a, 'learned'):.2f} (target <= 1.5 for both)")
+    if sweep:
+        print("beacon bias sweep, learned mean |deviation| in m (" + f"{args.sweep_episodes} episodes each): "
+              + ", ".join(f"{name} {dev(name, 'learned'):.2f}" for name in sweep))
+        worst_bias = max(sweep, key=lambda name: regret(name, "learned"))
+        print(f"(d) beyond the best responses: the worst constant beacon bias of the sweep, {worst_bias}, "
+              f"moves the learned defender {dev(worst_bias, 'learned'):.2f} m; mean regret / {a} = "
+              f"{regret(worst_bias, 'learned') / regret(a, 'learned'):.2f} (the target's 1.5 applied to it)")
 
 
 if __name__ == "__main__":

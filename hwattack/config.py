@@ -109,7 +109,10 @@ class AttackConfig(_Strict):
     tau: dict[str, float] = _per_sensor(TAU)
     switch_period: float = Field(25.0, gt=0, allow_inf_nan=False)  # switching attacker [s]
     ramp_duration: float = Field(50.0, gt=0, allow_inf_nan=False)  # ramp attacker reaches tau [s]
-    sign: Literal[1, -1] = 1  # +1: the follower over-estimates the leader speed and closes in
+    # +1: the follower over-estimates the leader speed and closes in (collision risk); -1: it falls
+    # back (lost capacity); random: +1 or -1 drawn per episode. The full bias of constant,
+    # switching, hopping and ramp; bias and random draw their own signs.
+    sign: Literal[1, -1, "random"] = 1
 
     @field_validator("surface")
     @classmethod
@@ -143,6 +146,11 @@ class ObservationConfig(_Strict):
     # Defender only, with readings_smoothing: a second, slower average over this many steps (a
     # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.
     readings_smoothing_slow: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+    # Defender only: also a two-sided CUSUM of each reading minus the median reading, in units of
+    # its noise-only std (game.cusum), with this drift allowance; observed as (S+ - S-) / cap.
+    # Fast on a full bias, it accumulates a bias below the noise that a short average misses. 0: off.
+    readings_cusum: float = Field(0.0, ge=0, le=10, allow_inf_nan=False)  # [residual stds per step]
+    readings_cusum_cap: float = Field(20.0, gt=0, le=1000, allow_inf_nan=False)  # [residual stds]
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
@@ -288,6 +296,10 @@ class ScheduleConfig(_Strict):
     # smaller surface makes it find what a defender can learn to answer.
     attacker_surface: list[str] | None = None
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
+    # The sign of the scripted attacks the defender trains against: the scenario's attack.sign, or
+    # random (drawn per episode), so that it meets each attack in both directions. Validation and
+    # evaluation keep the scenario's.
+    attack_sign: Literal["scenario", "random"] = "scenario"
 
     @field_validator("attacker_surface")
     @classmethod

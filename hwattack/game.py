@@ -76,6 +76,25 @@ def exponential_average(previous, value, steps: float):
     return previous + (value - previous) / steps  # floats stay Python floats: this runs every step
 
 
+def cusum(upper, lower, z, drift: float, cap: float):
+    """One step of Page's two-sided CUSUM of the standardised residuals ``z``, held in [0, cap]:
+    S+ = min(cap, max(0, S+ + z - drift)), S- = min(cap, max(0, S- - z - drift)).
+
+    A bias of b residual stds climbs by b - drift per step: a full-tau bias shows in a few steps, a
+    bias below one reading's noise accumulates over tens, and without a bias both statistics fall
+    back to zero at the drift's pace (the cap bounds how long that takes after an attack moves on).
+    """
+    return (np.minimum(np.maximum(upper + z - drift, 0.0), cap),
+            np.minimum(np.maximum(lower - z - drift, 0.0), cap))
+
+
+def residual_to_median_std(noise_std: np.ndarray, samples: int = 40_000) -> np.ndarray:
+    """Std of each reading minus the median reading under noise alone (Monte Carlo with a fixed
+    generator: the median of unequal Gaussians has no simple closed form)."""
+    noise = np.random.default_rng(0).standard_normal((samples, len(noise_std))) * noise_std
+    return (noise - median_reading(noise)[:, None]).std(axis=0)
+
+
 def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.ndarray | float = 0.0) -> np.ndarray:
     """Map an unconstrained action in [-1, 1]^4 onto the simplex: w = softmax(prior + temperature * a).
 

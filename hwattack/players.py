@@ -143,6 +143,39 @@ class RandomBiasAttack(Attacker):
         return self.bias
 
 
+class StealthBiasAttack(RandomBiasAttack):
+    """``bias`` with a log-uniform magnitude in [``LOW``, 1] tau_k: as many draws per decade, so
+    most of them (69 % below 0.3 tau) sit where a constant bias hides in the sensor noise and the
+    GM model still integrates it into metres of drift (benchmarks/bias_sweep.py)."""
+
+    LOW = 0.02
+
+    def reset(self, env):
+        Attacker.reset(self, env)
+        sign = env.np_random.choice([-1.0, 1.0], N_SENSORS)
+        size = np.exp(env.np_random.uniform(np.log(self.LOW), 0.0, N_SENSORS))
+        self.bias = sign * size * env.tau * self.mask
+
+
+# |bias| / tau of a sweep: from hidden in the beacon's noise (0.05 tau = 0.05 m/s) to the full tau
+SWEEP_FRACTIONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 1.0)
+
+
+class FixedBiasAttack(Attacker):
+    """A bias of ``fraction`` x tau_k on every targeted sensor, all episode long: ``bias`` with its
+    size and sign held fixed, for sweeps over both (benchmarks/bias_sweep.py). Not a spec kind:
+    built with its fraction, e.g. ``FixedBiasAttack(-0.2, ("beacon",))``."""
+
+    def __init__(self, fraction: float, target: tuple[str, ...] | None = None):
+        if not -1.0 <= fraction <= 1.0:
+            raise ValueError(f"FixedBiasAttack fraction {fraction!r} outside [-1, 1] (of tau)")
+        super().__init__(f"bias{fraction:+.2f}tau" + (":" + "+".join(target) if target else ""), target)
+        self.fraction = float(fraction)
+
+    def act(self, env):
+        return self.fraction * env.tau * self.mask
+
+
 class RampAttack(Attacker):
     """A slow ramp from 0 to the full bias over ``ramp_duration`` seconds, then held."""
 
@@ -357,6 +390,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "hopping": HoppingAttack,
     "ramp": RampAttack,
     "bias": RandomBiasAttack,
+    "stealth": StealthBiasAttack,
 }
 
 DEFENDERS: dict[str, Callable[[str], Defender]] = {

@@ -176,6 +176,8 @@ def role_env_config(cfg: TrainConfig, role: str) -> dict:
     env_config["opponent"] = "none" if role == "defender" else "inverse_variance"
     if role == "attacker":
         env_config["attack"] = {**env_config["attack"], "surface": cfg.learned_attacker_surface}
+    elif cfg.schedule.attack_sign == "random":
+        env_config["attack"] = {**env_config["attack"], "sign": "random"}
     if algo.history is not None:
         env_config["observation"] = {**env_config["observation"], "history": algo.history}
     return env_config

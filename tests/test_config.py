@@ -119,6 +119,20 @@ def test_attacker_surface_is_a_subset_of_the_scenario_surface_and_reaches_the_at
     assert default.learned_attacker_surface == default.scenario.attack.surface
 
 
+def test_schedule_attack_sign_reaches_only_the_defender_training_env():
+    from hwattack.training import role_env_config
+
+    cfg = resolve_train_config("follow", overrides=["schedule.attack_sign=random"])
+    assert role_env_config(cfg, "defender")["attack"]["sign"] == "random"
+    # the learning attacker draws its own signs; validation and evaluation run cfg.scenario
+    assert role_env_config(cfg, "attacker")["attack"]["sign"] == 1
+    assert cfg.scenario.attack.sign == 1
+    assert role_env_config(resolve_train_config("follow"), "defender")["attack"]["sign"] == 1
+    with pytest.raises(ConfigError, match="attack_sign") as err:
+        resolve_train_config("follow", overrides=["schedule.attack_sign=both"])
+    assert "scenario" in str(err.value) and "random" in str(err.value)
+
+
 def test_linear_learning_rate_decays_to_zero_and_a_bad_schedule_is_named():
     from hwattack.training import build_model, check_hyperparams, make_role_env
 

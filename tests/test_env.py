@@ -288,6 +288,64 @@ def test_oracle_gap_is_zero_for_the_oracle_and_the_squared_estimate_difference_o
     assert "oracle_gap" not in env.step(np.zeros(4))[4]["rewards"]
 
 
+@pytest.mark.parametrize("opponent", ["constant:beacon", "switching", "hopping", "ramp:beacon"])
+def test_attack_sign_random_draws_each_episode_in_both_directions(opponent):
+    """attack.sign: random gives the full-bias attacks +tau or -tau per episode, the same for the
+    same seed; a fixed sign is never drawn."""
+    def injections(sign, seeds):
+        env = FollowEnv(config={"duration": 30.0, "opponent": opponent, "attack": {"sign": sign}})
+        out = []
+        for seed in seeds:
+            env.reset(seed=seed)
+            played = [env.step(np.zeros(4))[4]["attack"] for _ in range(300)]
+            out.append(np.sum(played, axis=0))
+        return np.array(out)
+
+    drawn = injections("random", range(16))
+    signs = np.sign(drawn.sum(axis=1))
+    assert set(signs) == {-1.0, 1.0}
+    assert np.array_equal(drawn, injections("random", range(16)))
+    assert np.all(np.sign(injections(-1, range(4)).sum(axis=1)) == -1.0)
+    assert np.all(np.sign(injections(1, range(4)).sum(axis=1)) == 1.0)
+    with pytest.raises(ValueError, match="sign"):
+        FollowEnv(config={"attack": {"sign": 0}})
+
+
+def test_cusum_climbs_by_the_shift_less_the_drift_and_stays_in_its_bounds():
+    up, low = np.zeros(2), np.zeros(2)
+    for step in range(1, 6):  # a constant standardised shift of +1.5 on the first entry, none on the second
+        up, low = game.cusum(up, low, np.array([1.5, 0.0]), 0.5, 20.0)
+        assert up[0] == pytest.approx(step * 1.0) and low[0] == 0.0
+        assert up[1] == 0.0 and low[1] == 0.0
+    for _ in range(30):
+        up, low = game.cusum(up, low, np.array([4.0, -4.0]), 0.5, 20.0)
+    assert up[0] == 20.0 and low[1] == 20.0 and up[1] == 0.0  # held at the cap
+    # noise-only residual stds: the beacon (smallest noise) sits closest to the median
+    std = game.residual_to_median_std(np.array([0.3, 0.5, 0.1, 1.0]))
+    noise = np.random.default_rng(9).standard_normal((200_000, 4)) * np.array([0.3, 0.5, 0.1, 1.0])
+    assert std == pytest.approx((noise - game.median_reading(noise)[:, None]).std(axis=0), rel=0.02)
+    assert np.argmin(std) == game.SENSORS.index("beacon")
+
+
+def test_readings_cusum_exposes_a_small_beacon_bias_and_not_the_noise():
+    """observation.readings_cusum: the last 4 entries are (S+ - S-) / cap; a 0.1 m/s beacon bias
+    (half its residual's noise) holds the beacon's above half the cap, noise alone keeps it near zero."""
+    from hwattack.players import FixedBiasAttack
+
+    def beacon_statistic(bias):
+        env = FollowEnv(config={"duration": 30.0, "observation": {"readings_smoothing": 5, "readings_cusum": 0.25}})
+        env.set_opponents([lambda: FixedBiasAttack(bias, ("beacon",))])
+        obs, _ = env.reset(seed=3)
+        assert obs.shape == (env.observation_size("defender"),) == (5 + 3 * 4,)  # history, residuals, average, CUSUM
+        return np.array([env.step(np.zeros(4))[0][-4 + game.SENSORS.index("beacon")] for _ in range(300)])
+
+    assert beacon_statistic(0.0).mean() < 0.1
+    assert beacon_statistic(0.1)[150:].mean() > 0.5
+    assert beacon_statistic(-0.1)[150:].mean() < -0.5
+    assert FollowEnv(config={"observation": {"readings_smoothing": 5}}).observation_size("defender") + 4 == \
+        FollowEnv(config={"observation": {"readings_smoothing": 5, "readings_cusum": 0.25}}).observation_size("defender")
+
+
 def test_expected_oracle_gap_is_the_mean_of_the_sampled_gap():
     """game.expected_oracle_gap against a Monte Carlo mean of (w^T (z + a) - w_o^T (z + a))^2."""
     rng = np.random.default_rng(3)

@@ -38,6 +38,36 @@ def test_constant_attack_is_the_full_bias_on_its_target():
     assert np.allclose(infos[-1]["attack"], TAU)
 
 
+@pytest.mark.parametrize("fraction", [-0.2, 0.05, 1.0])
+def test_fixed_bias_attack_holds_its_fraction_of_tau_on_its_target(fraction):
+    from hwattack.players import FixedBiasAttack
+
+    env = FollowEnv(config={"duration": 2.0})
+    env.set_opponents([lambda: FixedBiasAttack(fraction, ("beacon", "radar"))])
+    env.reset(seed=0)
+    for _ in range(20):
+        info = env.step(np.zeros(4))[4]
+        assert np.allclose(info["attack"], fraction * TAU * game.sensor_mask(["radar", "beacon"]))
+    with pytest.raises(ValueError, match=r"outside \[-1, 1\]"):
+        FixedBiasAttack(1.5)
+
+
+def test_stealth_attack_draws_log_uniform_sizes_of_both_signs_on_its_target():
+    env = FollowEnv(config={"duration": 1.0, "opponent": "stealth:beacon"})
+    drawn = []
+    for seed in range(3000):
+        env.reset(seed=seed)
+        drawn.append(env.injection.copy())
+    drawn = np.array(drawn)
+    assert np.all(drawn[:, [0, 1, 3]] == 0)
+    size = np.abs(drawn[:, BEACON]) / TAU[BEACON]
+    assert size.min() >= 0.02 and size.max() <= 1.0
+    # log-uniform on [0.02, 1]: P(size < x) = log(x / 0.02) / log(50)
+    for x in (0.05, 0.1, 0.3):
+        assert np.mean(size < x) == pytest.approx(np.log(x / 0.02) / np.log(50), abs=0.03)
+    assert np.mean(drawn[:, BEACON] < 0) == pytest.approx(0.5, abs=0.03)
+
+
 def test_random_attack_stays_in_the_box_and_on_the_surface():
     _, infos = play("random", steps=200, attack={"surface": ["camera", "roadside"]})
     attacks = np.array([i["attack"] for i in infos])

@@ -113,6 +113,7 @@ class FollowEnv(AbstractEnv):
         self.tau = np.array([p.attack.tau[s] for s in game.SENSORS])
         self.variance = np.square(self.noise_std)
         self.precision = 1.0 / self.variance
+        self.residual_std = game.residual_to_median_std(self.noise_std) if p.observation.readings_cusum > 0 else None
         # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
         self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
         self.track_expected_oracle_gap = bool(p.reward.defender.oracle_gap_expected or p.reward.attacker.oracle_gap_expected)
@@ -120,7 +121,7 @@ class FollowEnv(AbstractEnv):
         self.track_expected_error = bool(p.reward.defender.estimation_error_expected
                                          or p.reward.attacker.estimation_error_expected)
         self.surface = game.sensor_mask(p.attack.surface)
-        self.attack_sign = float(p.attack.sign)
+        self.attack_sign = 1.0 if p.attack.sign == "random" else float(p.attack.sign)  # random: drawn at reset
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
         self.defender_prior = -2.0 * np.log(self.noise_std) if p.defender_prior == "inverse_variance" else 0.0
         # Steps of history kept; an embedded model that observes more (the history is a per-player
@@ -155,7 +156,8 @@ class FollowEnv(AbstractEnv):
         obs = self.params.observation
         if role != "defender" or obs.readings == "none":
             return 0
-        return game.N_SENSORS * (1 + (obs.readings_smoothing > 0) + (obs.readings_smoothing_slow > 0))
+        return game.N_SENSORS * (1 + (obs.readings_smoothing > 0) + (obs.readings_smoothing_slow > 0)
+                                 + (obs.readings_cusum > 0))
 
     def history_steps(self, role: str, observation_size: int) -> int:
         """The history length of a policy whose observation of ``role`` has ``observation_size``
@@ -207,6 +209,8 @@ class FollowEnv(AbstractEnv):
         self.error_average = 0.0
         self.residual_average = np.zeros(game.N_SENSORS)
         self.residual_average_slow = np.zeros(game.N_SENSORS)
+        self.cusum_upper = np.zeros(game.N_SENSORS)
+        self.cusum_lower = np.zeros(game.N_SENSORS)
         self._residual_cache = None
         self.crashed = False
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "collision": 0.0}
@@ -226,6 +230,8 @@ class FollowEnv(AbstractEnv):
         if len(self._pool) > 1:
             factory = self._pool[int(self.np_random.choice(len(self._pool), p=self._pool_probs))]
         self.opponent = factory()
+        if p.attack.sign == "random":  # before the opponent's reset, which reads it
+            self.attack_sign = float(self.np_random.choice([-1.0, 1.0]))
         self.opponent.reset(self)
         self.awaiting_opponent = self._step_started = False
         self._opponent_move = None
@@ -321,6 +327,11 @@ class FollowEnv(AbstractEnv):
             slow = self.params.observation.readings_smoothing_slow
             if slow > 0:
                 self.residual_average_slow = game.exponential_average(self.residual_average_slow, self._residuals(), slow)
+        if self.params.observation.readings_cusum > 0:
+            z = (self.readings - game.median_reading(self.readings)) / self.residual_std
+            self.cusum_upper, self.cusum_lower = game.cusum(self.cusum_upper, self.cusum_lower, z,
+                                                            self.params.observation.readings_cusum,
+                                                            self.params.observation.readings_cusum_cap)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
@@ -458,6 +469,8 @@ class FollowEnv(AbstractEnv):
                 parts.append(self.residual_average)
             if self.params.observation.readings_smoothing_slow > 0:
                 parts.append(self.residual_average_slow)
+            if self.params.observation.readings_cusum > 0:
+                parts.append((self.cusum_upper - self.cusum_lower) / self.params.observation.readings_cusum_cap)
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
