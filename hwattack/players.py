@@ -137,7 +137,11 @@ class RandomBiasAttack(Attacker):
     def reset(self, env):
         super().reset(env)
         sign = env.np_random.choice([-1.0, 1.0], N_SENSORS)
-        self.bias = sign * env.np_random.uniform(0.0, 1.0, N_SENSORS) * env.tau * self.mask
+        self.bias = sign * self._magnitude(env) * env.tau * self.mask
+
+    def _magnitude(self, env) -> np.ndarray:
+        """|bias| / tau_k per sensor."""
+        return env.np_random.uniform(0.0, 1.0, N_SENSORS)
 
     def act(self, env):
         return self.bias
@@ -150,18 +154,15 @@ class StealthBiasAttack(RandomBiasAttack):
 
     LOW = 0.02
 
-    def reset(self, env):
-        Attacker.reset(self, env)
-        sign = env.np_random.choice([-1.0, 1.0], N_SENSORS)
-        size = np.exp(env.np_random.uniform(np.log(self.LOW), 0.0, N_SENSORS))
-        self.bias = sign * size * env.tau * self.mask
+    def _magnitude(self, env) -> np.ndarray:
+        return np.exp(env.np_random.uniform(np.log(self.LOW), 0.0, N_SENSORS))
 
 
 # |bias| / tau of a sweep: from hidden in the beacon's noise (0.05 tau = 0.05 m/s) to the full tau
 SWEEP_FRACTIONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 1.0)
 
 
-class FixedBiasAttack(Attacker):
+class FixedBiasAttack(RandomBiasAttack):
     """A bias of ``fraction`` x tau_k on every targeted sensor, all episode long: ``bias`` with its
     size and sign held fixed, for sweeps over both (benchmarks/bias_sweep.py). Not a spec kind:
     built with its fraction, e.g. ``FixedBiasAttack(-0.2, ("beacon",))``."""
@@ -172,8 +173,9 @@ class FixedBiasAttack(Attacker):
         super().__init__(f"bias{fraction:+.2f}tau" + (":" + "+".join(target) if target else ""), target)
         self.fraction = float(fraction)
 
-    def act(self, env):
-        return self.fraction * env.tau * self.mask
+    def reset(self, env):  # nothing drawn: the same bias in every episode
+        Attacker.reset(self, env)
+        self.bias = self.fraction * env.tau * self.mask
 
 
 class RampAttack(Attacker):
