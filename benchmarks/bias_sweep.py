@@ -45,6 +45,8 @@ def main() -> None:
     model = load_model(cfg.defender.algo, args.run / "defender.zip")
     defenders = {"learned": lambda: ModelPlayer(model, "defender", name="learned"),
                  "oracle": lambda: make_player("oracle", "defender")}
+    if cfg.scenario.spacing_feedback.gain > 0:  # the learned defender plays the feedback: so does this oracle
+        defenders["oracle_feedback"] = lambda: make_player("oracle_feedback", "defender")
     fractions = [s * f for s in (1.0, -1.0) for f in SWEEP_FRACTIONS]
     attackers = {f"{f:+.2f}": (lambda f=f: FixedBiasAttack(f, (args.sensor,))) for f in fractions}
     rows = summarize(evaluate(cfg.scenario, defenders, attackers, args.episodes, args.seed))
@@ -53,11 +55,14 @@ def main() -> None:
     tau = cfg.scenario.attack.tau[args.sensor]
     print(f"{args.run}: constant bias on the {args.sensor} (tau {tau:g} m/s), {args.episodes} episodes each, "
           f"seeds {args.seed}..{args.seed + args.episodes - 1}")
-    print("| bias [m/s] | learned | oracle | learned collisions |")
-    print("|---:|---:|---:|---:|")
+    others = [d for d in defenders if d != "learned"]
+    print("| bias [m/s] | learned | " + " | ".join(others) + " | learned collisions |")
+    print("|---:|---:|" + "---:|" * len(others) + "---:|")
     for f in fractions:
-        c, o = cell[(f"{f:+.2f}", "learned")], cell[(f"{f:+.2f}", "oracle")]
-        print(f"| {f * tau:+.2f} | {c.mean_abs_deviation:.2f} | {o.mean_abs_deviation:.2f} | {c.collision_rate:.0%} |")
+        c = cell[(f"{f:+.2f}", "learned")]
+        print(f"| {f * tau:+.2f} | {c.mean_abs_deviation:.2f} | "
+              + " | ".join(f"{cell[(f'{f:+.2f}', d)].mean_abs_deviation:.2f}" for d in others)
+              + f" | {c.collision_rate:.0%} |")
     worst = {}
     for sign in (1.0, -1.0):
         keys = [f"{f:+.2f}" for f in fractions if np.sign(f) == sign]

@@ -33,6 +33,8 @@ from pathlib import Path
 
 ATTACKS = {"a": "constant:beacon", "b": "switching", "c": "constant"}
 BASELINES = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle", "static:camera"]
+# with scenario.spacing_feedback on, the learned defender plays it: so do these, for a fair comparison
+FEEDBACK_BASELINES = ["inverse_variance_feedback", "oracle_feedback"]
 
 
 def main() -> None:
@@ -91,14 +93,16 @@ def main() -> None:
         return lambda: ModelPlayer(best_responses[name], "attacker", name=name)
 
     defenders = {"learned": lambda: ModelPlayer(defender_model, "defender", name="learned")}
-    defenders |= {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in BASELINES}
+    feedback = cfg.scenario.spacing_feedback.gain > 0
+    baselines = BASELINES + (FEEDBACK_BASELINES if feedback else [])
+    defenders |= {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in baselines}
     attackers = {spec: player(spec) for spec in ATTACKS.values()} | {"best_response": br_player("best_response")}
     rows = summarize(evaluate(cfg.scenario, defenders, attackers, args.episodes, args.eval_seed))
     # the beacon-only best response plays in the scenario restricted to the beacon (its training surface)
     rows += summarize(evaluate(beacon_cfg.scenario, defenders, {"best_response:beacon": br_player("best_response:beacon")},
                                args.episodes, args.eval_seed))
     trained_on = sorted((set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)) - {"none", *ATTACKS.values()})
-    pair = {"learned": defenders["learned"], "oracle": defenders["oracle"]}
+    pair = {name: defenders[name] for name in ("learned", "oracle", "oracle_feedback") if name in defenders}
     rows += summarize(evaluate(cfg.scenario, pair, {spec: player(spec) for spec in trained_on}, args.episodes, args.eval_seed))
     sweep = {}
     if args.sweep_episodes:
@@ -146,6 +150,10 @@ def main() -> None:
     print(f"(d) exploitability: learned mean regret under the best response / under the worst trained-against attack "
           f"({worst}) = {regret('best_response', 'learned') / regret(worst, 'learned'):.2f}; beacon-only best response / "
           f"{a} = {regret('best_response:beacon', 'learned') / regret(a, 'learned'):.2f} (target <= 1.5 for both)")
+    if feedback:
+        print(f"with the spacing feedback (gain {cfg.scenario.spacing_feedback.gain:g}/m), against the oracle "
+              f"that plays it too: (a) learned/oracle_feedback {dev(a, 'learned') / dev(a, 'oracle_feedback'):.2f}, "
+              f"(b) {dev(b, 'learned') / dev(b, 'oracle_feedback'):.2f}")
     if sweep:
         print("beacon bias sweep, learned mean |deviation| in m (" + f"{args.sweep_episodes} episodes each): "
               + ", ".join(f"{name} {dev(name, 'learned'):.2f}" for name in sweep))

@@ -27,6 +27,12 @@ scenario:
   # a = 0 plays the static inverse-variance weights; temperature 5 lets a policy drop a sensor to ~1e-4
   defender_prior: inverse_variance
   defender_temperature: 5.0
+  # The GM follower has no spacing term: the learned defender's weights move a share gain * |deviation|
+  # onto the higher (fallen back) or lower (too close) of its two most-weighted readings, which biases
+  # the estimate against the deviation (game.spacing_feedback_weights; docs/benchmarks.md)
+  spacing_feedback:
+    gain: 3.0              # [1/m] the whole weight at 1/3 m
+    candidates: 2
   reward:
     defender:              # privileged training signal; evaluation reports deviation and regret
       estimation_error: 0.0
@@ -62,6 +68,6 @@ validation:                # keep the best of the defender checkpoints on held-o
   include_warmup: false
 evaluation:
   attacks: [none, constant:beacon, switching, ramp:beacon, random, constant]
-  defenders: [equal, inverse_variance, kalman, median, kalman_gated, oracle]
+  defenders: [equal, inverse_variance, kalman, median, kalman_gated, oracle, inverse_variance_feedback, oracle_feedback]
   episodes: 5
   seed: 1000000

@@ -26,6 +26,9 @@ if TYPE_CHECKING:
 class Defence(NamedTuple):
     weights: np.ndarray  # on the simplex
     estimate: float | None = None  # None: the env fuses w^T z (eq. (estimation2))
+    # The weights the privileged rewards score, when they are not the fused ones: a policy's own
+    # weights before the spacing feedback (FollowEnv.spacing_feedback). None: ``weights``.
+    scored: np.ndarray | None = None
 
 
 class Player(ABC):
@@ -286,6 +289,24 @@ class KalmanFilter(Defender):
         return Defence(self.last_weights, self.x)
 
 
+class WithSpacingFeedback(Defender):
+    """A baseline's weights with the scenario's spacing feedback (``scenario.spacing_feedback``,
+    game.spacing_feedback_weights), as the learned defender plays it when its gain is > 0: so a
+    learned defender with the feedback is compared with the same baselines with it."""
+
+    def __init__(self, name: str, inner: Defender):
+        super().__init__(name)
+        self.inner = inner
+
+    def reset(self, env):
+        if env.params.spacing_feedback.gain <= 0.0:
+            raise ValueError(f"defender {self.name!r} needs scenario.spacing_feedback.gain > 0 (it is 0: off)")
+        self.inner.reset(env)
+
+    def act(self, env):
+        return env.spacing_feedback(self.inner.act(env).weights)
+
+
 # ------------------------------------------------------------------ learned players
 
 
@@ -403,6 +424,8 @@ DEFENDERS: dict[str, Callable[[str], Defender]] = {
     "kalman_gated": lambda name: KalmanFilter(name, gated=True),
     "oracle": Oracle,
     "static": StaticSensor,  # needs a sensor: static:camera
+    "inverse_variance_feedback": lambda name: WithSpacingFeedback(name, InverseVariance(name)),
+    "oracle_feedback": lambda name: WithSpacingFeedback(name, Oracle(name)),
 }
 
 

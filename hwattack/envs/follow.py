@@ -337,9 +337,19 @@ class FollowEnv(AbstractEnv):
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
         action = _finite_vector(action, f"{role} action")
         if role == "defender":
-            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature,
-                                                self.defender_prior))
+            return self.spacing_feedback(game.softmax_weights(game.clip(action, -1.0, 1.0),
+                                                              self.params.defender_temperature, self.defender_prior))
         return game.clip(action, -1.0, 1.0) * self.tau
+
+    def spacing_feedback(self, weights: np.ndarray) -> Defence:
+        """``weights`` with the scenario's spacing feedback (game.spacing_feedback_weights) on the
+        current readings and deviation; the rewards score ``weights`` themselves, so a learner is
+        taught the same fusion with the feedback on or off."""
+        fb = self.params.spacing_feedback
+        if fb.gain == 0.0:
+            return Defence(weights)
+        fused = game.spacing_feedback_weights(weights, self.readings, self.deviation, fb.gain, fb.max_share, fb.candidates)
+        return Defence(fused, scored=weights)
 
     def _play(self, defence: Defence) -> None:
         """Advance the game one step with the defender's move (the attack is already applied)."""
@@ -349,10 +359,13 @@ class FollowEnv(AbstractEnv):
             raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {self.weights.tolist()}")
         if defence.estimate is not None and not np.isfinite(defence.estimate):
             raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
+        scored = self.weights if defence.scored is None else _finite_vector(defence.scored, "defender scored weights")
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
         error = self.estimated_speed - self.leader_speed
+        # the privileged rewards score the scored weights' own fusion (the same one without feedback)
+        scored_error = error if defence.scored is None else float(game.fuse(scored, self.readings)) - self.leader_speed
 
         self.follower_speed = float(
             game.gm_follower_speed(
@@ -367,7 +380,7 @@ class FollowEnv(AbstractEnv):
         self.deviation = self.spacing - self.optimal_spacing
         self.filtered_error = theory.filtered_estimation_error(self.filtered_error, error, p.lam, p.dt)
         self.paper_deviation = theory.paper_deviation_step(self.paper_deviation, self.filtered_error)
-        self.error_average = game.exponential_average(self.error_average, error, p.reward.bias_steps)
+        self.error_average = game.exponential_average(self.error_average, scored_error, p.reward.bias_steps)
         self.step_count += 1
         self.steps = self.step_count
         self.played_readings, self.played_injection = self.readings, self.injection
@@ -379,7 +392,7 @@ class FollowEnv(AbstractEnv):
             self.follower.color = self.leader.color = CRASH_COLOR
         self._costs = {
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
-            "estimation_error": float(error**2),
+            "estimation_error": float(scored_error**2),
             "estimation_bias": self.error_average**2,
             "collision": float(self.crashed),
         }
@@ -390,7 +403,7 @@ class FollowEnv(AbstractEnv):
             oracle = game.oracle_weights(self.precision, self.injection)
             sampled_gap = 0.0  # an extra fusion: only when a sampled gap is reported
             if self.track_oracle_gap or defence.estimate is not None:
-                sampled_gap = float(error**2) if to_truth else float((self.estimated_speed - game.fuse(oracle, self.readings)) ** 2)
+                sampled_gap = float(scored_error**2) if to_truth else float((scored_error + self.measured_leader_speed - game.fuse(oracle, self.readings)) ** 2)
             if self.track_oracle_gap:
                 self._costs["oracle_gap"] = sampled_gap
             if self.track_expected_oracle_gap:
@@ -398,20 +411,20 @@ class FollowEnv(AbstractEnv):
                 if defence.estimate is not None:
                     self._costs["oracle_gap_expected"] = sampled_gap
                 elif to_truth:
-                    self._costs["oracle_gap_expected"] = game.expected_estimation_error(self.weights, self.injection, self.variance)
+                    self._costs["oracle_gap_expected"] = game.expected_estimation_error(scored, self.injection, self.variance)
                 else:
-                    self._costs["oracle_gap_expected"] = game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance)
+                    self._costs["oracle_gap_expected"] = game.expected_oracle_gap(scored, oracle, self.injection, self.variance)
             if self.track_oracle_gap_bias:
                 if defence.estimate is not None:  # a filter's bias is not separable from its noise
                     self._costs["oracle_gap_bias"] = sampled_gap
                 else:  # to the true speed the bias is (w^T a)^2: the reference weights are zero
                     reference = np.zeros_like(oracle) if to_truth else oracle
-                    self._costs["oracle_gap_bias"] = game.oracle_gap_bias(self.weights, reference, self.injection)
+                    self._costs["oracle_gap_bias"] = game.oracle_gap_bias(scored, reference, self.injection)
         if self.track_expected_error:
             # a filter's estimate is not w^T z: it is scored by its sampled error
             self._costs["estimation_error_expected"] = (
-                game.expected_estimation_error(self.weights, self.injection, self.variance) if defence.estimate is None
-                else float(error**2)
+                game.expected_estimation_error(scored, self.injection, self.variance) if defence.estimate is None
+                else float(scored_error**2)
             )
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
