@@ -26,12 +26,14 @@ def main() -> None:
     parser.add_argument("--sensor", default="beacon")
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--seed", type=int, default=2_600_000)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a key of the run's config (repeatable), e.g. scenario.spacing_feedback.gain=3")
     args = parser.parse_args()
 
     import torch
 
     torch.set_num_threads(1)
-    from hwattack.cli import _load_run_config
+    from hwattack.cli import _load_run_config, _override
     from hwattack.evaluation import evaluate, summarize
     from hwattack.game import SENSORS
     from hwattack.players import SWEEP_FRACTIONS, FixedBiasAttack, ModelPlayer, make_player
@@ -41,7 +43,7 @@ def main() -> None:
         parser.error(f"--sensor {args.sensor!r}: valid sensors: {list(SENSORS)}")
 
     started = time.perf_counter()
-    cfg = _load_run_config(args.run)
+    cfg = _override(_load_run_config(args.run), args.set)
     model = load_model(cfg.defender.algo, args.run / "defender.zip")
     defenders = {"learned": lambda: ModelPlayer(model, "defender", name="learned"),
                  "oracle": lambda: make_player("oracle", "defender")}
@@ -53,7 +55,7 @@ def main() -> None:
     cell = {(r.attacker, r.defender): r for r in rows}
 
     tau = cfg.scenario.attack.tau[args.sensor]
-    print(f"{args.run}: constant bias on the {args.sensor} (tau {tau:g} m/s), {args.episodes} episodes each, "
+    print(f"{args.run}" + (f" (with {', '.join(args.set)})" if args.set else "") + ": constant bias on the {args.sensor} (tau {tau:g} m/s), {args.episodes} episodes each, "
           f"seeds {args.seed}..{args.seed + args.episodes - 1}")
     others = [d for d in defenders if d != "learned"]
     print("| bias [m/s] | learned | " + " | ".join(others) + " | learned collisions |")
@@ -74,4 +76,13 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import typer
+
+    from hwattack.config import ConfigError
+
+    try:
+        main()
+    except ConfigError as e:  # a bad --set: one line, as the CLI prints it
+        raise SystemExit(f"error: {e}") from None
+    except typer.Exit as e:  # a bad run folder: the CLI's helpers have printed why
+        raise SystemExit(e.exit_code) from None

@@ -46,6 +46,8 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=2_000_000)
     parser.add_argument("--br-steps", type=int, default=60_000, help="training steps of the fresh best-response attacker")
     parser.add_argument("--sweep-episodes", type=int, default=5, help="episodes per bias of the beacon bias sweep (0: skip)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a key of the run's config (repeatable), e.g. scenario.spacing_feedback.gain=3")
     args = parser.parse_args()
     if (args.run is None) == (not args.train):
         parser.error("give a RUN_DIR or --train")
@@ -56,7 +58,7 @@ def main() -> None:
     from stable_baselines3.common.env_util import make_vec_env  # noqa: F401  (import cost outside timings)
 
     from hwattack import theory
-    from hwattack.cli import _load_run_config
+    from hwattack.cli import _load_run_config, _override
     from hwattack.config import resolve_train_config
     from hwattack.evaluation import evaluate, summarize
     from hwattack.players import SWEEP_FRACTIONS, FixedBiasAttack, ModelPlayer, make_player
@@ -64,15 +66,17 @@ def main() -> None:
 
     started = time.perf_counter()
     if args.train:
-        cfg = resolve_train_config("follow", extra={"recording": {"enabled": False}, "seed": args.seed})
+        cfg = resolve_train_config("follow", overrides=args.set, extra={"recording": {"enabled": False}, "seed": args.seed})
         tmp = Path(tempfile.mkdtemp(prefix="defender_quality_"))
         result = train(cfg, tmp, args.seed, log=print)
         defender_model = result.defender
         source = f"trained here with the defaults, seed {args.seed}, {sum(p['steps'] for p in result.phases)} env steps"
     else:
-        cfg = _load_run_config(args.run)
+        cfg = _override(_load_run_config(args.run), args.set)
         defender_model = load_model(cfg.defender.algo, args.run / "defender.zip")
         source = f"run folder {args.run} (training seed {cfg.seed})"
+    if args.set:
+        source += ", with " + ", ".join(args.set)
 
     # (d): fresh best responses against the frozen learned defender, over the scenario's whole surface
     # (not the run's schedule.attacker_surface) and over the beacon alone
@@ -153,7 +157,9 @@ def main() -> None:
     if feedback:
         print(f"with the spacing feedback (gain {cfg.scenario.spacing_feedback.gain:g}/m), against the oracle "
               f"that plays it too: (a) learned/oracle_feedback {dev(a, 'learned') / dev(a, 'oracle_feedback'):.2f}, "
-              f"(b) {dev(b, 'learned') / dev(b, 'oracle_feedback'):.2f}")
+              f"(b) {dev(b, 'learned') / dev(b, 'oracle_feedback'):.2f}; (d) whole-surface best response, learned/oracle_feedback "
+              f"regret {regret('best_response', 'learned') / regret('best_response', 'oracle_feedback'):.2f} "
+              f"(a shared bias no defender removes: the bound for the ratio above)")
     if sweep:
         print("beacon bias sweep, learned mean |deviation| in m (" + f"{args.sweep_episodes} episodes each): "
               + ", ".join(f"{name} {dev(name, 'learned'):.2f}" for name in sweep))
@@ -164,4 +170,13 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import typer
+
+    from hwattack.config import ConfigError
+
+    try:
+        main()
+    except ConfigError as e:  # a bad --set: one line, as the CLI prints it
+        raise SystemExit(f"error: {e}") from None
+    except typer.Exit as e:  # a bad run folder: the CLI's helpers have printed why
+        raise SystemExit(e.exit_code) from None

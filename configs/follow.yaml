@@ -28,11 +28,12 @@ scenario:
   defender_prior: inverse_variance
   defender_temperature: 5.0
   # The GM follower has no spacing term: the learned defender's weights move a share gain * |deviation|
-  # onto the higher (fallen back) or lower (too close) of its two most-weighted readings, which biases
-  # the estimate against the deviation (game.spacing_feedback_weights; docs/benchmarks.md)
+  # onto the higher (fallen back) or lower (too close) of its three most-weighted readings, which
+  # biases the estimate against the deviation (game.spacing_feedback_weights). Three, not two: on
+  # seed 0 the all-sensor bias moved it 0.89 m, not 5.8 m (docs/benchmarks.md, tuning runs)
   spacing_feedback:
     gain: 3.0              # [1/m] the whole weight at 1/3 m
-    candidates: 2
+    candidates: 3
   reward:
     defender:              # privileged training signal; evaluation reports deviation and regret
       estimation_error: 0.0

@@ -394,7 +394,7 @@ class ModelPlayer(Player):
     def game_move(self, env, action: np.ndarray):
         """The game-level move for one env from one row of :meth:`forward`'s actions."""
         if self.table is not None:
-            move = self.discrete_env_action(self.role, self.table, action)
+            move = self.discrete_env_action(self.role, self.table, action, env)
             return move if self.role == "defender" else self._masked(env.game_action(self.role, move))
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
         return self._masked(env.game_action(self.role, np.clip(action, -1.0, 1.0)))

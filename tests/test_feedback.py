@@ -90,3 +90,45 @@ def test_feedback_holds_the_spacing_under_a_bias_below_the_noise():
     drift = 0.1 * INVERSE_VARIANCE[2]
     assert plain.mean_abs_deviation == pytest.approx(drift * 60.0 / 2, rel=0.3)
     assert fed_back.mean_abs_deviation < 0.15 * plain.mean_abs_deviation
+
+
+def test_the_discrete_defender_plays_the_feedback_too():
+    from hwattack.paper_dqn import DiscreteGameActions
+
+    env = DiscreteGameActions(FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
+                                                "spacing_feedback": {"gain": 5.0}}), "defender")
+    env.reset(seed=1)
+    for index in range(20):
+        point = env.table[index]
+        readings, deviation = env.unwrapped.readings.copy(), env.unwrapped.deviation
+        info = env.step(index)[4]
+        np.testing.assert_allclose(info["weights"], game.spacing_feedback_weights(point, readings, deviation, 5.0))
+    assert abs(deviation) > 0.0  # the feedback had a deviation to act on
+
+
+def test_the_spacing_settles_where_the_pick_cancels_the_bias_it_lets_through():
+    """Static inverse-variance weights under a beacon bias b pass beta = w_b b; with the feedback's
+    share s = gain * d on the higher of the beacon and the camera, the estimate's bias is
+    (1 - s) beta + s E[max(b + e_b, e_c)], zero at d = s / gain (E of the max of two Gaussians
+    in closed form: mu_1 Phi(a) + mu_2 Phi(-a) + theta phi(a), theta^2 = sigma_1^2 + sigma_2^2,
+    a = (mu_1 - mu_2) / theta). The GM loop holds the spacing there on average."""
+    from math import erf, exp, pi, sqrt
+
+    bias, gain = -0.1, 3.0
+    beta = INVERSE_VARIANCE[2] * bias
+    theta = float(np.hypot(NOISE[2], NOISE[0]))
+    a = bias / theta
+    expected_max = bias * 0.5 * (1 + erf(a / sqrt(2))) + theta * exp(-a * a / 2) / sqrt(2 * pi)
+    settled = -beta / (expected_max - beta) / gain  # 0.17 m behind o(v)
+    env = make_eval_env(FollowEnv(config={"spacing_feedback": {"gain": gain}}).params)
+    defender, deviations = make_player("inverse_variance_feedback", "defender"), []
+    for seed in range(4):
+        env.set_opponents([lambda: FixedBiasAttack(bias, ("beacon",))])
+        env.reset(seed=seed)
+        defender.reset(env)
+        for step in range(env.max_steps):
+            deviation = env.step(defender.act(env))[4]["deviation"]
+            if step >= 300:  # after the first 30 s: the loop has settled (time constant ~ 2 s)
+                deviations.append(deviation)
+    assert settled == pytest.approx(0.17, abs=0.01)
+    assert np.mean(deviations) == pytest.approx(settled, abs=0.05)

@@ -403,7 +403,8 @@ class FollowEnv(AbstractEnv):
             oracle = game.oracle_weights(self.precision, self.injection)
             sampled_gap = 0.0  # an extra fusion: only when a sampled gap is reported
             if self.track_oracle_gap or defence.estimate is not None:
-                sampled_gap = float(scored_error**2) if to_truth else float((scored_error + self.measured_leader_speed - game.fuse(oracle, self.readings)) ** 2)
+                scored_estimate = scored_error + self.measured_leader_speed
+                sampled_gap = float(scored_error**2) if to_truth else float((scored_estimate - game.fuse(oracle, self.readings)) ** 2)
             if self.track_oracle_gap:
                 self._costs["oracle_gap"] = sampled_gap
             if self.track_expected_oracle_gap:
