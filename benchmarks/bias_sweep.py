@@ -1,11 +1,12 @@
 """A trained defender against a constant bias on one sensor, by size and sign.
 
-    python benchmarks/bias_sweep.py RUN_DIR [--sensor beacon] [--episodes 6] [--seed 2600000]
+    python benchmarks/bias_sweep.py RUN_DIR [--sensor beacon] [--episodes 6] [--seed 2600000] [--set KEY=VALUE]
 
 The attack `bias` draws its size and sign per episode; this holds each one fixed for the whole
 episode, from a few hundredths of tau (hidden in the noise) to the full tau, in both directions
 (+: the follower closes in, -: it falls back), and prints the mean |deviation| of the run's
-learned defender and of the oracle for each. It is what the best-response attackers of
+learned defender and of the oracle (and of oracle_feedback when the run plays the spacing
+feedback) for each. It is what the best-response attackers of
 docs/benchmarks.md search through. Seeds apart from the benchmark's 2,000,000+; the last line
 prints the worst bias of each sign.
 """
@@ -55,7 +56,8 @@ def main() -> None:
     cell = {(r.attacker, r.defender): r for r in rows}
 
     tau = cfg.scenario.attack.tau[args.sensor]
-    print(f"{args.run}" + (f" (with {', '.join(args.set)})" if args.set else "") + ": constant bias on the {args.sensor} (tau {tau:g} m/s), {args.episodes} episodes each, "
+    overrides = f" (with {', '.join(args.set)})" if args.set else ""
+    print(f"{args.run}{overrides}: constant bias on the {args.sensor} (tau {tau:g} m/s), {args.episodes} episodes each, "
           f"seeds {args.seed}..{args.seed + args.episodes - 1}")
     others = [d for d in defenders if d != "learned"]
     print("| bias [m/s] | learned | " + " | ".join(others) + " | learned collisions |")

@@ -17,6 +17,9 @@ neither in training nor in the run's own evaluation, under
       Then a scripted probe the best responses may miss: a constant beacon bias of each size and sign
       in players.SWEEP_FRACTIONS x tau (--sweep-episodes each, learned defender only), its worst
       cell set against the constant beacon attack as well.
+With scenario.spacing_feedback on (the follow defaults), the baselines inverse_variance_feedback and
+oracle_feedback play it too, and the ratios to oracle_feedback are printed beside the targets'.
+--set KEY=VALUE overrides the run's config (e.g. the feedback on an older run's defender).
 Prints a table of mean |deviation| and collision rate per defender and attack, then the ratios of
 the targets in its last lines. Numbers are what this run measured; nothing is cached.
 """
@@ -159,7 +162,8 @@ def main() -> None:
               f"that plays it too: (a) learned/oracle_feedback {dev(a, 'learned') / dev(a, 'oracle_feedback'):.2f}, "
               f"(b) {dev(b, 'learned') / dev(b, 'oracle_feedback'):.2f}; (d) whole-surface best response, learned/oracle_feedback "
               f"regret {regret('best_response', 'learned') / regret('best_response', 'oracle_feedback'):.2f} "
-              f"(a shared bias no defender removes: the bound for the ratio above)")
+              f"(over all four sensors it finds a shared bias that no defender removes, so this, not the ratio to "
+              f"the scripted attacks, says how far the learned defender is from the best one)")
     if sweep:
         print("beacon bias sweep, learned mean |deviation| in m (" + f"{args.sweep_episodes} episodes each): "
               + ", ".join(f"{name} {dev(name, 'learned'):.2f}" for name in sweep))
