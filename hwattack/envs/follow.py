@@ -201,7 +201,7 @@ class FollowEnv(AbstractEnv):
         self.optimal_spacing = optimal
         self.deviation = self.spacing - optimal
         self.estimated_speed = self.measured_leader_speed = self.leader_speed
-        self.weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
+        self.weights = self.policy_weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
         self.injection = np.zeros(game.N_SENSORS)
         self.braking_left = 0
         self.filtered_error = 0.0
@@ -360,6 +360,7 @@ class FollowEnv(AbstractEnv):
         if defence.estimate is not None and not np.isfinite(defence.estimate):
             raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
         scored = self.weights if defence.scored is None else _finite_vector(defence.scored, "defender scored weights")
+        self.policy_weights = scored
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
@@ -530,6 +531,8 @@ class FollowEnv(AbstractEnv):
             "readings": self.played_readings.copy(),  # as the defender saw them at this step
             "attack": self.played_injection.copy(),
             "weights": self.weights.copy(),
+            # the defender's own weights, before the spacing feedback (the same array without it)
+            "policy_weights": self.policy_weights.copy(),
             "crashed": self.crashed,
             "opponent": self.opponent.name if self.opponent is not None else None,
             "rewards": dict(self._costs),
