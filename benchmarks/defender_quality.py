@@ -111,6 +111,20 @@ def main() -> None:
     trained_on = sorted((set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)) - {"none", *ATTACKS.values()})
     pair = {name: defenders[name] for name in ("learned", "oracle", "oracle_feedback") if name in defenders}
     rows += summarize(evaluate(cfg.scenario, pair, {spec: player(spec) for spec in trained_on}, args.episodes, args.eval_seed))
+    pools = set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)
+    flipped_names = {}
+    if cfg.schedule.attack_sign == "random" and cfg.scenario.attack.sign != "random":
+        # the defender also trained against every full-bias attack in the other direction: those
+        # count among the attacks it was trained against, in the scenario with the sign flipped
+        sign = -int(cfg.scenario.attack.sign)
+        flipped = cfg.scenario.model_copy(update={"attack": cfg.scenario.attack.model_copy(update={"sign": sign})})
+        full_bias = ("constant", "switching", "hopping", "ramp")  # the kinds that read the sign
+        specs = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on]) if x in pools and x.partition(":")[0] in full_bias]
+        flipped_names = {f"{spec} (sign {sign:+g})": spec for spec in specs}
+        for name, spec in flipped_names.items():
+            for r in summarize(evaluate(flipped, pair, {spec: player(spec)}, args.episodes, args.eval_seed)):
+                r.attacker = name
+                rows.append(r)
     sweep = {}
     if args.sweep_episodes:
         sweep = {f"{f * cfg.scenario.attack.tau['beacon']:+.2f} m/s": (lambda f=f: FixedBiasAttack(f, ("beacon",)))
@@ -139,10 +153,9 @@ def main() -> None:
     def regret(attack, defender):
         return cell[(attack, defender)].mean_regret
 
-    trained_attacks = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on])
-                       if x in set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)]
+    trained_attacks = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on]) if x in pools] + list(flipped_names)
     print("also trained against: " + ", ".join(
-        f"{x} {dev(x, 'learned'):.3g} m (oracle {dev(x, 'oracle'):.3g})" for x in trained_on) + "\n")
+        f"{x} {dev(x, 'learned'):.3g} m (oracle {dev(x, 'oracle'):.3g})" for x in [*trained_on, *flipped_names]) + "\n")
     print(f"(a) {a}: learned/oracle {dev(a, 'learned') / dev(a, 'oracle'):.2f} (target <= 1.25), "
           f"learned/inverse_variance {dev(a, 'learned') / dev(a, 'inverse_variance'):.3f} (target <= 0.1), "
           f"learned/median {dev(a, 'learned') / dev(a, 'median'):.3f} (target < 1), "
