@@ -187,13 +187,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    import typer
+    from hwattack.cli import run_script
 
-    from hwattack.config import ConfigError
-
-    try:
-        main()
-    except ConfigError as e:  # a bad --set: one line, as the CLI prints it
-        raise SystemExit(f"error: {e}") from None
-    except typer.Exit as e:  # a bad run folder: the CLI's helpers have printed why
-        raise SystemExit(e.exit_code) from None
+    run_script(main)

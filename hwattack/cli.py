@@ -37,6 +37,20 @@ def fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
+def run_script(main: Callable[[], None]) -> None:
+    """Run a script's ``main`` (benchmarks/) as the CLI runs a command: a bad ``--set`` or run
+    folder ends it with one line and exit code 2, not a traceback."""
+    try:
+        main()
+    except ConfigError as e:
+        try:
+            fail(str(e))
+        except typer.Exit as stop:
+            raise SystemExit(stop.exit_code) from None
+    except typer.Exit as e:  # fail() was called: the line is printed
+        raise SystemExit(e.exit_code) from None
+
+
 def _progress() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),

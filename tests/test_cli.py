@@ -229,3 +229,17 @@ def test_every_algorithm_resolves_builds_and_dumps_its_config(algo, tmp_path):
     assert result.exit_code == 0, result.output
     assert f"algo: {algo}" in result.output
     assert not any(tmp_path.iterdir())
+
+
+def test_run_script_ends_a_bad_config_with_one_line_and_exit_2(capsys):
+    from hwattack.cli import fail, run_script
+    from hwattack.config import ConfigError
+
+    def bad_set():
+        raise ConfigError("unknown key 'x'")
+
+    for main, needle in ((bad_set, "unknown key 'x'"), (lambda: fail("no run folder"), "no run folder")):
+        with pytest.raises(SystemExit) as stop:
+            run_script(main)
+        assert stop.value.code == 2
+        assert needle in capsys.readouterr().err
