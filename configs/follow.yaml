@@ -55,6 +55,11 @@ schedule:
   # the learning attacker reaches the beacon only: over all four sensors it finds the shared bias
   # that no defender removes (the all-sensor attack, already in the pools), and teaches nothing
   attacker_surface: [beacon]
+  # the full-bias attacks of the pools in both directions (validation and evaluation keep the
+  # scenario's sign): a best response over all four sensors pushes them all down, the shared bias
+  # of the all-sensor attack in the lost-capacity direction; with the spacing feedback, drawing the
+  # sign cost nothing elsewhere (docs/benchmarks.md)
+  attack_sign: random
   warmup_steps: 100000
   rounds: 2
   attacker_steps: 20000
