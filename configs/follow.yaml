@@ -58,7 +58,7 @@ schedule:
   # the full-bias attacks of the pools in both directions (validation and evaluation keep the
   # scenario's sign): a best response over all four sensors pushes them all down, the shared bias
   # of the all-sensor attack in the lost-capacity direction; with the spacing feedback, drawing the
-  # sign cost nothing elsewhere (docs/benchmarks.md)
+  # sign cost little elsewhere (docs/benchmarks.md)
   attack_sign: random
   warmup_steps: 100000
   rounds: 2
