@@ -127,7 +127,8 @@ def test_schedule_attack_sign_reaches_only_the_defender_training_env():
     # the learning attacker draws its own signs; validation and evaluation run cfg.scenario
     assert role_env_config(cfg, "attacker")["attack"]["sign"] == 1
     assert cfg.scenario.attack.sign == 1
-    assert role_env_config(resolve_train_config("follow"), "defender")["attack"]["sign"] == 1
+    scenario_sign = resolve_train_config("follow", overrides=["schedule.attack_sign=scenario"])
+    assert role_env_config(scenario_sign, "defender")["attack"]["sign"] == 1
     with pytest.raises(ConfigError, match="attack_sign") as err:
         resolve_train_config("follow", overrides=["schedule.attack_sign=both"])
     assert "scenario" in str(err.value) and "random" in str(err.value)
