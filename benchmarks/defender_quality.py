@@ -64,7 +64,7 @@ def main() -> None:
     from hwattack.cli import _load_run_config, _override
     from hwattack.config import resolve_train_config
     from hwattack.evaluation import evaluate, summarize
-    from hwattack.players import SWEEP_FRACTIONS, FixedBiasAttack, ModelPlayer, make_player
+    from hwattack.players import ATTACKERS, SWEEP_FRACTIONS, FixedBiasAttack, ModelPlayer, make_player
     from hwattack.training import best_response_config, frozen_player, load_model, train, train_best_response
 
     started = time.perf_counter()
@@ -108,18 +108,18 @@ def main() -> None:
     # the beacon-only best response plays in the scenario restricted to the beacon (its training surface)
     rows += summarize(evaluate(beacon_cfg.scenario, defenders, {"best_response:beacon": br_player("best_response:beacon")},
                                args.episodes, args.eval_seed))
-    trained_on = sorted((set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)) - {"none", *ATTACKS.values()})
+    pools = set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)
+    trained_on = sorted(pools - {"none", *ATTACKS.values()})
     pair = {name: defenders[name] for name in ("learned", "oracle", "oracle_feedback") if name in defenders}
     rows += summarize(evaluate(cfg.scenario, pair, {spec: player(spec) for spec in trained_on}, args.episodes, args.eval_seed))
-    pools = set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)
     flipped_names = {}
     if cfg.schedule.attack_sign == "random" and cfg.scenario.attack.sign != "random":
         # the defender also trained against every full-bias attack in the other direction: those
         # count among the attacks it was trained against, in the scenario with the sign flipped
         sign = -int(cfg.scenario.attack.sign)
         flipped = cfg.scenario.model_copy(update={"attack": cfg.scenario.attack.model_copy(update={"sign": sign})})
-        full_bias = ("constant", "switching", "hopping", "ramp")  # the kinds that read the sign
-        specs = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on]) if x in pools and x.partition(":")[0] in full_bias]
+        specs = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on])
+                 if x in pools and ATTACKERS[x.partition(":")[0]].signed]
         flipped_names = {f"{spec} (sign {sign:+g})": spec for spec in specs}
         for name, spec in flipped_names.items():
             for r in summarize(evaluate(flipped, pair, {spec: player(spec)}, args.episodes, args.eval_seed)):

@@ -48,6 +48,7 @@ class Player(ABC):
 
 class Attacker(Player):
     role = "attacker"
+    signed: ClassVar[bool] = False  # pushes its full bias in the direction of the scenario's attack.sign
 
     def __init__(self, name: str, target: tuple[str, ...] | None = None):
         self.name = name
@@ -75,6 +76,8 @@ class NoAttack(Attacker):
 class ConstantAttack(Attacker):
     """Full bias +tau_k on every targeted sensor, all episode long."""
 
+    signed = True
+
     def act(self, env):
         return self.full
 
@@ -88,6 +91,8 @@ class RandomAttack(Attacker):
 
 class SwitchingAttack(Attacker):
     """Full bias on one targeted sensor, moving to another one every ``switch_period`` seconds."""
+
+    signed = True
 
     def reset(self, env):
         super().reset(env)
@@ -183,6 +188,8 @@ class FixedBiasAttack(RandomBiasAttack):
 
 class RampAttack(Attacker):
     """A slow ramp from 0 to the full bias over ``ramp_duration`` seconds, then held."""
+
+    signed = True
 
     def act(self, env):
         t = env.step_count * env.params.dt

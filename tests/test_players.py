@@ -247,3 +247,17 @@ def test_model_player_with_a_surface_plays_nothing_outside_it():
     a, b = free.act(env), masked.act(env)
     assert np.allclose(a, 0.5 * TAU)
     assert np.all(np.delete(b, BEACON) == 0.0) and b[BEACON] == a[BEACON]
+
+
+def test_signed_attackers_are_the_ones_that_read_the_scenario_sign():
+    """Attacker.signed (used to list the attacks a random training sign flips) matches behaviour."""
+    from hwattack.players import ATTACKERS
+
+    for kind, cls in ATTACKERS.items():
+        moves = {}
+        for sign in (1, -1):
+            env = FollowEnv(config={"duration": 60.0, "opponent": kind, "attack": {"sign": sign}})
+            env.reset(seed=3)
+            moves[sign] = [env.step(np.zeros(4))[4]["attack"] for _ in range(300)]
+        flips = all(np.allclose(p, -m) for p, m in zip(moves[1], moves[-1]))
+        assert flips == cls.signed or not np.any(moves[1]), kind
