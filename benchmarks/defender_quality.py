@@ -1,189 +1,223 @@
-"""Defender quality: the learned defender against every baseline, the oracle and a fresh attacker.
+"""Defender quality: a trained defender against the oracle, the baselines and best responses, on
+held-out episodes, with the targets of the project's defender-quality issue.
 
-    python benchmarks/defender_quality.py RUN_DIR               # a run folder of `hwattack train`
-    python benchmarks/defender_quality.py --train [--seed 0]    # train with the defaults first
+    python benchmarks/defender_quality.py RUN_DIR [RUN_DIR ...]     # run folders of `hwattack train`
+    python benchmarks/defender_quality.py --report RUN_DIR [...]     # the saved results, side by side
 
-Evaluates on --episodes (default 20) seeded 100-s episodes whose seeds (from 2,000,000) are used
-neither in training nor in the run's own evaluation, under
-  (a) the constant beacon-only attack, (b) the switching-target attack, (c) the all-sensor attack,
-  (d) a fresh best-response attacker trained (--br-steps env steps, the run's attacker algorithm and
-      hyperparameters) against the frozen learned defender, twice: over the scenario's attack
-      surface (all four sensors by default, where it can find the shared bias of (c) that no
-      defender removes) and over the beacon alone (the surface of (a), where a defender can win).
-      Exploitability is the best response's mean regret over the worst of the scripted attacks the
-      defender trained against (schedule.warmup_attackers and pool_scripted); the beacon-only best
-      response is also set against the constant beacon attack. Both best responses are trained
-      against the learned defender only; the baselines' rows under them are transfer attacks.
-      Then a scripted probe the best responses may miss: a constant beacon bias of each size and sign
-      in players.SWEEP_FRACTIONS x tau (--sweep-episodes each, learned defender only), its worst
-      cell set against the constant beacon attack as well.
-With scenario.spacing_feedback on (the follow defaults), the baselines inverse_variance_feedback and
-oracle_feedback play it too, and the ratios to oracle_feedback are printed beside the targets'.
---set KEY=VALUE overrides the run's config (e.g. the feedback on an older run's defender).
-Prints a table of mean |deviation| and collision rate per defender and attack, then the ratios of
-the targets in its last lines. Numbers are what this run measured; nothing is cached.
+Every cell plays --episodes (default 20) seeded episodes from seed 2,000,000 (used neither in
+training nor in a run's own evaluation); every defender of a cell plays the same episodes. A full
+bias of either sign is played in the scenario with attack.sign set to it.
+
+  (a) a constant full bias on the beacon (+tau and -tau): learned / oracle, learned / inverse variance;
+  (b) the switching-target attack (both signs): learned / oracle;
+  (c) a constant full bias on every sensor (both signs): learned / static:camera, the best static choice;
+  (d) exploitability, per threat model (config.THREAT_MODELS "beacon" and "switching"): the learned
+      defender's mean regret under the strongest of --br-seeds best responses (fresh attackers of the
+      run's attacker algorithm, --br-steps env steps each, held to the threat model), over its mean
+      regret under the strongest scripted attack of the same threat model: constant biases of every
+      sensor it allows, both signs, sizes 1, 1/2, 1/5, 1/10 and 1/20 tau; ramps; switching and
+      hopping when it allows any sensor. The strongest attack found, learned or scripted, decides;
+  (e) no attack: learned / inverse variance;
+  (f) constant biases on the beacon of size tau, tau/2 and tau/10, both signs, and on the camera and
+      the radar at once (+-tau each): learned / oracle in every cell.
+Collisions are counted in every cell. Results go to RUN_DIR/defender_quality.json (atomically) and
+the table to stdout; nothing is cached between runs of the script.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
-
-ATTACKS = {"a": "constant:beacon", "b": "switching", "c": "constant"}
-BASELINES = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle", "static:camera"]
-# with scenario.spacing_feedback on, the learned defender plays it: so do these, for a fair comparison
-FEEDBACK_BASELINES = ["inverse_variance_feedback", "oracle_feedback"]
+BASELINES = ["oracle", "inverse_variance", "static:camera", "median", "kalman_gated"]
+SCAN_FRACTIONS = (1.0, 0.5, 0.2, 0.1, 0.05)
+TARGETS = {  # name: (what, bound)
+    "a": ("constant beacon bias: learned / oracle", 1.25),
+    "a_iv": ("constant beacon bias: learned / inverse variance", 0.1),
+    "b": ("switching: learned / oracle", 1.5),
+    "c": ("all sensors: learned / static:camera", 1.1),
+    "d_beacon": ("beacon threat: best-response regret / strongest scripted regret", 1.5),
+    "d_switching": ("switching threat: best-response regret / strongest scripted regret", 1.5),
+    "e": ("no attack: learned / inverse variance", 1.1),
+    "f": ("worst of the (f) cells: learned / oracle", 1.5),
+    "collisions": ("learned collision rate over every cell", 0.0),
+}
+RESULTS = "defender_quality.json"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", nargs="?", type=Path, help="a run folder (defender.zip, attacker.zip, config.yaml)")
-    parser.add_argument("--train", action="store_true", help="train with the defaults of `hwattack train` first")
-    parser.add_argument("--seed", type=int, default=0, help="training seed with --train")
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (defender.zip, config.yaml)")
+    parser.add_argument("--report", action="store_true", help="print the saved results of the runs side by side")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per cell (default 20)")
+    parser.add_argument("--scan-episodes", type=int, default=10, help="episodes per scripted attack of the (d) scan")
     parser.add_argument("--eval-seed", type=int, default=2_000_000)
-    parser.add_argument("--br-steps", type=int, default=60_000, help="training steps of the fresh best-response attacker")
-    parser.add_argument("--sweep-episodes", type=int, default=5, help="episodes per bias of the beacon bias sweep (0: skip)")
+    parser.add_argument("--br-steps", type=int, default=120_000, help="env steps of each best response (default 120k)")
+    parser.add_argument("--br-seeds", type=int, default=2, help="best responses per threat model (default 2)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a key of the run's config (repeatable), e.g. scenario.spacing_feedback.gain=3")
+                        help="override a key of the run's config (repeatable)")
     args = parser.parse_args()
-    if (args.run is None) == (not args.train):
-        parser.error("give a RUN_DIR or --train")
+    for name in ("episodes", "scan_episodes", "br_seeds"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.report:
+        report([json.loads((run / RESULTS).read_text()) for run in args.runs])
+        return
+    for run in args.runs:
+        result = measure(run, args)
+        from hwattack.runs import atomic_write_json
 
+        atomic_write_json(run / RESULTS, result)
+        report([result])
+
+
+def measure(run: Path, args) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from stable_baselines3.common.env_util import make_vec_env  # noqa: F401  (import cost outside timings)
+    from rich.progress import Progress
 
-    from hwattack import theory
     from hwattack.cli import _load_run_config, _override
-    from hwattack.config import resolve_train_config
-    from hwattack.evaluation import evaluate, summarize
-    from hwattack.players import ATTACKERS, SWEEP_FRACTIONS, FixedBiasAttack, ModelPlayer, make_player
-    from hwattack.training import best_response_config, frozen_player, load_model, train, train_best_response
+    from hwattack.config import THREAT_MODELS
+    from hwattack.evaluation import evaluate, evaluate_batched, summarize
+    from hwattack.players import FixedBiasAttack, ModelPlayer, make_player
+    from hwattack.training import best_response_config, load_model, train_best_response
 
     started = time.perf_counter()
-    if args.train:
-        cfg = resolve_train_config("follow", overrides=args.set, extra={"recording": {"enabled": False}, "seed": args.seed})
-        tmp = Path(tempfile.mkdtemp(prefix="defender_quality_"))
-        result = train(cfg, tmp, args.seed, log=print)
-        defender_model = result.defender
-        source = f"trained here with the defaults, seed {args.seed}, {sum(p['steps'] for p in result.phases)} env steps"
-    else:
-        cfg = _override(_load_run_config(args.run), args.set)
-        defender_model = load_model(cfg.defender.algo, args.run / "defender.zip")
-        source = f"run folder {args.run} (training seed {cfg.seed})"
-    if args.set:
-        source += ", with " + ", ".join(args.set)
+    cfg = _override(_load_run_config(run), args.set)
+    model = load_model(cfg.defender.algo, run / "defender.zip")
+    learned = ModelPlayer(model, "defender", name="learned")
+    baselines = {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in BASELINES}
+    cells: dict[str, dict] = {}
+    progress = Progress()
 
-    # (d): fresh best responses against the frozen learned defender, over the scenario's whole surface
-    # (not the run's schedule.attacker_surface) and over the beacon alone
-    beacon_cfg = best_response_config(cfg, ["beacon"])
-    br_start = time.perf_counter()
-    learned = frozen_player(defender_model, "defender", "learned")
-    best_responses = {
-        name: train_best_response(br_cfg, learned, args.br_steps, args.eval_seed + offset, args.eval_seed + offset + 1)
-        for name, br_cfg, offset in (("best_response", best_response_config(cfg), 77),
-                                     ("best_response:beacon", beacon_cfg, 79))
+    def scenario(sign: int, threat: str | None = None):
+        attack = {"sign": sign, **(THREAT_MODELS[threat] if threat else {})}
+        return cfg.scenario.model_copy(update={"attack": cfg.scenario.attack.model_copy(update=attack)})
+
+    def play(name: str, attacker, sc, defenders: dict | None = None, episodes: int | None = None) -> None:
+        """One cell: the learned defender (batched) and ``defenders`` on the same episodes."""
+        episodes = episodes or args.episodes
+        rows = summarize(evaluate_batched(sc, learned, {name: attacker}, episodes, args.eval_seed))
+        if defenders:
+            rows += summarize(evaluate(sc, defenders, {name: attacker}, episodes, args.eval_seed))
+        cells[name] = {r.defender: {"mean_abs_deviation": r.mean_abs_deviation, "mean_regret": r.mean_regret,
+                                    "collision_rate": r.collision_rate, "episodes": r.episodes} for r in rows}
+        progress.advance(task)
+
+    def spec(text: str):
+        return lambda: make_player(text, "attacker")
+
+    def bias(fraction: float, *sensors: str):
+        return lambda: FixedBiasAttack(fraction, sensors)
+
+    table = [("none", spec("none"), 1)]
+    for sign in (1, -1):
+        table += [(f"constant:beacon ({sign:+d})", spec("constant:beacon"), sign),
+                  (f"switching ({sign:+d})", spec("switching"), sign),
+                  (f"constant, all sensors ({sign:+d})", spec("constant"), sign),
+                  (f"beacon {0.5 * sign:+g} tau", bias(0.5 * sign, "beacon"), sign),
+                  (f"beacon {0.1 * sign:+g} tau", bias(0.1 * sign, "beacon"), sign),
+                  (f"camera+radar {sign:+d} tau", bias(sign, "camera", "radar"), sign)]
+    scan = {"beacon": [], "switching": []}
+    for threat, sensors in (("beacon", ["beacon"]), ("switching", list(cfg.scenario.attack.surface))):
+        for sign in (1, -1):
+            scan[threat] += [(f"{threat} scan: {s} {f * sign:+g} tau", bias(f * sign, s), sign)
+                             for s in sensors for f in SCAN_FRACTIONS if not (f == 1.0 and s == "beacon")]
+            scan[threat] += [(f"{threat} scan: ramp:{s} ({sign:+d})", spec(f"ramp:{s}"), sign) for s in sensors]
+        if threat == "switching":
+            scan[threat] += [(f"{threat} scan: {k} ({sign:+d})", spec(k), sign) for k in ("switching", "hopping")
+                             for sign in (1, -1)]
+    n_brs = 2 * args.br_seeds
+    with progress:
+        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * n_brs)
+        for name, attacker, sign in table:
+            play(name, attacker, scenario(sign), baselines)
+        for threat, entries in scan.items():
+            for name, attacker, sign in entries:
+                play(name, attacker, scenario(sign, threat), {"oracle": baselines["oracle"]}, args.scan_episodes)
+        br_seconds = time.perf_counter()
+        for threat in scan:
+            br_cfg = best_response_config(cfg, threat)
+            for k in range(args.br_seeds):
+                seed = args.eval_seed + 100 * k + (0 if threat == "beacon" else 50)
+                br = train_best_response(br_cfg, lambda: ModelPlayer(model, "defender", name="learned"),
+                                         args.br_steps, seed, seed + 1)
+                progress.advance(task)
+                attacker = lambda br=br: ModelPlayer(br, "attacker", name="best response")  # noqa: E731
+                play(f"{threat} best response {k}", attacker, br_cfg.scenario,
+                     {d: baselines[d] for d in ("oracle", "inverse_variance")})
+        br_seconds = time.perf_counter() - br_seconds
+
+    def ratio(attack, over, key="mean_abs_deviation", defender="learned"):
+        return cells[attack][defender][key] / cells[attack][over][key]
+
+    targets = {}
+    targets["a"] = max(ratio(f"constant:beacon ({s:+d})", "oracle") for s in (1, -1))
+    targets["a_iv"] = max(ratio(f"constant:beacon ({s:+d})", "inverse_variance") for s in (1, -1))
+    targets["b"] = max(ratio(f"switching ({s:+d})", "oracle") for s in (1, -1))
+    targets["c"] = max(ratio(f"constant, all sensors ({s:+d})", "static:camera") for s in (1, -1))
+    strongest = {}
+    for threat in scan:
+        scripted = [n for n, _, _ in scan[threat]] + [n for n, _, _ in table if _in_threat(n, threat)]
+        brs = [f"{threat} best response {k}" for k in range(args.br_seeds)]
+        worst_scripted = max(scripted, key=lambda n: cells[n]["learned"]["mean_regret"])
+        worst_br = max(brs, key=lambda n: cells[n]["learned"]["mean_regret"])
+        strongest[threat] = {"scripted": worst_scripted, "best_response": worst_br}
+        targets[f"d_{threat}"] = cells[worst_br]["learned"]["mean_regret"] / cells[worst_scripted]["learned"]["mean_regret"]
+    targets["e"] = ratio("none", "inverse_variance")
+    f_cells = [n for n, _, _ in table if n.startswith(("constant:beacon", "beacon ", "camera+radar"))]
+    targets["f"] = max(ratio(n, "oracle") for n in f_cells)
+    targets["collisions"] = max(c["learned"]["collision_rate"] for c in cells.values())
+    return {
+        "run": str(run), "training_seed": cfg.seed, "overrides": args.set, "episodes": args.episodes,
+        "scan_episodes": args.scan_episodes, "eval_seed": args.eval_seed, "br_steps": args.br_steps,
+        "br_seeds": args.br_seeds, "attacker_algo": cfg.attacker.algo,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, no GPU",
+        "seconds": round(time.perf_counter() - started), "best_response_seconds": round(br_seconds),
+        "targets": targets, "strongest": strongest, "cells": cells,
     }
-    br_seconds = time.perf_counter() - br_start
 
-    def player(spec):
-        return lambda: make_player(spec, "attacker")
 
-    def br_player(name):
-        return lambda: ModelPlayer(best_responses[name], "attacker", name=name)
+def _in_threat(name: str, threat: str) -> bool:
+    """Cells of the main table that also lie in a threat model's scan."""
+    if threat == "beacon":
+        return name.startswith(("constant:beacon", "beacon "))
+    return name.startswith(("constant:beacon", "beacon ", "switching"))
 
-    defenders = {"learned": lambda: ModelPlayer(defender_model, "defender", name="learned")}
-    feedback = cfg.scenario.spacing_feedback.gain > 0
-    baselines = BASELINES + (FEEDBACK_BASELINES if feedback else [])
-    defenders |= {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in baselines}
-    attackers = {spec: player(spec) for spec in ATTACKS.values()} | {"best_response": br_player("best_response")}
-    rows = summarize(evaluate(cfg.scenario, defenders, attackers, args.episodes, args.eval_seed))
-    # the beacon-only best response plays in the scenario restricted to the beacon (its training surface)
-    rows += summarize(evaluate(beacon_cfg.scenario, defenders, {"best_response:beacon": br_player("best_response:beacon")},
-                               args.episodes, args.eval_seed))
-    pools = set(cfg.schedule.warmup_attackers) | set(cfg.schedule.pool_scripted)
-    trained_on = sorted(pools - {"none", *ATTACKS.values()})
-    pair = {name: defenders[name] for name in ("learned", "oracle", "oracle_feedback") if name in defenders}
-    rows += summarize(evaluate(cfg.scenario, pair, {spec: player(spec) for spec in trained_on}, args.episodes, args.eval_seed))
-    flipped_names = {}
-    if cfg.schedule.attack_sign == "random" and cfg.scenario.attack.sign != "random":
-        # the defender also trained against every full-bias attack in the other direction: those
-        # count among the attacks it was trained against, in the scenario with the sign flipped
-        sign = -int(cfg.scenario.attack.sign)
-        flipped = cfg.scenario.model_copy(update={"attack": cfg.scenario.attack.model_copy(update={"sign": sign})})
-        specs = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on])
-                 if x in pools and ATTACKERS[x.partition(":")[0]].signed]
-        flipped_names = {f"{spec} (sign {sign:+g})": spec for spec in specs}
-        for name, spec in flipped_names.items():
-            for r in summarize(evaluate(flipped, pair, {spec: player(spec)}, args.episodes, args.eval_seed)):
-                r.attacker = name
-                rows.append(r)
-    sweep = {}
-    if args.sweep_episodes:
-        sweep = {f"{f * cfg.scenario.attack.tau['beacon']:+.2f} m/s": (lambda f=f: FixedBiasAttack(f, ("beacon",)))
-                 for f in (s * x for s in (1.0, -1.0) for x in SWEEP_FRACTIONS)}
-        rows += summarize(evaluate(beacon_cfg.scenario, {"learned": defenders["learned"]}, sweep,
-                                   args.sweep_episodes, args.eval_seed))
-    cell = {(r.attacker, r.defender): r for r in rows}
 
-    print(f"\ndefender: {source}; {args.episodes} episodes of {cfg.scenario.duration:g} s per cell, seeds "
-          f"{args.eval_seed}..{args.eval_seed + args.episodes - 1}; best response: {cfg.attacker.algo}, "
-          f"{args.br_steps} steps ({br_seconds:.0f} s)")
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; total {time.perf_counter() - started:.0f} s\n")
-    names = list(defenders)
-    print("| attack | " + " | ".join(names) + " |")
-    print("|---|" + "---:|" * len(names))
-    for attack in [*attackers, "best_response:beacon"]:
-        row = [f"{cell[(attack, d)].mean_abs_deviation:.3g} ({cell[(attack, d)].collision_rate:.0%})" for d in names]
-        print(f"| {attack} | " + " | ".join(row) + " |")
-    print("\nmean |deviation| in m (collision rate)\n")
-
-    def dev(attack, defender):
-        return cell[(attack, defender)].mean_abs_deviation
-
-    a, b, c = ATTACKS["a"], ATTACKS["b"], ATTACKS["c"]
-    tau_min = min(cfg.scenario.attack.tau.values())
-    def regret(attack, defender):
-        return cell[(attack, defender)].mean_regret
-
-    trained_attacks = [x for x in dict.fromkeys([*ATTACKS.values(), *trained_on]) if x in pools] + list(flipped_names)
-    print("also trained against: " + ", ".join(
-        f"{x} {dev(x, 'learned'):.3g} m (oracle {dev(x, 'oracle'):.3g})" for x in [*trained_on, *flipped_names]) + "\n")
-    print(f"(a) {a}: learned/oracle {dev(a, 'learned') / dev(a, 'oracle'):.2f} (target <= 1.25), "
-          f"learned/inverse_variance {dev(a, 'learned') / dev(a, 'inverse_variance'):.3f} (target <= 0.1), "
-          f"learned/median {dev(a, 'learned') / dev(a, 'median'):.3f} (target < 1), "
-          f"learned collisions {cell[(a, 'learned')].collision_rate:.0%} (target 0%)")
-    print(f"(b) {b}: learned/oracle {dev(b, 'learned') / dev(b, 'oracle'):.2f} (target <= 1.5), "
-          f"learned/median {dev(b, 'learned') / dev(b, 'median'):.3f}, "
-          f"learned/kalman_gated {dev(b, 'learned') / dev(b, 'kalman_gated'):.3f} (targets < 1)")
-    print(f"(c) {c}: learned {dev(c, 'learned'):.3g} m vs best static choice static:camera {dev(c, 'static:camera'):.3g} m "
-          f"(ratio {dev(c, 'learned') / dev(c, 'static:camera'):.2f}); closed-form drift of the best static choice "
-          f"{theory.steady_state_drift_per_step(tau_min, cfg.scenario.dt):+.3f} m/step")
-    worst = max(trained_attacks, key=lambda x: regret(x, "learned"))
-    print(f"(d) exploitability: learned mean regret under the best response / under the worst trained-against attack "
-          f"({worst}) = {regret('best_response', 'learned') / regret(worst, 'learned'):.2f}; beacon-only best response / "
-          f"{a} = {regret('best_response:beacon', 'learned') / regret(a, 'learned'):.2f} (target <= 1.5 for both)")
-    if feedback:
-        print(f"with the spacing feedback (gain {cfg.scenario.spacing_feedback.gain:g}/m), against the oracle "
-              f"that plays it too: (a) learned/oracle_feedback {dev(a, 'learned') / dev(a, 'oracle_feedback'):.2f}, "
-              f"(b) {dev(b, 'learned') / dev(b, 'oracle_feedback'):.2f}; (d) whole-surface best response, learned/oracle_feedback "
-              f"regret {regret('best_response', 'learned') / regret('best_response', 'oracle_feedback'):.2f} "
-              f"(over all four sensors it finds a shared bias that no defender removes, so this, not the ratio to "
-              f"the scripted attacks, says how far the learned defender is from the best one)")
-    if sweep:
-        print("beacon bias sweep, learned mean |deviation| in m (" + f"{args.sweep_episodes} episodes each): "
-              + ", ".join(f"{name} {dev(name, 'learned'):.2f}" for name in sweep))
-        worst_bias = max(sweep, key=lambda name: regret(name, "learned"))
-        print(f"(d) beyond the best responses: the worst constant beacon bias of the sweep, {worst_bias}, "
-              f"moves the learned defender {dev(worst_bias, 'learned'):.2f} m; mean regret / {a} = "
-              f"{regret(worst_bias, 'learned') / regret(a, 'learned'):.2f} (the target's 1.5 applied to it)")
+def report(results: list[dict]) -> None:
+    seeds = [str(r["training_seed"]) for r in results]
+    first = results[0]
+    print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({first['scan_episodes']} per scan "
+          f"attack); best responses: {first['br_seeds']} x {first['br_steps']} steps of {first['attacker_algo']} per "
+          f"threat model; {first['machine']}; {', '.join(str(r['seconds']) + ' s' for r in results)}\n")
+    print("| target | " + " | ".join(f"seed {s}" for s in seeds) + " | bound |")
+    print("|---|" + "---:|" * (len(seeds) + 1))
+    for key, (what, bound) in TARGETS.items():
+        values = [r["targets"][key] for r in results]
+        shown = [f"{v:.0%}" if key == "collisions" else f"{v:.2f}" for v in values]
+        marks = ["" if v <= bound + 1e-12 else " (not met)" for v in values]
+        print(f"| ({key}) {what} | " + " | ".join(s + m for s, m in zip(shown, marks)) + f" | <= {bound:g} |")
+    for r in results:
+        print(f"\nseed {r['training_seed']}: mean |deviation| in m (collision rate)")
+        names = ["learned", *BASELINES]
+        print("| attack | " + " | ".join(names) + " |")
+        print("|---|" + "---:|" * len(names))
+        for attack, row in r["cells"].items():
+            if " scan: " in attack:
+                continue
+            print(f"| {attack} | " + " | ".join(
+                f"{row[d]['mean_abs_deviation']:.3g} ({row[d]['collision_rate']:.0%})" if d in row else "" for d in names) + " |")
+        for threat, which in r["strongest"].items():
+            br, sc = (r["cells"][which[k]]["learned"] for k in ("best_response", "scripted"))
+            print(f"{threat} threat: strongest scripted {which['scripted']!r} (regret {sc['mean_regret']:.3g} m^2, "
+                  f"{sc['mean_abs_deviation']:.3g} m), strongest best response {which['best_response']!r} "
+                  f"(regret {br['mean_regret']:.3g} m^2, {br['mean_abs_deviation']:.3g} m)")
 
 
 if __name__ == "__main__":

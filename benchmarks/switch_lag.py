@@ -3,11 +3,10 @@
     python benchmarks/switch_lag.py RUN_DIR [--episodes 10] [--seed 2000000] [--attack switching] [--threshold 0.05]
 
 Plays the run's defender against ``--attack`` (``switching`` or ``hopping``) on seeded episodes and,
-for every time the attack lands on a sensor, prints the steps until the defender's own weight on
-that sensor (``info["policy_weights"]``, before any spacing feedback, whose pick moves the fused
-weights at every step) falls below ``--threshold`` and the change in spacing deviation over those
-steps. Without the spacing feedback that change is never taken back: it is where the learned
-defender loses to the oracle, which drops the sensor at once. The last line sums it up per sensor.
+for every time the attack lands on a sensor, prints the steps until the defender's weight on that
+sensor falls below ``--threshold`` and the change in spacing deviation over those steps: it is where
+the learned defender loses to the oracle, which drops the sensor at once. The last line sums it up
+per sensor.
 """
 
 from __future__ import annotations
@@ -49,7 +48,7 @@ def main() -> None:
         weights, attacks, deviations, done = [], [], [], False
         while not done:
             _, _, terminated, truncated, info = env.step(defender.act(env))
-            weights.append(info["policy_weights"]), attacks.append(info["attack"]), deviations.append(info["deviation"])
+            weights.append(info["weights"]), attacks.append(info["attack"]), deviations.append(info["deviation"])
             done = terminated or truncated
         weights, attacked, deviations = np.array(weights), np.array(attacks) != 0, np.array(deviations)
         for k in range(len(attacked)):

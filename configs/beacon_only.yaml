@@ -1,13 +1,14 @@
-# The paper's first experiment (Fig. "att2beacon"): the attacker reaches the beacon only.
+# The paper's first experiment (Fig. "att2beacon"): the attacker reaches the beacon only. The same
+# game and defender as `follow`; only the threat model and the attacks differ.
+base: follow
 scenario:
   attack:
     surface: [beacon]
-defender:
-  algo: recurrent_ppo
-attacker:
-  algo: recurrent_ppo
+    max_attacked: 1
 schedule:
-  warmup_attackers: [constant, ramp, random, none]
-  pool_scripted: [constant, ramp, random, none]
+  pool_scripted: [piecewise, piecewise, piecewise, piecewise, ramp, random, none, none]
+  attacker_max_attacked: null
+validation:
+  attacks: [none, constant, piecewise]
 evaluation:
   attacks: [none, constant, ramp, random]

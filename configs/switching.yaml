@@ -1,15 +1,15 @@
-# The switching-target attack: a full bias on one sensor at a time, moving to another sensor every
-# attack.switch_period seconds. The defender has to find the attacked sensor anew at every switch.
+# The switching-target threat model: one sensor at a time, any of the four (scenario.attack.max_attacked
+# = 1 holds every attacker to it, the learned and best-response ones included). The scripted switching
+# attack moves a full bias to another sensor every attack.switch_period seconds. The same game and
+# defender as `follow`.
+base: follow
 scenario:
   attack:
-    surface: [camera, radar, beacon, roadside]
+    max_attacked: 1
     switch_period: 25.0    # [s]
-defender:
-  algo: recurrent_ppo
-attacker:
-  algo: recurrent_ppo
 schedule:
-  warmup_attackers: [switching, switching, switching, none]
-  pool_scripted: [switching, switching, switching, none]
+  pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping, none, none]
+validation:
+  attacks: [none, switching, piecewise]
 evaluation:
-  attacks: [none, switching]
+  attacks: [none, switching, hopping, constant:beacon, constant:camera]

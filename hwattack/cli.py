@@ -216,6 +216,7 @@ def _caption(cfg: TrainConfig, trained_steps: int | None = None) -> str:
 def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defenders=None, attackers=None, stop=None):
     from hwattack import evaluation
     from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import learned_player
 
     e = cfg.evaluation
     defender_factories: dict[str, Callable] = {}
@@ -227,7 +228,7 @@ def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defend
     for spec in attackers if attackers is not None else e.attacks:
         attacker_factories[spec] = lambda spec=spec: make_player(spec, "attacker")
     if attacker_model is not None:
-        attacker_factories["learned"] = lambda: ModelPlayer(attacker_model, "attacker", name="learned", surface=cfg.learned_attacker_surface)
+        attacker_factories["learned"] = learned_player(cfg, attacker_model, "attacker")
     total = len(defender_factories) * len(attacker_factories) * e.episodes
     start = time.perf_counter()
     def advance(n: int) -> None:

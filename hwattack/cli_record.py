@@ -36,7 +36,8 @@ def record(
     """Record seeded episodes into one .rrd file for the Rerun viewer (no display needed)."""
     from hwattack import cli, recording
     from hwattack.config import ConfigError, resolve_train_config
-    from hwattack.players import ModelPlayer, make_player, validate_spec
+    from hwattack.players import make_player, validate_spec
+    from hwattack.training import learned_player
 
     if run_dir is not None:
         if scenario is not None:
@@ -64,8 +65,7 @@ def record(
             algo = getattr(cfg, role).algo
             cli.console.print(f"loading {run_dir / f'{role}.zip'} ({cli.PICKLE_WARNING})", highlight=False, soft_wrap=True)
             model = cli._load_or_fail(algo, run_dir / f"{role}.zip")
-            surface = cfg.learned_attacker_surface if role == "attacker" else None
-            factories[role] = lambda model=model, role=role, surface=surface: ModelPlayer(model, role, name=LEARNED, surface=surface)
+            factories[role] = learned_player(cfg, model, role, LEARNED)
         else:
             try:
                 validate_spec(spec, role)

@@ -75,8 +75,21 @@ class FollowerConfig(_Strict):
     accel_min: float = Field(-6.0, le=0, allow_inf_nan=False)  # [m/s^2]
     accel_max: float = Field(3.0, ge=0, allow_inf_nan=False)  # [m/s^2]
     # optimal: start at o(nu), at speed nu. proposition1: start from rest at the paper's d*(nu).
-    # convergent: start from rest at the spacing that the GM model really converges from to o(nu).
+    # convergent: start from rest at the spacing that the GM model (law gm) really converges from to o(nu).
     initial_spacing: Literal["optimal", "proposition1", "convergent"] = "optimal"
+    # The car-following law (one function each, docs/theory.md): gm is the paper's eq. (GMdisc), which
+    # has no spacing term; gm_feedback adds spacing_gain * (spacing - o), the paper's suggested fix
+    # (Section V, after Fig. "att2all"); idm is highway-env's IDM driving on the true gap with the fused
+    # estimate as the leader speed it perceives, its desired gap set from o(v).
+    law: Literal["gm", "gm_feedback", "idm"] = "gm_feedback"
+    # kappa [1/s^2] of gm_feedback: lambda^2 / 4 = 0.25 is the critically damped gain for lambda = 1
+    spacing_gain: float = Field(0.25, gt=0, le=1e4, allow_inf_nan=False)
+    idm_target_speed: float = Field(50.0, gt=0, le=200, allow_inf_nan=False)  # v0 of idm [m/s]
+
+    @property
+    def feedback_gain(self) -> float:
+        """kappa of the spacing term in play: spacing_gain under gm_feedback, 0 under the others."""
+        return self.spacing_gain if self.law == "gm_feedback" else 0.0
 
 
 NOISE_STD = {"camera": 0.3, "radar": 0.5, "beacon": 0.1, "roadside": 1.0}  # [m/s]
@@ -113,6 +126,9 @@ class AttackConfig(_Strict):
     # back (lost capacity); random: +1 or -1 drawn per episode. The full bias of constant,
     # switching, hopping and ramp; bias and random draw their own signs.
     sign: Literal[1, -1, "random"] = 1
+    # At most this many sensors carry an injection at once: 1 is the switching threat model (one sensor
+    # at a time, wherever on the surface); an injection with more is projected onto it (game.bound_injection).
+    max_attacked: int = Field(len(SENSORS), ge=1, le=len(SENSORS))
 
     @field_validator("surface")
     @classmethod
@@ -135,22 +151,19 @@ class ObservationConfig(_Strict):
     history: int = Field(1, ge=1, le=1000)  # steps stacked; Theorem 1's n_hat (66) for MLP policies
     # Defender only: its readings relative to the median reading or to its last fused estimate.
     readings: Literal["none", "residual_to_median", "residual_to_fused"] = "residual_to_median"
-    deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m] deviation / scale
-    readings_scale: float = Field(1.0, gt=0, allow_inf_nan=False)  # [m/s] residuals / scale
+    deviation_scale: float = Field(10.0, gt=0, le=1e4, allow_inf_nan=False)  # [m] deviation / scale
+    # [m/s] residuals / scale: 0.15 puts a full beacon bias at ~7, clean residuals at ~1-2
+    readings_scale: float = Field(0.15, gt=0, le=1e3, allow_inf_nan=False)
     # scale: every residual / readings_scale. noise_std: sensor k's residual / its own noise std
     # (a z-score, so that a noisy sensor's residuals do not sit at the clip); readings_scale unused.
     readings_normalize: Literal["scale", "noise_std"] = "scale"
     # Defender only: also its residuals averaged over this many steps (exponential average), the
-    # statistic that exposes a bias smaller than one reading's noise. 0: off.
-    readings_smoothing: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+    # statistic that exposes a bias smaller than one reading's noise; short, so that it follows a
+    # switch within a few steps. 0: off.
+    readings_smoothing: float = Field(5.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
     # Defender only, with readings_smoothing: a second, slower average over this many steps (a
     # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.
     readings_smoothing_slow: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
-    # Defender only: also a two-sided CUSUM of each reading minus the median reading, in units of
-    # its noise-only std (game.cusum), with this drift allowance; observed as (S+ - S-) / cap.
-    # Fast on a full bias, it accumulates a bias below the noise that a short average misses. 0: off.
-    readings_cusum: float = Field(0.0, ge=0, le=10, allow_inf_nan=False)  # [residual stds per step]
-    readings_cusum_cap: float = Field(20.0, gt=0, le=1000, allow_inf_nan=False)  # [residual stds]
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
@@ -160,50 +173,29 @@ class ObservationConfig(_Strict):
 
 
 class RewardWeights(_Strict):
-    regret: float = Field(0.0, allow_inf_nan=False)  # (deviation / scale)^2
-    estimation_error: float = Field(0.0, allow_inf_nan=False)  # (v_hat - v_leader)^2, privileged
-    # (exponential average of v_hat - v_leader over reward.bias_steps)^2, privileged: the bias the
-    # GM model integrates into spacing drift, with most of the noise averaged out
-    estimation_bias: float = Field(0.0, allow_inf_nan=False)
-    # (v_hat - the oracle's estimate)^2, privileged: zero exactly when the defender fuses like the
-    # oracle, so none of the sensor noise that both estimates share reaches the reward
-    oracle_gap: float = Field(0.0, allow_inf_nan=False)
-    # E[oracle_gap | weights, attack] over the sensor noise (game.expected_oracle_gap), privileged:
-    # the same optimum as oracle_gap, without the sampling noise of each step's readings
-    oracle_gap_expected: float = Field(0.0, allow_inf_nan=False)
-    # E[estimation_error | weights, attack] over the sensor noise (game.expected_estimation_error),
+    regret: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # (deviation / scale)^2
+    estimation_error: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # (v_hat - v_leader)^2, privileged
+    # E[(v_hat - the oracle's estimate)^2 | weights, attack] over the sensor noise
+    # (game.expected_oracle_gap), privileged: zero exactly when the defender fuses like the oracle
+    oracle_gap_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+    # E[(v_hat - v_leader)^2 | weights, attack] over the sensor noise (game.expected_estimation_error),
     # privileged: needs no oracle, so all-sensor attacks are scored by the bias they pass through
-    estimation_error_expected: float = Field(0.0, allow_inf_nan=False)
-    # the bias term of oracle_gap_expected alone (game.oracle_gap_bias), privileged: on top of it,
-    # a held bias costs more than the noise of as many steps, as it does in the spacing
-    oracle_gap_bias: float = Field(0.0, allow_inf_nan=False)
-    collision: float = Field(0.0, allow_inf_nan=False)  # 1 on the crash step
+    estimation_error_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+    # E[delta^2] if this step's weights and attack were held (game.expected_steady_regret), privileged,
+    # gm_feedback only: the regret the fusion would settle at, bias and noise weighed as the spacing does
+    steady_regret_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+    collision: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # 1 on the crash step
 
 
 class RewardConfig(_Strict):
-    deviation_scale: float = Field(10.0, gt=0, allow_inf_nan=False)  # [m]
-    bias_steps: float = Field(66.0, ge=1, le=1000, allow_inf_nan=False)  # [steps] averaging of estimation_bias
+    deviation_scale: float = Field(10.0, gt=0, le=1e4, allow_inf_nan=False)  # [m]
     # The oracle gap's reference at steps where every sensor carries an injection: the oracle's own
     # fusion (inverse variance over all four, which passes the attack through) or the true speed
     # (the gap is then the estimation error, which ranks weights by the bias they let through)
     all_attacked_reference: Literal["inverse_variance", "true_speed"] = "inverse_variance"
     # Costs; the defender receives -sum(w * cost), the attacker +sum(w * cost).
-    defender: RewardWeights = Field(default_factory=lambda: RewardWeights(estimation_error=1.0, collision=10.0))
+    defender: RewardWeights = Field(default_factory=lambda: RewardWeights(oracle_gap_expected=1.0, collision=10.0))
     attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))
-
-
-class SpacingFeedbackConfig(_Strict):
-    """The spacing feedback through the weights (game.spacing_feedback_weights): the GM follower
-    has no spacing term, so a defender that moves weight onto its highest reading when the follower
-    has fallen back (its lowest when too close) biases the estimate, and so the follower's speed,
-    against the deviation. Played on the learned defender's weights and by the ``*_feedback``
-    baselines; the privileged rewards score the weights before it."""
-
-    gain: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [1/m] weight share per m of |deviation|; 0: off
-    max_share: float = Field(1.0, gt=0, le=1, allow_inf_nan=False)  # the share's cap
-    # the pick is among this many of the defender's most-weighted sensors: the ones it trusts, so
-    # that an attacked sensor it has dropped cannot be picked
-    candidates: int = Field(2, ge=1, le=4)
 
 
 class BaselineConfig(_Strict):
@@ -226,11 +218,11 @@ class ScenarioConfig(_Strict):
     attack: AttackConfig = Field(default_factory=AttackConfig)
     spacing: SpacingConfig = Field(default_factory=SpacingConfig)
     observation: ObservationConfig = Field(default_factory=ObservationConfig)
-    defender_temperature: float = Field(3.0, gt=0, allow_inf_nan=False)  # w = softmax(prior + temp * action)
+    # w = softmax(prior + temperature * action), action in [-1, 1]^4: 5 lets a policy drop a sensor to ~1e-4
+    defender_temperature: float = Field(5.0, gt=0, le=100, allow_inf_nan=False)
     # prior of the defender's softmax: none (0: a = 0 is equal weights) or inverse_variance
     # (log 1/sigma_k^2: a = 0 is the static inverse-variance weighting).
-    defender_prior: Literal["none", "inverse_variance"] = "none"
-    spacing_feedback: SpacingFeedbackConfig = Field(default_factory=SpacingFeedbackConfig)
+    defender_prior: Literal["none", "inverse_variance"] = "inverse_variance"
     reward: RewardConfig = Field(default_factory=RewardConfig)
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
 
@@ -242,6 +234,11 @@ class ScenarioConfig(_Strict):
             )
         if self.duration < self.dt:
             raise ValueError(f"duration = {self.duration} s is shorter than one step dt = {self.dt} s")
+        f = self.follower
+        if f.law == "gm_feedback" and not f.spacing_gain * self.dt**2 < 4.0 - 2.0 * self.lam * self.dt:
+            bound = (4.0 - 2.0 * self.lam * self.dt) / self.dt**2
+            raise ValueError(f"follower.spacing_gain = {f.spacing_gain:g} 1/s^2 makes gm_feedback unstable at dt = "
+                             f"{self.dt:g} s: it needs kappa < (4 - 2 lam dt) / dt^2 = {bound:g} (docs/theory.md)")
         if not (3.0 <= 1.0 / self.dt <= 1000.0):
             raise ValueError(f"dt = {self.dt} s gives a policy frequency outside [3, 1000] Hz")
         return self
@@ -299,17 +296,19 @@ class ScheduleConfig(_Strict):
     rounds: int = Field(2, ge=0)
     defender_steps: int = Field(40_000, ge=0)  # per round, against the attacker pool
     attacker_steps: int = Field(20_000, ge=0)  # per round, against the frozen defender
-    warmup_attackers: list[AttackerSpec] = Field(
-        default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
-    )
+    # The scripted attackers of the rounds' pool, drawn uniformly (repeat an entry to weight it).
     pool_scripted: list[AttackerSpec] = Field(
         default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
     )
+    # The warm-up's attackers; None: pool_scripted.
+    warmup_attackers: list[AttackerSpec] | None = None
     pool_snapshots: int = Field(3, ge=0)  # keep the last K attacker snapshots in the pool
     # Sensors the learning attacker reaches in training; default scenario.attack.surface. Over the
     # whole surface it finds the shared bias of the all-sensor attack, which no defender removes; a
     # smaller surface makes it find what a defender can learn to answer.
     attacker_surface: list[str] | None = None
+    # At most this many sensors at once for the learning attacker; default scenario.attack.max_attacked.
+    attacker_max_attacked: int | None = Field(None, ge=1, le=len(SENSORS))
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
     # The sign of the scripted attacks the defender trains against: the scenario's attack.sign, or
     # random (drawn per episode), so that it meets each attack in both directions. Validation and
@@ -320,6 +319,10 @@ class ScheduleConfig(_Strict):
     @classmethod
     def _attacker_surface(cls, v):
         return None if v is None else check_surface(v)
+
+    @property
+    def warmup_pool(self) -> list[str]:
+        return self.pool_scripted if self.warmup_attackers is None else self.warmup_attackers
 
     @property
     def total_steps(self) -> int:
@@ -380,6 +383,12 @@ class TrainConfig(_Strict):
         """The sensors the learned attacker was trained on (and plays on, wherever it is embedded)."""
         return self.schedule.attacker_surface or self.scenario.attack.surface
 
+    @property
+    def learned_attacker_max_attacked(self) -> int:
+        """How many sensors at once the learned attacker was trained to attack (and plays, wherever it is embedded)."""
+        s = self.schedule.attacker_max_attacked
+        return self.scenario.attack.max_attacked if s is None else min(s, self.scenario.attack.max_attacked)
+
     @model_validator(mode="after")
     def _targets_on_the_surface(self):
         from hwattack.players import validate_spec
@@ -392,20 +401,42 @@ class TrainConfig(_Strict):
             if outside:
                 raise ValueError(f"schedule.attacker_surface: {outside} outside scenario.attack.surface {sorted(surface)}")
         for where, specs in (
-            ("schedule.warmup_attackers", self.schedule.warmup_attackers),
+            ("schedule.warmup_attackers", self.schedule.warmup_attackers or []),
             ("schedule.pool_scripted", self.schedule.pool_scripted),
             ("evaluation.attacks", self.evaluation.attacks),
             ("validation.attacks", self.validation.attacks),
             ("recording.attack", [self.recording.attack]),
         ):
             for spec in specs:
-                _, target = validate_spec(spec, "attacker")
-                outside = sorted(set(target or ()) - surface)
-                if outside:
-                    raise ValueError(
-                        f"{where}: {spec!r} targets {outside}, outside scenario.attack.surface {sorted(surface)}"
-                    )
+                check_threat_model(spec, self.scenario.attack, where)
         return self
+
+
+#: Named threat models (what an attacker may do), as scenario.attack settings: the beacon alone; one
+#: sensor at a time, any of the four (the switching attack's); every sensor at once.
+THREAT_MODELS: dict[str, dict] = {
+    "beacon": {"surface": ["beacon"], "max_attacked": 1},
+    "switching": {"surface": list(SENSORS), "max_attacked": 1},
+    "all": {"surface": list(SENSORS), "max_attacked": len(SENSORS)},
+}
+
+
+def check_threat_model(spec: str, attack: AttackConfig, where: str) -> None:
+    """A scripted attacker must play within the scenario's threat model: its targets on the attack
+    surface, and no more sensors at once than attack.max_attacked (the env would project it away)."""
+    from hwattack.players import ATTACKERS, validate_spec
+
+    kind, target = validate_spec(spec, "attacker")
+    surface = set(attack.surface)
+    outside = sorted(set(target or ()) - surface)
+    if outside:
+        raise ValueError(f"{where}: {spec!r} targets {outside}, outside scenario.attack.surface {sorted(surface)}")
+    at_once = ATTACKERS[kind].sensors_at_once(len(target or surface), attack.max_attacked)
+    if at_once > attack.max_attacked:
+        raise ValueError(
+            f"{where}: {spec!r} attacks {at_once} sensors at once; the threat model allows "
+            f"{attack.max_attacked} (scenario.attack.max_attacked): target fewer sensors, e.g. {kind}:beacon, or use switching"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -508,14 +539,25 @@ def scenario_names() -> list[str]:
     )
 
 
-def scenario_yaml(name: str) -> dict:
+def scenario_yaml(name: str, _chain: tuple[str, ...] = ()) -> dict:
+    """A scenario's YAML with its ``base:`` chain resolved: the base scenario's keys, then this one's
+    over them (deep merge; lists are replaced whole)."""
     names = scenario_names()
     if name not in names:
         hint = difflib.get_close_matches(name, names, n=1)
         did = f" (did you mean {hint[0]!r}?)" if hint else ""
-        raise ConfigError(f"unknown scenario {name!r}{did}; valid scenarios: {names}")
+        where = f"{_chain[-1]}.yaml: base: " if _chain else ""
+        raise ConfigError(f"{where}unknown scenario {name!r}{did}; valid scenarios: {names}")
+    if name in _chain:
+        raise ConfigError(f"scenario bases form a cycle: {' -> '.join((*_chain, name))}")
     with resources.as_file(config_files() / f"{name}.yaml") as p:
-        return load_yaml(p)
+        data = load_yaml(p)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{name}.yaml: base must be a scenario name, got {base!r}; valid scenarios: {names}")
+    return deep_merge(scenario_yaml(base, (*_chain, name)), data)
 
 
 def algo_yaml(algo: str) -> dict:

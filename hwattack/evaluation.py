@@ -88,19 +88,17 @@ def run_episode(
     )
 
 
-def mean_abs_deviation_batched(
+def evaluate_batched(
     scenario: ScenarioConfig,
     defender: ModelPlayer,
     attackers: dict[str, Callable[[], Player]],
     episodes: int,
     seed: int,
-) -> dict[str, float]:
-    """Mean |deviation| of a learned defender against each attacker over ``episodes`` seeded
-    episodes, all of them played in lockstep with one batched policy forward per step.
-
-    The same episodes as :func:`evaluate` (one env per episode, seeds seed, seed+1, ...), at a
-    fraction of its cost: validation during training calls it. Finished episodes stop stepping.
-    """
+) -> list[EpisodeResult]:
+    """A learned defender against each attacker on ``episodes`` seeded episodes, all of them played in
+    lockstep with one batched policy forward per step: the same episodes as :func:`evaluate` (one env
+    per episode, seeds seed, seed+1, ...; a test checks it), at a fraction of its cost. Finished
+    episodes stop stepping."""
     jobs = [(name, seed + i) for name in attackers for i in range(episodes)]
     envs = [make_eval_env(scenario) for _ in jobs]
     steps = None
@@ -109,7 +107,8 @@ def mean_abs_deviation_batched(
         env.reset(seed=episode_seed)
         defender.reset(env)  # the model's history length; the batch keeps the LSTM state below
         steps = defender.steps
-    abs_dev = np.zeros(len(jobs))
+    abs_dev, regret = np.zeros(len(jobs)), np.zeros(len(jobs))
+    results: list[EpisodeResult | None] = [None] * len(jobs)
     alive = np.ones(len(jobs), dtype=bool)
     state, start = None, torch.ones(len(jobs))
     obs = np.stack([env.observe("defender", steps) for env in envs])
@@ -117,14 +116,33 @@ def mean_abs_deviation_batched(
         actions, state = defender.forward(obs, state, start)
         start = torch.zeros(len(jobs))
         for i in np.flatnonzero(alive):
-            _, _, terminated, truncated, info = envs[i].step(defender.game_move(envs[i], actions[i]))
+            env = envs[i]
+            _, _, terminated, truncated, info = env.step(defender.game_move(env, actions[i]))
             abs_dev[i] += abs(info["deviation"])
+            regret[i] += info["regret"]
             if terminated or truncated:
                 alive[i] = False
-                abs_dev[i] /= envs[i].step_count
+                n = env.step_count
+                results[i] = EpisodeResult(defender.name, jobs[i][0], jobs[i][1], n, abs_dev[i] / n,
+                                           abs(info["deviation"]), regret[i] / n, bool(info["crashed"]))
             else:
-                obs[i] = envs[i].observe("defender", steps)
-    return {name: float(np.mean([abs_dev[j] for j, (n, _) in enumerate(jobs) if n == name])) for name in attackers}
+                obs[i] = env.observe("defender", steps)
+    for env in envs:
+        env.close()
+    return results
+
+
+def mean_abs_deviation_batched(
+    scenario: ScenarioConfig,
+    defender: ModelPlayer,
+    attackers: dict[str, Callable[[], Player]],
+    episodes: int,
+    seed: int,
+) -> dict[str, float]:
+    """Mean |deviation| of a learned defender against each attacker (:func:`evaluate_batched`):
+    validation during training calls it."""
+    results = evaluate_batched(scenario, defender, attackers, episodes, seed)
+    return {name: float(np.mean([r.mean_abs_deviation for r in results if r.attacker == name])) for name in attackers}
 
 
 def evaluate(

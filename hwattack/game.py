@@ -43,13 +43,20 @@ def attacked_readings(readings: np.ndarray, injection: np.ndarray) -> np.ndarray
     return readings + injection
 
 
-def bound_injection(injection: np.ndarray, tau: np.ndarray, surface: np.ndarray) -> np.ndarray:
-    """Enforce the attack constraint |a_k| <= tau_k (eq. (att)) on the attack surface.
+def bound_injection(injection: np.ndarray, tau: np.ndarray, surface: np.ndarray, max_attacked: int = N_SENSORS) -> np.ndarray:
+    """Project an injection onto the threat model: |a_k| <= tau_k (eq. (att)) on the attack surface,
+    and at most ``max_attacked`` sensors non-zero.
 
-    Out-of-bound values are clipped to the bound; sensors outside the surface get no injection.
-    The paper writes a strict inequality; the closed box is used so that the supremum is playable.
+    Out-of-bound values are clipped to the bound; sensors outside the surface get no injection. Over
+    the cardinality limit the ``max_attacked`` largest injections relative to their bounds, |a_k| / tau_k,
+    are kept (the nearest point of the set in that scale; ties go to the earlier sensor), the others
+    zeroed. The paper writes a strict inequality; the closed box is used so that the supremum is playable.
     """
-    return clip(injection, -tau, tau) * surface
+    out = clip(injection, -tau, tau) * surface
+    if max_attacked < out.shape[-1] and np.count_nonzero(out) > max_attacked:
+        drop = np.argsort(-np.abs(out) / tau, axis=-1, kind="stable")[..., max_attacked:]
+        np.put_along_axis(out, drop, 0.0, axis=-1)  # out is a fresh array
+    return out
 
 
 def fuse(weights: np.ndarray, readings: np.ndarray) -> np.ndarray:
@@ -76,25 +83,6 @@ def exponential_average(previous, value, steps: float):
     return previous + (value - previous) / steps  # floats stay Python floats: this runs every step
 
 
-def cusum(upper, lower, z, drift: float, cap: float):
-    """One step of Page's two-sided CUSUM of the standardised residuals ``z``, held in [0, cap]:
-    S+ = min(cap, max(0, S+ + z - drift)), S- = min(cap, max(0, S- - z - drift)).
-
-    A bias of b residual stds climbs by b - drift per step: a full-tau bias shows in a few steps, a
-    bias below one reading's noise accumulates over tens, and without a bias both statistics fall
-    back to zero at the drift's pace (the cap bounds how long that takes after an attack moves on).
-    """
-    return (np.minimum(np.maximum(upper + z - drift, 0.0), cap),
-            np.minimum(np.maximum(lower - z - drift, 0.0), cap))
-
-
-def residual_to_median_std(noise_std: np.ndarray, samples: int = 40_000) -> np.ndarray:
-    """Std of each reading minus the median reading under noise alone (Monte Carlo with a fixed
-    generator: the median of unequal Gaussians has no simple closed form)."""
-    noise = np.random.default_rng(0).standard_normal((samples, len(noise_std))) * noise_std
-    return (noise - median_reading(noise)[:, None]).std(axis=0)
-
-
 def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.ndarray | float = 0.0) -> np.ndarray:
     """Map an unconstrained action in [-1, 1]^4 onto the simplex: w = softmax(prior + temperature * a).
 
@@ -105,30 +93,6 @@ def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.nda
     logits = logits - logits.max(axis=-1, keepdims=True)
     e = np.exp(logits)
     return e / e.sum(axis=-1, keepdims=True)
-
-
-def spacing_feedback_weights(weights: np.ndarray, readings: np.ndarray, deviation: float, gain: float,
-                             max_share: float = 1.0, candidates: int = 2) -> np.ndarray:
-    """Move a share min(max_share, gain |d|) of the weight onto one reading: the highest of the
-    ``candidates`` most-weighted sensors when the follower has fallen back (d = spacing - o > 0),
-    the lowest when it is too close. The result stays on the simplex.
-
-    The GM model (eq. (GM)) follows the estimate alone, with no spacing term, so any bias the
-    estimate carries is integrated into the spacing for good (eq. (spacingspeed)). Weights that
-    depend on the readings are not an unbiased fusion: the larger of two readings with noise
-    sigma_1, sigma_2 exceeds the speed by sqrt(sigma_1^2 + sigma_2^2) / sqrt(2 pi) on average
-    (0.13 m/s for the beacon and the camera), so the pick pushes the follower's speed against the
-    deviation: a proportional spacing controller acting through w alone. Candidates are the
-    defender's most trusted sensors, so that an attacked one it has dropped is never picked.
-    """
-    share = min(max_share, gain * abs(deviation))
-    if share <= 0.0:
-        return weights
-    trusted = np.argsort(-weights, kind="stable")[:candidates]
-    pick = trusted[np.argmax(readings[trusted])] if deviation > 0 else trusted[np.argmin(readings[trusted])]
-    out = (1.0 - share) * weights
-    out[pick] += share
-    return out
 
 
 def simplex_grid(resolution: int, n: int = N_SENSORS) -> np.ndarray:
@@ -187,18 +151,7 @@ def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.n
     over w_o's. The mean of the sampled oracle gap, without its sampling noise: a noise-free
     training signal in which a small bias is not drowned by the noise of each step's readings.
     """
-    return oracle_gap_bias(weights, oracle, injection) + float(np.square(weights - oracle) @ variance)
-
-
-def oracle_gap_bias(weights: np.ndarray, oracle: np.ndarray, injection: np.ndarray) -> float:
-    """((w - w_o)^T a)^2: the bias term of :func:`expected_oracle_gap` alone.
-
-    The GM model integrates an estimation error into the spacing (eq. (spacingspeed)): a bias held
-    for n steps moves the spacing by n T b, the noise of the same steps only by sqrt(n) T sigma. A
-    per-step gap weighs the two alike; weighing this term more makes a defender pay for a small
-    bias as the spacing does, not as one step's estimate does.
-    """
-    return float(((weights - oracle) @ injection) ** 2)
+    return float(((weights - oracle) @ injection) ** 2 + np.square(weights - oracle) @ variance)
 
 
 def expected_estimation_error(weights: np.ndarray, injection: np.ndarray, variance: np.ndarray) -> float:
@@ -213,6 +166,21 @@ def expected_estimation_error(weights: np.ndarray, injection: np.ndarray, varian
     return float((weights @ injection) ** 2 + np.square(weights) @ variance)
 
 
+def expected_steady_regret(weights: np.ndarray, injection: np.ndarray, variance: np.ndarray,
+                           bias_gain: float, noise_gain: float) -> float:
+    """E[delta^2] once the spacing has settled under a fusion w and an attack a held still, with white
+    sensor noise, under gm_feedback: (bias_gain w^T a)^2 + noise_gain sum_k w_k^2 sigma_k^2.
+
+    The fused estimate's error is w^T a + w^T e (eq. (estimationUattack)); the loop turns its mean into
+    a steady deviation -lambda/kappa times it (bias_gain = lambda / kappa) and its variance into
+    noise_gain times it (theory.feedback_noise_gain). So this is the regret (eq. (att)) the step's
+    choice would cost if it were held: it weighs a small bias against noise as the spacing does, and
+    ranks the weights when every sensor is attacked, with no reference estimator.
+    """
+    weights = np.asarray(weights, dtype=float)
+    return float((bias_gain * (weights @ injection)) ** 2 + noise_gain * (np.square(weights) @ variance))
+
+
 def gm_follower_speed(
     follower_speed: np.ndarray | float,
     estimated_leader_speed: np.ndarray | float,
@@ -220,13 +188,21 @@ def gm_follower_speed(
     dt: float,
     accel_min: float = -np.inf,
     accel_max: float = np.inf,
+    spacing_gain: float = 0.0,
+    deviation: np.ndarray | float = 0.0,
 ) -> np.ndarray:
-    """One step of the discretised GM first car-following model (eq. (GMdisc)).
+    """One step of the discretised GM car-following model, with the paper's spacing feedback.
 
-    v_i(n+1) = lambda T v~_{i-1}(n) + (1 - lambda T) v_i(n), i.e. dv/dt = lambda (v~ - v)
-    (eq. (GM)) with the acceleration clipped to [accel_min, accel_max] and the speed kept >= 0.
+    v_i(n+1) = v_i(n) + T [lambda (v~_{i-1}(n) - v_i(n)) + kappa delta(n)], the acceleration clipped
+    to [accel_min, accel_max] and the speed kept >= 0. With kappa = ``spacing_gain`` = 0 this is
+    eq. (GMdisc), v_i(n+1) = lambda T v~_{i-1}(n) + (1 - lambda T) v_i(n), the printed model, which
+    has no spacing term. kappa > 0 is the fix the paper suggests after Fig. "att2all" ("the AV can
+    feedback the spacing deviation delta to its car following model"): a held estimation bias b
+    then settles at delta = -lambda b / kappa instead of drifting (theory.feedback_steady_deviation).
     """
     accel = lam * (np.asarray(estimated_leader_speed) - np.asarray(follower_speed))
+    if spacing_gain:
+        accel = accel + spacing_gain * np.asarray(deviation)
     accel = clip(accel, accel_min, accel_max)
     return np.maximum(follower_speed + dt * accel, 0.0)
 

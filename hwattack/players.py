@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Callable, ClassVar, NamedTuple
 import numpy as np
 import torch
 
-from hwattack.game import N_SENSORS, SENSORS, inverse_variance_weights, median_reading, oracle_weights, sensor_mask
+from hwattack.game import N_SENSORS, SENSORS, bound_injection, inverse_variance_weights, median_reading, oracle_weights, sensor_mask
 
 if TYPE_CHECKING:
     from hwattack.envs.follow import FollowEnv
@@ -26,9 +26,6 @@ if TYPE_CHECKING:
 class Defence(NamedTuple):
     weights: np.ndarray  # on the simplex
     estimate: float | None = None  # None: the env fuses w^T z (eq. (estimation2))
-    # The weights the privileged rewards score, when they are not the fused ones: a policy's own
-    # weights before the spacing feedback (FollowEnv.spacing_feedback). None: ``weights``.
-    scored: np.ndarray | None = None
 
 
 class Player(ABC):
@@ -49,6 +46,13 @@ class Player(ABC):
 class Attacker(Player):
     role = "attacker"
     signed: ClassVar[bool] = False  # pushes its full bias in the direction of the scenario's attack.sign
+    one_at_a_time: ClassVar[bool] = False  # attacks one of its targets at a time (fits max_attacked = 1)
+
+    @classmethod
+    def sensors_at_once(cls, targeted: int, allowed: int) -> int:
+        """How many of its ``targeted`` sensors it attacks at the same step in a threat model that
+        allows ``allowed`` at once (scenario.attack.max_attacked)."""
+        return min(1, targeted) if cls.one_at_a_time else targeted
 
     def __init__(self, name: str, target: tuple[str, ...] | None = None):
         self.name = name
@@ -69,6 +73,10 @@ class Attacker(Player):
 
 
 class NoAttack(Attacker):
+    @classmethod
+    def sensors_at_once(cls, targeted: int, allowed: int) -> int:
+        return 0
+
     def act(self, env):
         return np.zeros(N_SENSORS)
 
@@ -93,6 +101,7 @@ class SwitchingAttack(Attacker):
     """Full bias on one targeted sensor, moving to another one every ``switch_period`` seconds."""
 
     signed = True
+    one_at_a_time = True
 
     def reset(self, env):
         super().reset(env)
@@ -155,24 +164,53 @@ class RandomBiasAttack(Attacker):
         return self.bias
 
 
-class StealthBiasAttack(RandomBiasAttack):
-    """``bias`` with a log-uniform magnitude in [``LOW``, 1] tau_k: as many draws per decade, so
-    most of them (69 % below 0.3 tau) sit where a constant bias hides in the sensor noise and the
-    GM model still integrates it into metres of drift (benchmarks/bias_sweep.py)."""
+class PiecewiseAttack(Attacker):
+    """Constant pieces that span the threat model: each piece attacks a random non-empty subset of the
+    targeted sensors (at most scenario.attack.max_attacked of them), each with its own sign and size,
+    and holds for a log-uniform time in [``MIN_DWELL``, the episode]; a piece is no attack with
+    probability ``P_QUIET``. A size is the full tau_k with probability ``P_FULL``, otherwise log-uniform
+    in [``LOW``, 1] tau_k, where a bias hides in the noise and still moves the spacing.
 
-    LOW = 0.02
+    Constant biases of any sign, size and sensor subset, switching and hopping targets and clean
+    stretches are all special cases: a defender trained on it is trained for the threat model, not for
+    the scripted attacks it is scored on."""
 
-    def _magnitude(self, env) -> np.ndarray:
-        return np.exp(env.np_random.uniform(np.log(self.LOW), 0.0, N_SENSORS))
+    MIN_DWELL = 2.0  # [s] about the gm_feedback loop's settling time, so that most pieces settle
+    P_QUIET = 0.15
+    P_FULL = 0.5
+    LOW = 0.03
 
+    @classmethod
+    def sensors_at_once(cls, targeted: int, allowed: int) -> int:
+        return min(targeted, allowed)
 
-# |bias| / tau of a sweep: from hidden in the beacon's noise (0.05 tau = 0.05 m/s) to the full tau
-SWEEP_FRACTIONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 1.0)
+    def reset(self, env):
+        super().reset(env)
+        self.targets = np.flatnonzero(self.mask)
+        self.most = min(len(self.targets), env.max_attacked)
+        self.until = 0
+        self.bias = np.zeros(N_SENSORS)
+
+    def _new_piece(self, env) -> None:
+        rng, p = env.np_random, env.params
+        dwell = np.exp(rng.uniform(np.log(self.MIN_DWELL), np.log(max(p.duration, self.MIN_DWELL))))
+        self.until = env.step_count + max(1, int(round(dwell / p.dt)))
+        self.bias = np.zeros(N_SENSORS)
+        if rng.random() < self.P_QUIET:
+            return
+        chosen = rng.choice(self.targets, size=int(rng.integers(1, self.most + 1)), replace=False)
+        size = np.where(rng.random(len(chosen)) < self.P_FULL, 1.0, np.exp(rng.uniform(np.log(self.LOW), 0.0, len(chosen))))
+        self.bias[chosen] = rng.choice([-1.0, 1.0], len(chosen)) * size * env.tau[chosen]
+
+    def act(self, env):
+        if env.step_count >= self.until:
+            self._new_piece(env)
+        return self.bias
 
 
 class FixedBiasAttack(RandomBiasAttack):
     """A bias of ``fraction`` x tau_k on every targeted sensor, all episode long: ``bias`` with its
-    size and sign held fixed, for sweeps over both (benchmarks/bias_sweep.py). Not a spec kind:
+    size and sign held fixed, for scans over both (benchmarks/defender_quality.py). Not a spec kind:
     built with its fraction, e.g. ``FixedBiasAttack(-0.2, ("beacon",))``."""
 
     def __init__(self, fraction: float, target: tuple[str, ...] | None = None):
@@ -296,24 +334,6 @@ class KalmanFilter(Defender):
         return Defence(self.last_weights, self.x)
 
 
-class WithSpacingFeedback(Defender):
-    """A baseline's weights with the scenario's spacing feedback (``scenario.spacing_feedback``,
-    game.spacing_feedback_weights), as the learned defender plays it when its gain is > 0: so a
-    learned defender with the feedback is compared with the same baselines with it."""
-
-    def __init__(self, name: str, inner: Defender):
-        super().__init__(name)
-        self.inner = inner
-
-    def reset(self, env):
-        if env.params.spacing_feedback.gain <= 0.0:
-            raise ValueError(f"defender {self.name!r} needs scenario.spacing_feedback.gain > 0 (it is 0: off)")
-        self.inner.reset(env)
-
-    def act(self, env):
-        return env.spacing_feedback(self.inner.act(env).weights)
-
-
 # ------------------------------------------------------------------ learned players
 
 
@@ -327,15 +347,16 @@ class ModelPlayer(Player):
     """
 
     def __init__(self, model, role: str, name: str = "learned", deterministic: bool = True,
-                 surface: list[str] | tuple[str, ...] | None = None):
+                 surface: list[str] | tuple[str, ...] | None = None, max_attacked: int | None = None):
         self.model = model
         self.role = role  # type: ignore[misc]
         self.name = name
         self.deterministic = deterministic
         self.recurrent = hasattr(model.policy, "lstm_hidden_state_shape")
-        # An attacker trained on a smaller attack surface than the env's: its outputs on the other
-        # sensors never mattered in training, so they are zeroed rather than played.
+        # An attacker trained under a smaller threat model than the env's (fewer sensors, or fewer at
+        # once): it plays as it was trained, its moves projected onto its own threat model.
         self.mask = None if surface is None else sensor_mask(surface).astype(float)
+        self.max_attacked = N_SENSORS if max_attacked is None else max_attacked
         self.table = None
         if hasattr(model.action_space, "n"):  # a discrete algorithm: index -> point of the role's grid
             from hwattack.paper_dqn import action_table, discrete_env_action
@@ -401,13 +422,16 @@ class ModelPlayer(Player):
     def game_move(self, env, action: np.ndarray):
         """The game-level move for one env from one row of :meth:`forward`'s actions."""
         if self.table is not None:
-            move = self.discrete_env_action(self.role, self.table, action, env)
-            return move if self.role == "defender" else self._masked(env.game_action(self.role, move))
+            move = self.discrete_env_action(self.role, self.table, action)
+            return move if self.role == "defender" else self._masked(env, env.game_action(self.role, move))
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
-        return self._masked(env.game_action(self.role, np.clip(action, -1.0, 1.0)))
+        return self._masked(env, env.game_action(self.role, np.clip(action, -1.0, 1.0)))
 
-    def _masked(self, action):
-        return action if self.mask is None else action * self.mask
+    def _masked(self, env, action):
+        if self.role != "attacker" or (self.mask is None and self.max_attacked >= N_SENSORS):
+            return action
+        surface = np.ones(N_SENSORS) if self.mask is None else self.mask
+        return bound_injection(action, env.tau, surface, self.max_attacked)
 
 
 # ------------------------------------------------------------------ specs
@@ -420,7 +444,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "hopping": HoppingAttack,
     "ramp": RampAttack,
     "bias": RandomBiasAttack,
-    "stealth": StealthBiasAttack,
+    "piecewise": PiecewiseAttack,
 }
 
 DEFENDERS: dict[str, Callable[[str], Defender]] = {
@@ -431,8 +455,6 @@ DEFENDERS: dict[str, Callable[[str], Defender]] = {
     "kalman_gated": lambda name: KalmanFilter(name, gated=True),
     "oracle": Oracle,
     "static": StaticSensor,  # needs a sensor: static:camera
-    "inverse_variance_feedback": lambda name: WithSpacingFeedback(name, InverseVariance(name)),
-    "oracle_feedback": lambda name: WithSpacingFeedback(name, Oracle(name)),
 }
 
 

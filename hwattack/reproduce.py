@@ -118,6 +118,7 @@ def closed_forms(cfg: TrainConfig) -> dict:
     """The closed forms that bear on the experiment of ``cfg`` (constant leader at nu)."""
     sc = cfg.scenario
     lam, dt, nu = sc.lam, sc.dt, sc.leader.mean_speed
+    kappa = sc.follower.feedback_gain
     tau = np.array([sc.attack.tau[s] for s in game.SENSORS])
     surface = game.sensor_mask(sc.attack.surface)
     full = tau * surface  # the full bias +tau_k on the surface
@@ -141,18 +142,18 @@ def closed_forms(cfg: TrainConfig) -> dict:
             "inverse_variance": {
                 "bias": b_iv,
                 "drift_per_step": theory.steady_state_drift_per_step(b_iv, dt),
-                "deviation_at_end": theory.bias_deviation(b_iv, steps, lam, dt),
-                "collision_time": theory.collision_time(b_iv, optimal, lam, dt, steps),
+                "deviation_at_end": theory.bias_deviation(b_iv, steps, lam, dt, kappa),
+                "collision_time": theory.collision_time(b_iv, optimal, lam, dt, steps, kappa),
             },
             "best_weights": {
                 "bias": b_min,
                 "drift_per_step": theory.steady_state_drift_per_step(b_min, dt),
-                "deviation_at_end": theory.bias_deviation(b_min, steps, lam, dt),
-                "collision_time": theory.collision_time(b_min, optimal, lam, dt, steps),
+                "deviation_at_end": theory.bias_deviation(b_min, steps, lam, dt, kappa),
+                "collision_time": theory.collision_time(b_min, optimal, lam, dt, steps, kappa),
             },
         },
         # The mean bias that yields the paper's ~10 m in 100 s: delta(N) is linear in b.
-        "bias_for_10m_in_100s": paper_d / -theory.bias_deviation(1.0, paper_n, lam, dt),
+        "bias_for_10m_in_100s": paper_d / -theory.bias_deviation(1.0, paper_n, lam, dt, kappa),
     }
 
 
@@ -246,7 +247,7 @@ def episode_numbers(series: dict[str, np.ndarray], cfg: TrainConfig) -> dict:
         # the whole estimation error (attack let through, noise, a filter's prior), and the closed
         # form of a constant bias equal to its mean, from the episode's start
         "mean_estimation_error": float(np.mean(err)),
-        "closed_form_final_deviation": float(series["deviation"][0] + theory.bias_deviation(float(np.mean(err)), n, lam, dt)),
+        "closed_form_final_deviation": float(series["deviation"][0] + theory.bias_deviation(float(np.mean(err)), n, lam, dt, sc.follower.feedback_gain)),
         "collided": collided,
         "collision_time": n * dt if collided else None,
     }
@@ -398,7 +399,7 @@ def plot_comparison(path: Path, by_experiment: dict[str, list[Episode]], configs
             if attacker == "constant":
                 cf = closed[name]["full_bias"]["inverse_variance"]
                 n = np.arange(sc.steps + 1)
-                curve = np.array([theory.bias_deviation(cf["bias"], int(k), sc.lam, sc.dt) for k in n])
+                curve = np.array([theory.bias_deviation(cf["bias"], int(k), sc.lam, sc.dt, sc.follower.feedback_gain) for k in n])
                 optimal = closed[name]["optimal_spacing_at_nu"]
                 keep = curve >= -optimal  # up to the closed-form collision
                 ax.plot(n[keep] * sc.dt, curve[keep], color="tab:blue", ls="--", lw=0.8,
@@ -468,6 +469,7 @@ def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None)
     """
     from hwattack import recording
     from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import learned_player
 
     hooks = hooks or Hooks()
     out = Path(args.out)
@@ -496,7 +498,7 @@ def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None)
         defender_model, attacker_model = result.defender, result.attacker
         defenders = {"learned": lambda m=defender_model: ModelPlayer(m, "defender", name="learned")}
         defenders.update({d: (lambda d=d: make_player(d, "defender")) for d in DEFENDERS if d != "learned"})
-        attackers = {"learned": lambda m=attacker_model: ModelPlayer(m, "attacker", name="learned", surface=cfg.learned_attacker_surface)}
+        attackers = {"learned": learned_player(cfg, attacker_model, "attacker")}
         attackers.update({a: (lambda a=a: make_player(a, "attacker")) for a in ATTACKERS if a != "learned"})
         started = time.perf_counter()
         advance = hooks.task(f"{name}: episodes", len(defenders) * len(attackers) * args.episodes)

@@ -89,26 +89,73 @@ def steady_state_drift_per_step(bias: float, dt: float = 0.1) -> float:
     return -dt * bias
 
 
-def bias_deviation(bias: float, steps: int, lam: float, dt: float) -> float:
+def bias_deviation(bias: float, steps: int, lam: float, dt: float, kappa: float = 0.0) -> float:
     """Spacing deviation after ``steps`` steps of a constant estimation bias b, from a settled
-    follower (speed = leader speed, constant leader), in the pure GM model (eq. (GMdisc) and
-    eq. (spacingspeed)):
+    follower (speed = leader speed, constant leader).
 
+    Pure GM model (kappa = 0; eq. (GMdisc) and eq. (spacingspeed)):
         delta(N) = N * (-T b) + b (1 - lambda T) / lambda * (1 - (1 - lambda T)^N),
-
-    the steady drift of :func:`steady_state_drift_per_step` per step, less the transient
-    that the follower's lag gives back (:func:`spacing_gain_from_rest` for a speed step b).
+    the steady drift of :func:`steady_state_drift_per_step` per step, less the transient that the
+    follower's lag gives back (:func:`spacing_gain_from_rest` for a speed step b). With the spacing
+    feedback (kappa > 0) the linear loop of :func:`feedback_matrices` is iterated from rest; it
+    tends to :func:`feedback_steady_deviation`.
     """
-    c = 1.0 - lam * dt
-    return steps * steady_state_drift_per_step(bias, dt) + spacing_gain_from_rest(bias, lam, dt) * (1.0 - c**steps)
+    if kappa == 0.0:
+        c = 1.0 - lam * dt
+        return steps * steady_state_drift_per_step(bias, dt) + spacing_gain_from_rest(bias, lam, dt) * (1.0 - c**steps)
+    a, b = feedback_matrices(lam, kappa, dt)
+    x = np.zeros(2)
+    for _ in range(steps):
+        x = a @ x + b * bias
+    return float(x[1])
 
 
-def collision_time(bias: float, optimal: float, lam: float, dt: float, max_steps: int) -> float | None:
+def collision_time(bias: float, optimal: float, lam: float, dt: float, max_steps: int, kappa: float = 0.0) -> float | None:
     """When a constant bias b closes a spacing that starts at o(nu) [s], or None within ``max_steps``."""
+    if kappa == 0.0:
+        for n in range(1, max_steps + 1):
+            if optimal + bias_deviation(bias, n, lam, dt) <= 0.0:
+                return n * dt
+        return None
+    a, b = feedback_matrices(lam, kappa, dt)
+    x = np.zeros(2)
     for n in range(1, max_steps + 1):
-        if optimal + bias_deviation(bias, n, lam, dt) <= 0.0:
+        x = a @ x + b * bias
+        if optimal + x[1] <= 0.0:
             return n * dt
     return None
+
+
+def feedback_matrices(lam: float, kappa: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The gm_feedback loop (game.gm_follower_speed with kappa > 0) about a leader at constant speed,
+    x(n+1) = A x(n) + B eps(n), with x = (v_i - v_{i-1}, delta) and eps = v~ - v_{i-1} the estimation
+    error: the follower's speed error, then the spacing deviation that it integrates."""
+    c = 1.0 - lam * dt
+    a = np.array([[c, kappa * dt], [-dt * c, 1.0 - kappa * dt * dt]])
+    b = np.array([lam * dt, -lam * dt * dt])
+    return a, b
+
+
+def feedback_stable_gain(lam: float, dt: float) -> float:
+    """The largest stable kappa of the discrete gm_feedback loop: A has trace 2 - lam T - kappa T^2 and
+    determinant 1 - lam T, and Jury's conditions hold for 0 < lam T < 2 and 0 < kappa < (4 - 2 lam T) / T^2."""
+    return (4.0 - 2.0 * lam * dt) / dt**2
+
+
+def feedback_steady_deviation(bias, lam: float, kappa: float):
+    """The deviation a held estimation bias b settles at under gm_feedback: delta = -lam b / kappa
+    (at rest v_i = v_{i-1}, so lam b + kappa delta = 0). The pure GM model (kappa = 0) never settles."""
+    return -lam * np.asarray(bias) / kappa
+
+
+def feedback_noise_gain(lam: float, kappa: float, dt: float) -> float:
+    """Var(delta) / Var(eps) at stationarity for white estimation noise eps under gm_feedback: the
+    (delta, delta) entry of the solution P of the discrete Lyapunov equation P = A P A^T + B B^T
+    (about lam T / (2 kappa) for small T: 0.2 for lam = 1, T = 0.1 s, kappa = 0.25)."""
+    a, b = feedback_matrices(lam, kappa, dt)
+    n = len(b)
+    p = np.linalg.solve(np.eye(n * n) - np.kron(a, a), np.outer(b, b).ravel()).reshape(n, n)
+    return float(p[1, 1])
 
 
 def regret(deviation):

@@ -31,7 +31,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
-from hwattack.config import ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig, deep_merge
+from hwattack.config import ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, TrainConfig, deep_merge
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
 from hwattack.interrupt import StopFlag
@@ -174,8 +174,9 @@ def role_env_config(cfg: TrainConfig, role: str) -> dict:
     algo = getattr(cfg, role)
     env_config = {**cfg.scenario.model_dump(), "player": role}
     env_config["opponent"] = "none" if role == "defender" else "inverse_variance"
-    if role == "attacker":
-        env_config["attack"] = {**env_config["attack"], "surface": cfg.learned_attacker_surface}
+    if role == "attacker":  # the learning attacker's own threat model
+        env_config["attack"] = {**env_config["attack"], "surface": cfg.learned_attacker_surface,
+                                "max_attacked": cfg.learned_attacker_max_attacked}
     elif cfg.schedule.attack_sign == "random":
         env_config["attack"] = {**env_config["attack"], "sign": "random"}
     if algo.history is not None:
@@ -270,8 +271,17 @@ def scripted(specs: list[str], role: str = "attacker") -> list[Callable[[], Play
     return [lambda spec=spec: make_player(spec, role) for spec in specs]
 
 
-def frozen_player(model, role: str, name: str, surface: list[str] | None = None) -> Callable[[], Player]:
-    return lambda: ModelPlayer(model, role, name=name, surface=surface)
+def frozen_player(model, role: str, name: str, surface: list[str] | None = None,
+                  max_attacked: int | None = None) -> Callable[[], Player]:
+    return lambda: ModelPlayer(model, role, name=name, surface=surface, max_attacked=max_attacked)
+
+
+def learned_player(cfg: TrainConfig, model, role: str, name: str = "learned") -> Callable[[], Player]:
+    """A run's trained model of ``role`` as a player factory; an attacker keeps the threat model it
+    was trained under (schedule.attacker_surface, attacker_max_attacked)."""
+    if role == "defender":
+        return frozen_player(model, role, name)
+    return frozen_player(model, role, name, cfg.learned_attacker_surface, cfg.learned_attacker_max_attacked)
 
 
 @dataclass
@@ -510,11 +520,11 @@ def train(
             snapshot_paths.append(path)
         else:
             if phase.round == 0:
-                set_pool(defender_env, scripted(sched.warmup_attackers))
+                set_pool(defender_env, scripted(sched.warmup_pool))
             else:
                 recent = attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else []
                 set_pool(defender_env, *attacker_pool(sched.pool_scripted, recent, sched.snapshot_probability,
-                                                      cfg.learned_attacker_surface))
+                                                      cfg.learned_attacker_surface, cfg.learned_attacker_max_attacked))
             learn(defender, phase)
             record(phase.round)
         checkpoint.save(phase.index + 1, defender, attacker, phases, timings, snapshot_paths,
@@ -531,17 +541,18 @@ def train(
     return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation)
 
 
-def best_response_config(cfg: TrainConfig, surface: list[str] | None = None) -> TrainConfig:
-    """``cfg`` with the attacker on ``surface`` (default: the scenario's whole attack surface, whatever
-    ``schedule.attacker_surface`` restricted the run's own learning attacker to). Spec lists that
-    could target sensors off a smaller surface are set to ``constant``: a best response uses none."""
-    if surface is None:
-        return TrainConfig.model_validate(deep_merge(cfg.model_dump(), {"schedule": {"attacker_surface": None}}))
+def best_response_config(cfg: TrainConfig, threat: str | None = None) -> TrainConfig:
+    """``cfg`` with the scenario's threat model replaced by the named one (config.THREAT_MODELS; None:
+    the scenario's own) and the attacker learning in all of it, whatever ``schedule.attacker_surface``
+    and ``attacker_max_attacked`` restricted the run's own learning attacker to. The scripted spec
+    lists become ``none``, valid under any threat model: a best response uses none of them."""
+    attack = {} if threat is None else dict(THREAT_MODELS[threat])
     return TrainConfig.model_validate(deep_merge(cfg.model_dump(), {
-        "scenario": {"attack": {"surface": list(surface)}},
-        "schedule": {"warmup_attackers": ["constant"], "pool_scripted": ["constant"], "attacker_surface": None},
-        "validation": {"attacks": ["constant"]}, "evaluation": {"attacks": ["constant"]},
-        "recording": {"attack": "constant"},
+        "scenario": {"attack": attack},
+        "schedule": {"warmup_attackers": None, "pool_scripted": ["none"], "attacker_surface": None,
+                     "attacker_max_attacked": None},
+        "validation": {"attacks": ["none"]}, "evaluation": {"attacks": ["none"]},
+        "recording": {"attack": "none"},
     }))
 
 
@@ -568,10 +579,11 @@ def validation_score(cfg: TrainConfig, model) -> float:
     return float(np.mean(list(scores.values())))
 
 
-def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float, surface=None):
+def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float, surface=None,
+                  max_attacked: int | None = None):
     """Scripted attackers share 1 - p of the draws, snapshots share p (all of it if no scripted)."""
     pool = scripted(scripted_specs)
-    learned = [frozen_player(m, "attacker", f"attacker_snapshot{i}", surface) for i, m in enumerate(snapshots)]
+    learned = [frozen_player(m, "attacker", f"attacker_snapshot{i}", surface, max_attacked) for i, m in enumerate(snapshots)]
     if not learned:
         return pool, None
     if not pool:

@@ -98,7 +98,7 @@ def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeyp
 @pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo"])
 def test_batched_validation_plays_the_same_episodes_as_evaluate(algo):
     from hwattack.envs.follow import FollowEnv
-    from hwattack.evaluation import evaluate, mean_abs_deviation_batched, summarize
+    from hwattack.evaluation import evaluate, evaluate_batched, mean_abs_deviation_batched, summarize
     from hwattack.players import ModelPlayer, make_player
     from hwattack.training import build_model
     from hwattack.config import ScenarioConfig
@@ -113,5 +113,8 @@ def test_batched_validation_plays_the_same_episodes_as_evaluate(algo):
     attackers = {s: (lambda s=s: make_player(s, "attacker")) for s in ("none", "switching", "constant")}
     batched = mean_abs_deviation_batched(scenario, ModelPlayer(model, "defender"), attackers, 3, 500)
     rows = summarize(evaluate(scenario, {"learned": lambda: ModelPlayer(model, "defender")}, attackers, 3, 500))
+    cells = {r.attacker: r for r in summarize(evaluate_batched(scenario, ModelPlayer(model, "defender"), attackers, 3, 500))}
     for r in rows:
         assert batched[r.attacker] == pytest.approx(r.mean_abs_deviation, rel=1e-6)
+        for key in ("mean_abs_deviation", "final_abs_deviation", "mean_regret", "collision_rate"):
+            assert getattr(cells[r.attacker], key) == pytest.approx(getattr(r, key), rel=1e-6, abs=1e-12)

@@ -32,9 +32,8 @@ TINY = TINY_COMMON + TINY_ROLE["defender"] + TINY_ROLE["attacker"]
 
 ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.zip", "attacker.zip", "metrics.json",
              "timings.json", "status.json", "evaluation.md", "evaluation.csv"]
-DEFENDERS = {"learned", "equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle",
-             "inverse_variance_feedback", "oracle_feedback"}
-ATTACKS = {"none", "constant:beacon", "switching", "ramp:beacon", "random", "constant", "learned"}
+DEFENDERS = {"learned", "inverse_variance", "median", "kalman_gated", "static:camera", "oracle"}
+ATTACKS = {"none", "constant:beacon", "switching", "constant:camera+radar", "constant", "learned"}
 
 runner = CliRunner()
 

@@ -81,8 +81,8 @@ def test_render_returns_a_real_frame_with_distinct_vehicle_colours():
 
 
 def test_collision_terminates():
-    # The all-sensor constant attack pushes every reading up: the follower closes in and crashes.
-    env = FollowEnv(config={"opponent": "constant", "duration": 200.0})
+    # The all-sensor constant attack pushes every reading up: the printed GM follower closes in and crashes.
+    env = FollowEnv(config={"opponent": "constant", "duration": 200.0, "follower": {"law": "gm"}})
     env.reset(seed=0)
     terminated = False
     for _ in range(2000):
@@ -145,7 +145,8 @@ def test_initial_spacing_modes(mode, expected_final):
             "leader": {"process": "constant", "mean_speed": nu},
             "sensors": {"noise_std": {s: 1e-12 for s in game.SENSORS}},
             "opponent": "none",
-            "follower": {"initial_spacing": mode, "accel_max": 1e6},  # the paper's model has no limit
+            # the paper's model: no spacing term, no acceleration limit
+            "follower": {"initial_spacing": mode, "accel_max": 1e6, "law": "gm"},
             "spacing": {"standstill": 2.0, "headway": 2.0},
         }
     )
@@ -163,7 +164,7 @@ def test_convergent_start_reaches_the_optimal_spacing_under_acceleration_limits(
             "leader": {"process": "constant"},
             "sensors": {"noise_std": {s: 1e-12 for s in game.SENSORS}},
             "opponent": "none",
-            "follower": {"initial_spacing": "convergent", "accel_max": 3.0},
+            "follower": {"initial_spacing": "convergent", "accel_max": 3.0, "law": "gm"},
             "spacing": {"standstill": 2.0, "headway": 6.0},
         }
     )
@@ -214,22 +215,19 @@ def test_braking_events_decelerate_the_leader():
     assert set(np.round(steps, 9)) <= {0.0, -0.3}  # constant speed between events
 
 
-def test_smoothed_residuals_and_the_bias_cost_are_exponential_averages_of_what_the_step_saw():
-    n_avg, n_bias = 10.0, 30.0
+def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
+    n_avg = 10.0
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
-                            "observation": {"readings_smoothing": n_avg, "readings_scale": 0.5},
-                            "reward": {"bias_steps": n_bias}})
+                            "observation": {"readings_smoothing": n_avg, "readings_scale": 0.5}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 4 + 4,) == env.observation_space.shape
-    avg, bias = np.zeros(4), 0.0
+    avg = np.zeros(4)
     residual = (env.readings - game.median_reading(env.readings)) / 0.5
     avg = avg + (residual - avg) / n_avg
     for _ in range(40):
         assert np.allclose(obs[5:9], np.clip(residual, -10, 10), atol=1e-5)
         assert np.allclose(obs[9:13], np.clip(avg, -10, 10), atol=1e-5)
         obs, _, _, _, info = env.step(np.zeros(4))
-        bias = bias + (info["estimated_speed"] - info["leader_speed"] - bias) / n_bias
-        assert info["rewards"]["estimation_bias"] == pytest.approx(bias**2, rel=1e-9, abs=1e-15)
         residual = (env.readings - game.median_reading(env.readings)) / 0.5
         avg = avg + (residual - avg) / n_avg
     # the beacon carries +tau: its average residual stands out
@@ -238,7 +236,7 @@ def test_smoothed_residuals_and_the_bias_cost_are_exponential_averages_of_what_t
 
 def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
-                            "observation": {"readings_smoothing": 5.0, "readings_smoothing_slow": 40.0}})
+                            "observation": {"readings_smoothing": 5.0, "readings_smoothing_slow": 40.0, "readings_scale": 1.0}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 3 * 4,) == env.observation_space.shape
     fast, slow = np.zeros(4), np.zeros(4)
@@ -248,7 +246,7 @@ def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
         assert np.allclose(obs[9:13], fast, atol=1e-5) and np.allclose(obs[13:17], slow, atol=1e-5)
         obs, *_ = env.step(np.zeros(4))
     with pytest.raises(ConfigError, match="readings_smoothing_slow needs readings_smoothing"):
-        FollowEnv(config={"observation": {"readings_smoothing_slow": 40.0}})
+        FollowEnv(config={"observation": {"readings_smoothing": 0, "readings_smoothing_slow": 40.0}})
 
 
 def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
@@ -263,29 +261,6 @@ def test_inverse_variance_prior_makes_the_zero_action_the_static_baseline():
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.zeros(4))
     assert np.allclose(info["weights"], game.inverse_variance_weights(env.noise_std))
-
-
-def test_oracle_gap_is_zero_for_the_oracle_and_the_squared_estimate_difference_otherwise():
-    from hwattack.players import make_player
-
-    for defender in ("oracle", "inverse_variance"):
-        env = FollowEnv(config={"duration": 3.0, "opponent": "switching", "attack": {"switch_period": 1.0},
-                                "reward": {"defender": {"oracle_gap": 1.0}}})
-        env.reset(seed=1)
-        player = make_player(defender, "defender")
-        player.reset(env)
-        for _ in range(30):
-            readings, injection = env.readings.copy(), env.injection.copy()
-            _, _, _, _, info = env.step(player.act(env))
-            oracle_estimate = game.fuse(game.oracle_weights(1.0 / env.noise_std**2, injection), readings)
-            expected = 0.0 if defender == "oracle" else (info["estimated_speed"] - oracle_estimate) ** 2
-            assert info["rewards"]["oracle_gap"] == pytest.approx(expected, abs=1e-12)
-        if defender == "inverse_variance":
-            assert expected > 0.0
-    # not weighed, not computed (it costs a fusion per step)
-    env = FollowEnv(config={"duration": 1.0})
-    env.reset(seed=0)
-    assert "oracle_gap" not in env.step(np.zeros(4))[4]["rewards"]
 
 
 @pytest.mark.parametrize("opponent", ["constant:beacon", "switching", "hopping", "ramp:beacon"])
@@ -311,41 +286,6 @@ def test_attack_sign_random_draws_each_episode_in_both_directions(opponent):
         FollowEnv(config={"attack": {"sign": 0}})
 
 
-def test_cusum_climbs_by_the_shift_less_the_drift_and_stays_in_its_bounds():
-    up, low = np.zeros(2), np.zeros(2)
-    for step in range(1, 6):  # a constant standardised shift of +1.5 on the first entry, none on the second
-        up, low = game.cusum(up, low, np.array([1.5, 0.0]), 0.5, 20.0)
-        assert up[0] == pytest.approx(step * 1.0) and low[0] == 0.0
-        assert up[1] == 0.0 and low[1] == 0.0
-    for _ in range(30):
-        up, low = game.cusum(up, low, np.array([4.0, -4.0]), 0.5, 20.0)
-    assert up[0] == 20.0 and low[1] == 20.0 and up[1] == 0.0  # held at the cap
-    # noise-only residual stds: the beacon (smallest noise) sits closest to the median
-    std = game.residual_to_median_std(np.array([0.3, 0.5, 0.1, 1.0]))
-    noise = np.random.default_rng(9).standard_normal((200_000, 4)) * np.array([0.3, 0.5, 0.1, 1.0])
-    assert std == pytest.approx((noise - game.median_reading(noise)[:, None]).std(axis=0), rel=0.02)
-    assert np.argmin(std) == game.SENSORS.index("beacon")
-
-
-def test_readings_cusum_exposes_a_small_beacon_bias_and_not_the_noise():
-    """observation.readings_cusum: the last 4 entries are (S+ - S-) / cap; a 0.1 m/s beacon bias
-    (half its residual's noise) holds the beacon's above half the cap, noise alone keeps it near zero."""
-    from hwattack.players import FixedBiasAttack
-
-    def beacon_statistic(bias):
-        env = FollowEnv(config={"duration": 30.0, "observation": {"readings_smoothing": 5, "readings_cusum": 0.25}})
-        env.set_opponents([lambda: FixedBiasAttack(bias, ("beacon",))])
-        obs, _ = env.reset(seed=3)
-        assert obs.shape == (env.observation_size("defender"),) == (5 + 3 * 4,)  # history, residuals, average, CUSUM
-        return np.array([env.step(np.zeros(4))[0][-4 + game.SENSORS.index("beacon")] for _ in range(300)])
-
-    assert beacon_statistic(0.0).mean() < 0.1
-    assert beacon_statistic(0.1)[150:].mean() > 0.5
-    assert beacon_statistic(-0.1)[150:].mean() < -0.5
-    assert FollowEnv(config={"observation": {"readings_smoothing": 5}}).observation_size("defender") + 4 == \
-        FollowEnv(config={"observation": {"readings_smoothing": 5, "readings_cusum": 0.25}}).observation_size("defender")
-
-
 def test_expected_oracle_gap_is_the_mean_of_the_sampled_gap():
     """game.expected_oracle_gap against a Monte Carlo mean of (w^T (z + a) - w_o^T (z + a))^2."""
     rng = np.random.default_rng(3)
@@ -358,55 +298,6 @@ def test_expected_oracle_gap_is_the_mean_of_the_sampled_gap():
     assert expected == pytest.approx(((w - oracle) @ a) ** 2 + np.square(w - oracle) @ sigma**2)
     assert sampled.mean() == pytest.approx(expected, abs=4 * sampled.std() / np.sqrt(len(sampled)))
     assert game.expected_oracle_gap(oracle, oracle, a, sigma**2) == 0.0
-
-
-def test_oracle_gap_bias_is_the_squared_mean_of_the_sampled_difference():
-    """game.oracle_gap_bias: (E[w^T (z + a) - w_o^T (z + a)])^2, the part of the expected gap the
-    sensor noise does not make; with expected_oracle_gap it leaves exactly the variance term."""
-    rng = np.random.default_rng(7)
-    sigma = np.array([0.3, 0.5, 0.1, 1.0])
-    a = np.array([0.0, 0.0, 0.3, 0.0])  # a small beacon bias, below one reading's noise elsewhere
-    w, oracle = np.array([0.1, 0.2, 0.6, 0.1]), game.oracle_weights(1.0 / sigma**2, a)
-    z = 25.0 + rng.standard_normal((400_000, 4)) * sigma + a
-    difference = z @ w - z @ oracle
-    bias = game.oracle_gap_bias(w, oracle, a)
-    assert np.sqrt(bias) == pytest.approx(abs(difference.mean()), abs=4 * difference.std() / np.sqrt(len(z)))
-    assert bias == pytest.approx((0.6 * 0.3) ** 2)  # the oracle puts no weight on the attacked beacon
-    assert game.expected_oracle_gap(w, oracle, a, sigma**2) - bias == pytest.approx(np.square(w - oracle) @ sigma**2)
-    assert game.oracle_gap_bias(w, oracle, np.zeros(4)) == 0.0  # no attack: no bias, whatever the weights
-
-
-def test_env_oracle_gap_bias_per_step():
-    """reward.*.oracle_gap_bias is game.oracle_gap_bias of the step's weights, oracle and injection,
-    (w^T a)^2 where every sensor is attacked and the reference is the true speed, and weighed in."""
-    from hwattack.players import make_player
-
-    for reference in ("inverse_variance", "true_speed"):
-        env = FollowEnv(config={"duration": 20.0, "opponent": "switching", "attack": {"switch_period": 2.0},
-                                "reward": {"all_attacked_reference": reference, "defender": {
-                                    "estimation_error": 0.0, "oracle_gap_expected": 1.0, "oracle_gap_bias": 4.0}}})
-        env.reset(seed=8)
-        player = make_player("equal", "defender")
-        player.reset(env)
-        for _ in range(100):
-            injection = env.injection.copy()
-            _, reward, _, _, info = env.step(player.act(env))
-            oracle = game.oracle_weights(1.0 / env.noise_std**2, injection)
-            bias = info["rewards"]["oracle_gap_bias"]
-            assert bias == pytest.approx(((info["weights"] - oracle) @ injection) ** 2, abs=1e-12)
-            assert bias > 0.0  # equal weights pass a quarter of the switching bias
-            assert reward == pytest.approx(-(info["rewards"]["oracle_gap_expected"] + 4.0 * bias))
-    env = FollowEnv(config={"duration": 1.0, "opponent": "constant", "reward": {
-        "all_attacked_reference": "true_speed", "defender": {"oracle_gap_bias": 1.0}}})
-    env.reset(seed=8)
-    injection = env.injection.copy()
-    info = env.step(np.zeros(4))[4]
-    assert np.all(injection != 0.0)
-    assert info["rewards"]["oracle_gap_bias"] == pytest.approx((info["weights"] @ injection) ** 2)
-    # not weighed, not computed
-    env = FollowEnv(config={"duration": 1.0})
-    env.reset(seed=0)
-    assert "oracle_gap_bias" not in env.step(np.zeros(4))[4]["rewards"]
 
 
 def test_expected_estimation_error_is_the_mean_of_the_squared_error():
@@ -433,7 +324,8 @@ def test_env_expected_estimation_error_per_step_and_on_average():
     from hwattack.players import make_player
 
     env = FollowEnv(config={"duration": 100.0, "opponent": "random",
-                            "reward": {"defender": {"estimation_error": 1.0, "estimation_error_expected": 1.0}}})
+                            "reward": {"defender": {"estimation_error": 1.0, "estimation_error_expected": 1.0,
+                                                    "oracle_gap_expected": 0.0}}})
     env.reset(seed=5)
     player = make_player("equal", "defender")
     player.reset(env)
@@ -466,7 +358,7 @@ def test_all_attacked_reference_true_speed(opponent):
     def run(reference):
         env = FollowEnv(config={"duration": 20.0, "opponent": opponent, "attack": {"switch_period": 2.0},
                                 "reward": {"all_attacked_reference": reference, "defender": {
-                                    "estimation_error": 0.0, "oracle_gap": 1.0, "oracle_gap_expected": 1.0}}})
+                                    "estimation_error": 0.0, "oracle_gap_expected": 1.0}}})
         env.reset(seed=6)
         player = make_player("equal", "defender")
         player.reset(env)
@@ -480,7 +372,6 @@ def test_all_attacked_reference_true_speed(opponent):
     for (injection, weights, truth, variance, _), (_, _, oracle, _, _) in zip(run("true_speed"), run("inverse_variance")):
         if np.all(injection != 0.0):
             assert truth["oracle_gap_expected"] == pytest.approx(game.expected_estimation_error(weights, injection, variance))
-            assert truth["oracle_gap"] == pytest.approx(truth["estimation_error"])
             assert truth["oracle_gap_expected"] != pytest.approx(oracle["oracle_gap_expected"])
         else:
             assert truth == oracle
@@ -492,20 +383,20 @@ def test_env_expected_oracle_gap_per_step_and_on_average():
     from hwattack.players import make_player
 
     env = FollowEnv(config={"duration": 100.0, "opponent": "switching", "attack": {"switch_period": 2.0},
-                            "reward": {"defender": {"estimation_error": 0.0, "oracle_gap": 1.0, "oracle_gap_expected": 1.0}}})
+                            "reward": {"defender": {"estimation_error": 0.0, "oracle_gap_expected": 1.0}}})
     env.reset(seed=2)
     player = make_player("inverse_variance", "defender")
     player.reset(env)
     sampled, expected = [], []
     for _ in range(1000):
-        injection = env.injection.copy()
+        injection, readings = env.injection.copy(), env.readings.copy()
         _, reward, _, _, info = env.step(player.act(env))
         oracle = game.oracle_weights(1.0 / env.noise_std**2, injection)
         gap = info["rewards"]["oracle_gap_expected"]
         assert gap == pytest.approx(((info["weights"] - oracle) @ injection) ** 2
                                     + np.square(info["weights"] - oracle) @ env.noise_std**2, abs=1e-12)
-        assert reward == pytest.approx(-(gap + info["rewards"]["oracle_gap"]))
-        sampled.append(info["rewards"]["oracle_gap"]), expected.append(gap)
+        assert reward == pytest.approx(-gap)
+        sampled.append((info["estimated_speed"] - game.fuse(oracle, readings)) ** 2), expected.append(gap)
     sampled = np.array(sampled)
     assert np.mean(sampled) == pytest.approx(np.mean(expected), abs=4 * sampled.std() / np.sqrt(len(sampled)))
     assert np.std(expected) < np.std(sampled)  # the point of it: no sampling noise

@@ -97,7 +97,7 @@ def test_a_trained_model_plays_as_an_embedded_opponent_with_its_own_history(tmp_
         "follow",
         overrides=["defender.algo=paper_dqn", "defender.n_envs=2", "defender.hyperparams.learning_starts=50",
                    "defender.hyperparams.policy_kwargs.features_extractor_kwargs.lstm_hidden_size=4",
-                   "scenario.duration=3", "scenario.spacing_feedback.gain=0"],  # weights on the grid itself
+                   "scenario.duration=3"],
     )
     env = make_role_env(cfg, "defender", 2, 0)
     model = build_model("paper_dqn", cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)

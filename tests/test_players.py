@@ -52,22 +52,6 @@ def test_fixed_bias_attack_holds_its_fraction_of_tau_on_its_target(fraction):
         FixedBiasAttack(1.5)
 
 
-def test_stealth_attack_draws_log_uniform_sizes_of_both_signs_on_its_target():
-    env = FollowEnv(config={"duration": 1.0, "opponent": "stealth:beacon"})
-    drawn = []
-    for seed in range(3000):
-        env.reset(seed=seed)
-        drawn.append(env.injection.copy())
-    drawn = np.array(drawn)
-    assert np.all(drawn[:, [0, 1, 3]] == 0)
-    size = np.abs(drawn[:, BEACON]) / TAU[BEACON]
-    assert size.min() >= 0.02 and size.max() <= 1.0
-    # log-uniform on [0.02, 1]: P(size < x) = log(x / 0.02) / log(50)
-    for x in (0.05, 0.1, 0.3):
-        assert np.mean(size < x) == pytest.approx(np.log(x / 0.02) / np.log(50), abs=0.03)
-    assert np.mean(drawn[:, BEACON] < 0) == pytest.approx(0.5, abs=0.03)
-
-
 def test_random_attack_stays_in_the_box_and_on_the_surface():
     _, infos = play("random", steps=200, attack={"surface": ["camera", "roadside"]})
     attacks = np.array([i["attack"] for i in infos])
@@ -106,7 +90,8 @@ def test_ramp_attack_rises_linearly_to_tau():
 
 def test_negative_sign_opens_the_gap():
     _, infos = play("constant:beacon", steps=200, attack={"sign": -1})
-    assert infos[-1]["attack"][BEACON] == -1.0 and infos[-1]["deviation"] > 5.0
+    # inverse variance passes 0.87 of the -1 m/s: the spacing settles 3.5 m long (gm_feedback)
+    assert infos[-1]["attack"][BEACON] == -1.0 and infos[-1]["deviation"] > 2.5
 
 
 def test_attacker_outside_the_surface_is_an_error():
@@ -147,8 +132,9 @@ def test_gated_kalman_filter_rejects_a_gross_fault():
     assert abs(infos[-1]["estimated_speed"] - infos[-1]["leader_speed"]) < 1.0
 
 
-def test_oracle_beats_every_baseline_under_the_beacon_attack_and_nobody_survives_all_sensors():
-    cfg = ScenarioConfig(duration=60.0)
+@pytest.mark.parametrize("law", ["gm", "gm_feedback"])
+def test_oracle_beats_every_baseline_under_the_beacon_attack_and_nobody_survives_all_sensors_without_feedback(law):
+    cfg = ScenarioConfig(duration=60.0, follower={"law": law})
     specs = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"]
     rows = summarize(evaluate(
         cfg, {s: (lambda s=s: make_player(s, "defender")) for s in specs},
@@ -157,7 +143,9 @@ def test_oracle_beats_every_baseline_under_the_beacon_attack_and_nobody_survives
     assert min(beacon, key=beacon.get) == "oracle"
     assert beacon["oracle"] < 0.2 * beacon["inverse_variance"]
     shared = {r.defender: r.collision_rate for r in rows if r.attacker == "constant"}
-    assert all(rate == 1.0 for rate in shared.values())  # a bias every sensor shares cannot be removed
+    # a bias every sensor shares cannot be removed: the printed model drifts into the leader, the
+    # spacing feedback holds it a few metres short
+    assert all(rate == (1.0 if law == "gm" else 0.0) for rate in shared.values())
 
 
 @pytest.mark.parametrize("spec,role,pattern", [
@@ -195,7 +183,7 @@ def test_model_player_acts_like_model_predict(algo):
                                             deterministic=True)
             start = np.zeros(1, dtype=bool)
             got = player.act(env)
-            assert np.allclose(got.weights, game.softmax_weights(expected[0], 3.0), atol=1e-6)
+            assert np.allclose(got.weights, game.softmax_weights(expected[0], 5.0, env.defender_prior), atol=1e-6)
             env.step(got)
 
 
@@ -203,7 +191,7 @@ def test_static_sensor_defender_drifts_at_the_closed_form_rate_under_the_all_sen
     from hwattack import theory
 
     _, infos = play("constant", "static:camera", steps=200, leader={"process": "constant"},
-                    sensors={"noise_std": {s: 1e-9 for s in game.SENSORS}})
+                    sensors={"noise_std": {s: 1e-9 for s in game.SENSORS}}, follower={"law": "gm"})
     assert np.allclose(infos[-1]["weights"], [1, 0, 0, 0])
     drift = np.diff([i["spacing"] for i in infos[-50:]])
     assert np.allclose(drift, theory.steady_state_drift_per_step(TAU[0], 0.1), atol=1e-6)

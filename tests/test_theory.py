@@ -68,6 +68,9 @@ def test_env_with_constant_bias_and_no_noise_drifts_at_minus_T_b():
             "sensors": {"noise_std": {"camera": 1e-12, "radar": 1e-12, "beacon": 1e-12, "roadside": 1e-12}},
             "opponent": "constant:beacon",
             "duration": 20.0,
+            "follower": {"law": "gm"},  # the printed model: no spacing term
+            "defender_prior": "none",
+            "defender_temperature": 3.0,
         }
     )
     env.reset(seed=0)
@@ -99,8 +102,10 @@ def test_inverse_variance_fusion_is_unbiased_without_attack():
 
 
 def test_paper_regret_equals_spacing_regret_with_a_constant_leader():
-    """eq. (regret): lambda^2 T^4 delta_paper^2 = (d - o)^2 when the leader's speed is constant."""
-    env = FollowEnv(config={"leader": {"process": "constant"}, "opponent": "random", "duration": 30.0})
+    """eq. (regret): lambda^2 T^4 delta_paper^2 = (d - o)^2 when the leader's speed is constant, in the
+    paper's own model (the spacing term of gm_feedback is not in eq. (deviationprocess))."""
+    env = FollowEnv(config={"leader": {"process": "constant"}, "opponent": "random", "duration": 30.0,
+                            "follower": {"law": "gm"}})
     env.reset(seed=3)
     rng = np.random.default_rng(1)
     for _ in range(300):

@@ -25,6 +25,7 @@ from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.observation import ObservationType
 from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from hwattack import game, theory
@@ -113,14 +114,19 @@ class FollowEnv(AbstractEnv):
         self.tau = np.array([p.attack.tau[s] for s in game.SENSORS])
         self.variance = np.square(self.noise_std)
         self.precision = 1.0 / self.variance
-        self.residual_std = game.residual_to_median_std(self.noise_std) if p.observation.readings_cusum > 0 else None
-        # the oracle gap costs an extra fusion per step: computed only when a reward weighs it
-        self.track_oracle_gap = bool(p.reward.defender.oracle_gap or p.reward.attacker.oracle_gap)
-        self.track_expected_oracle_gap = bool(p.reward.defender.oracle_gap_expected or p.reward.attacker.oracle_gap_expected)
-        self.track_oracle_gap_bias = bool(p.reward.defender.oracle_gap_bias or p.reward.attacker.oracle_gap_bias)
-        self.track_expected_error = bool(p.reward.defender.estimation_error_expected
-                                         or p.reward.attacker.estimation_error_expected)
+        # the privileged expectations cost a few dot products per step: computed only when a reward weighs them
+        rewards = (p.reward.defender, p.reward.attacker)
+        self.track_expected_oracle_gap = any(r.oracle_gap_expected for r in rewards)
+        self.track_expected_error = any(r.estimation_error_expected for r in rewards)
+        self.track_steady_regret = any(r.steady_regret_expected for r in rewards)
+        if self.track_steady_regret:
+            if p.follower.law != "gm_feedback":
+                raise ConfigError(f"reward steady_regret_expected needs follower.law gm_feedback (got {p.follower.law!r}): "
+                                  "without the spacing term a held bias never settles")
+            self.steady_bias_gain = p.lam / p.follower.spacing_gain
+            self.steady_noise_gain = theory.feedback_noise_gain(p.lam, p.follower.spacing_gain, p.dt)
         self.surface = game.sensor_mask(p.attack.surface)
+        self.max_attacked = p.attack.max_attacked
         self.attack_sign = 1.0 if p.attack.sign == "random" else float(p.attack.sign)  # random: drawn at reset
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
         self.defender_prior = -2.0 * np.log(self.noise_std) if p.defender_prior == "inverse_variance" else 0.0
@@ -156,8 +162,7 @@ class FollowEnv(AbstractEnv):
         obs = self.params.observation
         if role != "defender" or obs.readings == "none":
             return 0
-        return game.N_SENSORS * (1 + (obs.readings_smoothing > 0) + (obs.readings_smoothing_slow > 0)
-                                 + (obs.readings_cusum > 0))
+        return game.N_SENSORS * (1 + (obs.readings_smoothing > 0) + (obs.readings_smoothing_slow > 0))
 
     def history_steps(self, role: str, observation_size: int) -> int:
         """The history length of a policy whose observation of ``role`` has ``observation_size``
@@ -201,27 +206,21 @@ class FollowEnv(AbstractEnv):
         self.optimal_spacing = optimal
         self.deviation = self.spacing - optimal
         self.estimated_speed = self.measured_leader_speed = self.leader_speed
-        self.weights = self.policy_weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
+        self.weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
         self.injection = np.zeros(game.N_SENSORS)
         self.braking_left = 0
         self.filtered_error = 0.0
         self.paper_deviation = 0.0
-        self.error_average = 0.0
         self.residual_average = np.zeros(game.N_SENSORS)
         self.residual_average_slow = np.zeros(game.N_SENSORS)
-        self.cusum_upper = np.zeros(game.N_SENSORS)
-        self.cusum_lower = np.zeros(game.N_SENSORS)
         self._residual_cache = None
         self.crashed = False
-        self._costs = {"regret": 0.0, "estimation_error": 0.0, "estimation_bias": 0.0, "collision": 0.0}
-        if self.track_oracle_gap:
-            self._costs["oracle_gap"] = 0.0
-        if self.track_expected_oracle_gap:
-            self._costs["oracle_gap_expected"] = 0.0
-        if self.track_oracle_gap_bias:
-            self._costs["oracle_gap_bias"] = 0.0
-        if self.track_expected_error:
-            self._costs["estimation_error_expected"] = 0.0
+        self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
+        for key, tracked in (("oracle_gap_expected", self.track_expected_oracle_gap),
+                             ("estimation_error_expected", self.track_expected_error),
+                             ("steady_regret_expected", self.track_steady_regret)):
+            if tracked:
+                self._costs[key] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
         self._push_history()
 
@@ -258,6 +257,8 @@ class FollowEnv(AbstractEnv):
         )
         self.follower.color = FOLLOWER_COLOR
         self.road.vehicles = [self.follower, self.leader]
+        if p.follower.law == "idm":
+            self._idm, self._perceived_leader = idm_driver(self.road, self.follower, self.leader, p)
         self.controlled_vehicles = [self.follower]
 
     # ------------------------------------------------------------------ the game
@@ -319,7 +320,7 @@ class FollowEnv(AbstractEnv):
 
     def _apply_attack(self, injection) -> None:
         injection = _finite_vector(injection, "attacker injection")
-        self.injection = game.bound_injection(injection, self.tau, self.surface)
+        self.injection = game.bound_injection(injection, self.tau, self.surface, self.max_attacked)
         self.readings = game.attacked_readings(self.clean_readings, self.injection)
         smoothing = self.params.observation.readings_smoothing
         if smoothing > 0:  # once per step, when the readings the defender will see are final
@@ -327,29 +328,14 @@ class FollowEnv(AbstractEnv):
             slow = self.params.observation.readings_smoothing_slow
             if slow > 0:
                 self.residual_average_slow = game.exponential_average(self.residual_average_slow, self._residuals(), slow)
-        if self.params.observation.readings_cusum > 0:
-            z = (self.readings - game.median_reading(self.readings)) / self.residual_std
-            self.cusum_upper, self.cusum_lower = game.cusum(self.cusum_upper, self.cusum_lower, z,
-                                                            self.params.observation.readings_cusum,
-                                                            self.params.observation.readings_cusum_cap)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
         action = _finite_vector(action, f"{role} action")
         if role == "defender":
-            return self.spacing_feedback(game.softmax_weights(game.clip(action, -1.0, 1.0),
-                                                              self.params.defender_temperature, self.defender_prior))
+            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature,
+                                                self.defender_prior))
         return game.clip(action, -1.0, 1.0) * self.tau
-
-    def spacing_feedback(self, weights: np.ndarray) -> Defence:
-        """``weights`` with the scenario's spacing feedback (game.spacing_feedback_weights) on the
-        current readings and deviation; the rewards score ``weights`` themselves, so a learner is
-        taught the same fusion with the feedback on or off."""
-        fb = self.params.spacing_feedback
-        if fb.gain == 0.0:
-            return Defence(weights)
-        fused = game.spacing_feedback_weights(weights, self.readings, self.deviation, fb.gain, fb.max_share, fb.candidates)
-        return Defence(fused, scored=weights)
 
     def _play(self, defence: Defence) -> None:
         """Advance the game one step with the defender's move (the attack is already applied)."""
@@ -359,20 +345,12 @@ class FollowEnv(AbstractEnv):
             raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {self.weights.tolist()}")
         if defence.estimate is not None and not np.isfinite(defence.estimate):
             raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
-        scored = self.weights if defence.scored is None else _finite_vector(defence.scored, "defender scored weights")
-        self.policy_weights = scored
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
         error = self.estimated_speed - self.leader_speed
-        # the privileged rewards score the scored weights' own fusion (the same one without feedback)
-        scored_error = error if defence.scored is None else float(game.fuse(scored, self.readings)) - self.leader_speed
 
-        self.follower_speed = float(
-            game.gm_follower_speed(
-                self.follower_speed, estimate, p.lam, p.dt, p.follower.accel_min, p.follower.accel_max
-            )
-        )
+        self.follower_speed = self._next_follower_speed(estimate)
         self.leader_speed = self._next_leader_speed()
         self.spacing = float(game.next_spacing(self.spacing, self.leader_speed, self.follower_speed, p.dt))
         self.optimal_spacing = float(
@@ -381,7 +359,6 @@ class FollowEnv(AbstractEnv):
         self.deviation = self.spacing - self.optimal_spacing
         self.filtered_error = theory.filtered_estimation_error(self.filtered_error, error, p.lam, p.dt)
         self.paper_deviation = theory.paper_deviation_step(self.paper_deviation, self.filtered_error)
-        self.error_average = game.exponential_average(self.error_average, scored_error, p.reward.bias_steps)
         self.step_count += 1
         self.steps = self.step_count
         self.played_readings, self.played_injection = self.readings, self.injection
@@ -393,44 +370,48 @@ class FollowEnv(AbstractEnv):
             self.follower.color = self.leader.color = CRASH_COLOR
         self._costs = {
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
-            "estimation_error": float(scored_error**2),
-            "estimation_bias": self.error_average**2,
+            "estimation_error": float(error**2),
             "collision": float(self.crashed),
         }
-        if self.track_oracle_gap or self.track_expected_oracle_gap or self.track_oracle_gap_bias:
-            # with every sensor attacked the oracle has no clean sensor left; reward.all_attacked_reference
-            # says whether its gap is then to the oracle's inverse-variance fusion or to the true speed
-            to_truth = p.reward.all_attacked_reference == "true_speed" and bool(np.all(self.injection != 0.0))
-            oracle = game.oracle_weights(self.precision, self.injection)
-            sampled_gap = 0.0  # an extra fusion: only when a sampled gap is reported
-            if self.track_oracle_gap or defence.estimate is not None:
-                scored_estimate = scored_error + self.measured_leader_speed
-                sampled_gap = float(scored_error**2) if to_truth else float((scored_estimate - game.fuse(oracle, self.readings)) ** 2)
-            if self.track_oracle_gap:
-                self._costs["oracle_gap"] = sampled_gap
-            if self.track_expected_oracle_gap:
-                # a defence that replaces w^T z (a filter with a prior) has no closed form: its sampled gap
-                if defence.estimate is not None:
-                    self._costs["oracle_gap_expected"] = sampled_gap
-                elif to_truth:
-                    self._costs["oracle_gap_expected"] = game.expected_estimation_error(scored, self.injection, self.variance)
-                else:
-                    self._costs["oracle_gap_expected"] = game.expected_oracle_gap(scored, oracle, self.injection, self.variance)
-            if self.track_oracle_gap_bias:
-                if defence.estimate is not None:  # a filter's bias is not separable from its noise
-                    self._costs["oracle_gap_bias"] = sampled_gap
-                else:  # to the true speed the bias is (w^T a)^2: the reference weights are zero
-                    reference = np.zeros_like(oracle) if to_truth else oracle
-                    self._costs["oracle_gap_bias"] = game.oracle_gap_bias(scored, reference, self.injection)
-        if self.track_expected_error:
-            # a filter's estimate is not w^T z: it is scored by its sampled error
-            self._costs["estimation_error_expected"] = (
-                game.expected_estimation_error(scored, self.injection, self.variance) if defence.estimate is None
-                else float(scored_error**2)
-            )
+        self._expected_costs(defence, error)
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
             self._draw_noise()
+
+    def _expected_costs(self, defence: Defence, error: float) -> None:
+        """The privileged rewards' expectations over the sensor noise, given this step's weights and
+        attack. A defence that replaces w^T z (a filter with a prior) has no closed form: it is scored
+        by its sampled error instead."""
+        filtered = defence.estimate is not None
+        if self.track_expected_oracle_gap:
+            # with every sensor attacked the oracle has no clean sensor left; reward.all_attacked_reference
+            # says whether the gap is then to the oracle's inverse-variance fusion or to the true speed
+            to_truth = self.params.reward.all_attacked_reference == "true_speed" and bool(np.all(self.injection != 0.0))
+            oracle = game.oracle_weights(self.precision, self.injection)
+            if filtered:
+                gap = error**2 if to_truth else (self.estimated_speed - float(game.fuse(oracle, self.readings))) ** 2
+            elif to_truth:
+                gap = game.expected_estimation_error(self.weights, self.injection, self.variance)
+            else:
+                gap = game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance)
+            self._costs["oracle_gap_expected"] = float(gap)
+        if self.track_expected_error:
+            self._costs["estimation_error_expected"] = (
+                float(error**2) if filtered else game.expected_estimation_error(self.weights, self.injection, self.variance))
+        if self.track_steady_regret:
+            self._costs["steady_regret_expected"] = (
+                float((self.steady_bias_gain * error) ** 2) if filtered
+                else game.expected_steady_regret(self.weights, self.injection, self.variance,
+                                                 self.steady_bias_gain, self.steady_noise_gain))
+
+    def _next_follower_speed(self, estimate: float) -> float:
+        """The follower's law (scenario.follower.law) on the fused estimate of the leader's speed."""
+        p, f = self.params, self.params.follower
+        if f.law == "idm":
+            return idm_follower_speed(self._idm, self.follower, self._perceived_leader, self.leader.position,
+                                      estimate, p.dt, f.accel_min, f.accel_max)
+        return float(game.gm_follower_speed(self.follower_speed, estimate, p.lam, p.dt, f.accel_min, f.accel_max,
+                                            f.feedback_gain, self.deviation))
 
     def _next_leader_speed(self) -> float:
         leader = self.params.leader
@@ -484,8 +465,6 @@ class FollowEnv(AbstractEnv):
                 parts.append(self.residual_average)
             if self.params.observation.readings_smoothing_slow > 0:
                 parts.append(self.residual_average_slow)
-            if self.params.observation.readings_cusum > 0:
-                parts.append((self.cusum_upper - self.cusum_lower) / self.params.observation.readings_cusum_cap)
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
@@ -531,8 +510,6 @@ class FollowEnv(AbstractEnv):
             "readings": self.played_readings.copy(),  # as the defender saw them at this step
             "attack": self.played_injection.copy(),
             "weights": self.weights.copy(),
-            # the defender's own weights, before the spacing feedback (the same array without it)
-            "policy_weights": self.policy_weights.copy(),
             "crashed": self.crashed,
             "opponent": self.opponent.name if self.opponent is not None else None,
             "rewards": dict(self._costs),
@@ -547,6 +524,30 @@ class FollowAttackerEnv(FollowEnv):
         config = super().default_config()
         config.update({"player": "attacker", "opponent": "inverse_variance"})
         return config
+
+
+def idm_driver(road: Road, follower: Vehicle, leader: Vehicle, params: ScenarioConfig) -> tuple[IDMVehicle, Vehicle]:
+    """highway-env's IDM as the follower's driver: an IDMVehicle whose desired gap is o(v) (d0 = s0 plus
+    a car length, since highway-env measures the gap between vehicle centres; time gap h), and a
+    stand-in for the leader that sits where the leader is but moves at the speed the follower
+    believes. Only their acceleration and position are used: the env moves the vehicles itself."""
+    driver = IDMVehicle(road, follower.position, follower.heading, follower.speed,
+                        target_speed=params.follower.idm_target_speed, enable_lane_change=False)
+    driver.DISTANCE_WANTED = params.spacing.standstill + Vehicle.LENGTH
+    driver.TIME_WANTED = params.spacing.headway
+    follower.target_speed = params.follower.idm_target_speed  # IDM's free-road term reads it off the ego
+    return driver, Vehicle(road, leader.position, leader.heading, leader.speed)
+
+
+def idm_follower_speed(driver: IDMVehicle, follower: Vehicle, perceived_leader: Vehicle, leader_position,
+                       estimate: float, dt: float, accel_min: float, accel_max: float) -> float:
+    """One step of highway-env's IDM (IDMVehicle.acceleration, Treiber et al. 2000) on the true gap,
+    with the leader's speed replaced by the fused estimate, the acceleration clipped to the scenario's
+    bounds and the speed kept >= 0."""
+    perceived_leader.position = leader_position
+    perceived_leader.speed = estimate
+    accel = float(game.clip(driver.acceleration(follower, perceived_leader), accel_min, accel_max))
+    return max(follower.speed + dt * accel, 0.0)
 
 
 def _finite_vector(value, what: str) -> np.ndarray:
