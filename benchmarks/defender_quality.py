@@ -20,7 +20,8 @@ bias of either sign is played in the scenario with attack.sign set to it.
   (e) no attack: learned / inverse variance;
   (f) constant biases on the beacon of size tau, tau/2 and tau/10, both signs, and on the camera and
       the radar at once (+-tau each): learned / oracle in every cell.
-Collisions are counted in every cell. Results go to RUN_DIR/defender_quality.json (atomically) and
+With the opt-in scenario.spacing_feedback on, inverse_variance_feedback and oracle_feedback (the
+mechanism alone) play every main cell too. Collisions are counted in every cell. Results go to RUN_DIR/defender_quality.json (atomically) and
 the table to stdout; nothing is cached between runs of the script.
 """
 
@@ -34,6 +35,7 @@ import time
 from pathlib import Path
 
 BASELINES = ["oracle", "inverse_variance", "static:camera", "median", "kalman_gated"]
+FEEDBACK_BASELINES = ["inverse_variance_feedback", "oracle_feedback"]
 SCAN_FRACTIONS = (1.0, 0.5, 0.2, 0.1, 0.05)
 TARGETS = {  # name: (what, bound)
     "a": ("constant beacon bias: learned / oracle", 1.25),
@@ -91,7 +93,9 @@ def measure(run: Path, args) -> dict:
     cfg = _override(_load_run_config(run), args.set)
     model = load_model(cfg.defender.algo, run / "defender.zip")
     learned = ModelPlayer(model, "defender", name="learned")
-    baselines = {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in BASELINES}
+    # with the opt-in spacing feedback the learned defender plays it: the mechanism alone plays beside it
+    specs = BASELINES + (FEEDBACK_BASELINES if cfg.scenario.spacing_feedback.gain > 0 else [])
+    baselines = {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in specs}
     cells: dict[str, dict] = {}
     progress = Progress()
 
@@ -205,7 +209,7 @@ def report(results: list[dict]) -> None:
         print(f"| ({key}) {what} | " + " | ".join(s + m for s, m in zip(shown, marks)) + f" | <= {bound:g} |")
     for r in results:
         print(f"\nseed {r['training_seed']}: mean |deviation| in m (collision rate)")
-        names = ["learned", *BASELINES]
+        names = ["learned", *[d for d in (*BASELINES, *FEEDBACK_BASELINES) if d in r["cells"]["none"]]]
         print("| attack | " + " | ".join(names) + " |")
         print("|---|" + "---:|" * len(names))
         for attack, row in r["cells"].items():

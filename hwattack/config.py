@@ -198,6 +198,21 @@ class RewardConfig(_Strict):
     attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))
 
 
+class SpacingFeedbackConfig(_Strict):
+    """An opt-in defender mechanism, off in every scenario: a spacing feedback through the weights
+    (game.spacing_feedback_weights). Moving weight onto the highest reading when the follower has
+    fallen back (the lowest when too close) biases the estimate, and so the follower's speed,
+    against the deviation: a second spacing controller, inside the fusion. Played on the learned
+    defender's weights and by the ``*_feedback`` baselines; the privileged rewards score the weights
+    before it. docs/benchmarks.md measures what it adds on top of gm_feedback."""
+
+    gain: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [1/m] weight share per m of |deviation|; 0: off
+    max_share: float = Field(1.0, gt=0, le=1, allow_inf_nan=False)  # the share's cap
+    # the pick is among this many of the defender's most-weighted sensors: the ones it trusts, so
+    # that an attacked sensor it has dropped cannot be picked
+    candidates: int = Field(3, ge=1, le=4)
+
+
 class BaselineConfig(_Strict):
     kalman_gate: float = Field(6.635, gt=0, allow_inf_nan=False)  # chi2(1 dof) 99% quantile
 
@@ -223,6 +238,7 @@ class ScenarioConfig(_Strict):
     # prior of the defender's softmax: none (0: a = 0 is equal weights) or inverse_variance
     # (log 1/sigma_k^2: a = 0 is the static inverse-variance weighting).
     defender_prior: Literal["none", "inverse_variance"] = "inverse_variance"
+    spacing_feedback: SpacingFeedbackConfig = Field(default_factory=SpacingFeedbackConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
 

@@ -95,6 +95,30 @@ def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.nda
     return e / e.sum(axis=-1, keepdims=True)
 
 
+def spacing_feedback_weights(weights: np.ndarray, readings: np.ndarray, deviation: float, gain: float,
+                             max_share: float = 1.0, candidates: int = 2) -> np.ndarray:
+    """Move a share min(max_share, gain |d|) of the weight onto one reading: the highest of the
+    ``candidates`` most-weighted sensors when the follower has fallen back (d = spacing - o > 0),
+    the lowest when it is too close. The result stays on the simplex.
+
+    A spacing controller inside the fusion (``scenario.spacing_feedback``, off by default: the
+    spacing feedback belongs in the car-following law, ``follower.law: gm_feedback``). Weights that
+    depend on the readings are not an unbiased fusion: the larger of two readings with noise
+    sigma_1, sigma_2 exceeds the speed by sqrt(sigma_1^2 + sigma_2^2) / sqrt(2 pi) on average
+    (0.13 m/s for the beacon and the camera), so the pick pushes the follower's speed against the
+    deviation: a proportional spacing controller acting through w alone. Candidates are the
+    defender's most trusted sensors, so that an attacked one it has dropped is never picked.
+    """
+    share = min(max_share, gain * abs(deviation))
+    if share <= 0.0:
+        return weights
+    trusted = np.argsort(-weights, kind="stable")[:candidates]
+    pick = trusted[np.argmax(readings[trusted])] if deviation > 0 else trusted[np.argmin(readings[trusted])]
+    out = (1.0 - share) * weights
+    out[pick] += share
+    return out
+
+
 def simplex_grid(resolution: int, n: int = N_SENSORS) -> np.ndarray:
     """Every weight vector on the simplex whose entries are multiples of 1/resolution, shape
     (C(resolution + n - 1, n - 1), n): the defender's discretised action set for Q-learning.

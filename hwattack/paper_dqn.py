@@ -53,12 +53,15 @@ def action_table(role: str, grid: int | None = None, n_actions: int | None = Non
     return table
 
 
-def discrete_env_action(role: str, table: np.ndarray, index) -> np.ndarray | Defence:
+def discrete_env_action(role: str, table: np.ndarray, index, env=None) -> np.ndarray | Defence:
     """The env action for grid point ``index``: the weights themselves for the defender (a Defence
-    passes straight through FollowEnv.step); the point of [-1, 1]^4 for the attacker (the env
-    multiplies it by tau and projects it onto the threat model)."""
+    passes straight through FollowEnv.step), with ``env``'s opt-in spacing feedback when given, as every
+    learned defender plays it; the point of [-1, 1]^4 for the attacker (the env multiplies it by tau
+    and projects it onto the threat model)."""
     point = table[int(np.asarray(index).reshape(-1)[0])].copy()
-    return Defence(point) if role == "defender" else point
+    if role != "defender":
+        return point
+    return Defence(point) if env is None else env.spacing_feedback(point)
 
 
 class DiscreteGameActions(gym.ActionWrapper):
@@ -78,7 +81,7 @@ class DiscreteGameActions(gym.ActionWrapper):
         self.action_space = spaces.Discrete(len(self.table))
 
     def action(self, action):
-        return discrete_env_action(self.role, self.table, action)
+        return discrete_env_action(self.role, self.table, action, self.env.unwrapped)
 
 
 class HistoryLSTM(BaseFeaturesExtractor):

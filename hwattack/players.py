@@ -26,6 +26,9 @@ if TYPE_CHECKING:
 class Defence(NamedTuple):
     weights: np.ndarray  # on the simplex
     estimate: float | None = None  # None: the env fuses w^T z (eq. (estimation2))
+    # The weights the privileged rewards score, when they are not the fused ones: a policy's own
+    # weights before the opt-in spacing feedback (FollowEnv.spacing_feedback). None: ``weights``.
+    scored: np.ndarray | None = None
 
 
 class Player(ABC):
@@ -166,7 +169,9 @@ class RandomBiasAttack(Attacker):
 
 class PiecewiseAttack(Attacker):
     """Constant pieces that span the threat model: each piece attacks a random non-empty subset of the
-    targeted sensors (at most scenario.attack.max_attacked of them), each with its own sign and size,
+    targeted sensors (at most scenario.attack.max_attacked of them; k sensors with probability in
+    proportion to 2^-k, since an attacker who reaches fewer sensors is the likelier one), each with
+    its own sign and size,
     and holds for a log-uniform time in [``MIN_DWELL``, the episode]; a piece is no attack with
     probability ``P_QUIET``. A size is the full tau_k with probability ``P_FULL``, otherwise log-uniform
     in [``LOW``, 1] tau_k, where a bias hides in the noise and still moves the spacing.
@@ -198,7 +203,9 @@ class PiecewiseAttack(Attacker):
         self.bias = np.zeros(N_SENSORS)
         if rng.random() < self.P_QUIET:
             return
-        chosen = rng.choice(self.targets, size=int(rng.integers(1, self.most + 1)), replace=False)
+        sizes = np.arange(1, self.most + 1)
+        count = int(rng.choice(sizes, p=0.5**sizes / np.sum(0.5**sizes)))  # sparse attacks are likelier
+        chosen = rng.choice(self.targets, size=count, replace=False)
         size = np.where(rng.random(len(chosen)) < self.P_FULL, 1.0, np.exp(rng.uniform(np.log(self.LOW), 0.0, len(chosen))))
         self.bias[chosen] = rng.choice([-1.0, 1.0], len(chosen)) * size * env.tau[chosen]
 
@@ -334,6 +341,25 @@ class KalmanFilter(Defender):
         return Defence(self.last_weights, self.x)
 
 
+class WithSpacingFeedback(Defender):
+    """A baseline's weights with the scenario's opt-in spacing feedback (``scenario.spacing_feedback``,
+    game.spacing_feedback_weights), as the learned defender plays it when its gain is > 0: so a learned
+    defender with the feedback is compared with the same baselines with it, and the mechanism alone
+    (``inverse_variance_feedback``) is reported beside it."""
+
+    def __init__(self, name: str, inner: Defender):
+        super().__init__(name)
+        self.inner = inner
+
+    def reset(self, env):
+        if env.params.spacing_feedback.gain <= 0.0:
+            raise ValueError(f"defender {self.name!r} needs scenario.spacing_feedback.gain > 0 (it is 0: off)")
+        self.inner.reset(env)
+
+    def act(self, env):
+        return env.spacing_feedback(self.inner.act(env).weights)
+
+
 # ------------------------------------------------------------------ learned players
 
 
@@ -422,7 +448,7 @@ class ModelPlayer(Player):
     def game_move(self, env, action: np.ndarray):
         """The game-level move for one env from one row of :meth:`forward`'s actions."""
         if self.table is not None:
-            move = self.discrete_env_action(self.role, self.table, action)
+            move = self.discrete_env_action(self.role, self.table, action, env)
             return move if self.role == "defender" else self._masked(env, env.game_action(self.role, move))
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
         return self._masked(env, env.game_action(self.role, np.clip(action, -1.0, 1.0)))
@@ -455,6 +481,8 @@ DEFENDERS: dict[str, Callable[[str], Defender]] = {
     "kalman_gated": lambda name: KalmanFilter(name, gated=True),
     "oracle": Oracle,
     "static": StaticSensor,  # needs a sensor: static:camera
+    "inverse_variance_feedback": lambda name: WithSpacingFeedback(name, InverseVariance(name)),
+    "oracle_feedback": lambda name: WithSpacingFeedback(name, Oracle(name)),
 }
 
 

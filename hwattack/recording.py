@@ -74,7 +74,7 @@ SERIES_STYLES: dict[str, tuple[str, tuple[int, ...]]] = {
     "speed/leader": ("leader", LEADER_COLOR),
     "speed/follower": ("follower", FOLLOWER_COLOR),
     "speed/estimated": ("estimated leader", ESTIMATE_COLOR),
-    **{f"{group}/{s}": (s, SENSOR_COLORS[s]) for group in ("readings", "attack", "weights") for s in SENSORS},
+    **{f"{group}/{s}": (s, SENSOR_COLORS[s]) for group in ("readings", "attack", "weights", "policy_weights") for s in SENSORS},
 }
 NAMESPACE = uuid.UUID("6f1d2b8e-3c4a-5e6f-8a9b-0c1d2e3f4a5b")  # recording ids are uuid5 in it
 
@@ -103,7 +103,8 @@ class EpisodeTrace:
     estimated_speed: np.ndarray
     readings: np.ndarray  # (N+1, 4)
     attack: np.ndarray  # (N+1, 4)
-    weights: np.ndarray  # (N+1, 4)
+    weights: np.ndarray  # (N+1, 4), as fused
+    policy_weights: np.ndarray  # (N+1, 4), the defender's own, before the spacing feedback
     frame_steps: list[int] = field(default_factory=list)
     collision_step: int | None = None
 
@@ -348,6 +349,7 @@ class _EpisodeRecorder:
                 "readings": np.asarray(info["readings"], dtype=float) if move else nan4,
                 "attack": np.asarray(info["attack"], dtype=float) if move else nan4,
                 "weights": np.asarray(info["weights"], dtype=float) if move else nan4,
+                "policy_weights": np.asarray(info["policy_weights"], dtype=float) if move else nan4,
                 "crashed": bool(info["crashed"]),
             }
         )
@@ -377,7 +379,8 @@ class _EpisodeRecorder:
         for entity, values in state.items():
             send(f"{p}/{entity}", indexes=times(every), columns=rr.Scalars.columns(scalars=values))
         send(f"{p}/speed/estimated", indexes=times(moves), columns=rr.Scalars.columns(scalars=tr.estimated_speed[moves]))
-        for group, data in (("readings", tr.readings), ("attack", tr.attack), ("weights", tr.weights)):
+        for group, data in (("readings", tr.readings), ("attack", tr.attack), ("weights", tr.weights),
+                            ("policy_weights", tr.policy_weights)):
             for j, s in enumerate(SENSORS):
                 send(f"{p}/{group}/{s}", indexes=times(moves), columns=rr.Scalars.columns(scalars=data[moves, j]))
 
@@ -435,6 +438,7 @@ class _EpisodeRecorder:
             readings=np.stack([row["readings"] for row in self.rows]),
             attack=np.stack([row["attack"] for row in self.rows]),
             weights=np.stack([row["weights"] for row in self.rows]),
+            policy_weights=np.stack([row["policy_weights"] for row in self.rows]),
             frame_steps=list(self.frame_steps),
             collision_step=self.collision_step,
         )
@@ -489,7 +493,9 @@ def default_blueprint(episodes: int, scenario: ScenarioConfig):
                     name="readings [m/s] (and the true leader speed)",
                 ),
                 rrb.TimeSeriesView(origin=f"{p}/plots/attack", name="injection [m/s]"),
-                rrb.TimeSeriesView(origin=f"{p}/plots/weights", name="weights", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
+                rrb.TimeSeriesView(origin=f"{p}/plots/weights", name="weights (fused)", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
+                rrb.TimeSeriesView(origin=f"{p}/plots/policy_weights", name="the defender's own weights (before the spacing feedback)",
+                                   axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
                 rrb.TextDocumentView(origin="about", name="about"),
                 grid_columns=2,
             ),
@@ -521,9 +527,11 @@ def write_png_summary(path_png: str | Path, trace: EpisodeTrace, title: str | No
     def rgb(c):
         return tuple(v / 255 for v in c[:3])
 
-    fig = Figure(figsize=(11, 13), layout="constrained")
+    # with the spacing feedback the fused weights jump with its pick: the policy's own get a panel
+    feedback = not np.allclose(np.nan_to_num(trace.policy_weights), np.nan_to_num(trace.weights))
+    fig = Figure(figsize=(11, 15 if feedback else 13), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(6, 1, sharex=True)
+    axes = fig.subplots(7 if feedback else 6, 1, sharex=True)
     ax = axes[0]
     ax.plot(t, trace.leader_speed, color=rgb(LEADER_COLOR), label="leader")
     ax.plot(t, trace.follower_speed, color=rgb(FOLLOWER_COLOR), label="follower")
@@ -539,7 +547,9 @@ def write_png_summary(path_png: str | Path, trace: EpisodeTrace, title: str | No
     ax.axhline(0.0, color="0.7", lw=0.6)
     ax.set_ylabel("deviation [m]")
     panels = [(axes[3], trace.readings, "readings [m/s]"), (axes[4], trace.attack, "injection [m/s]"),
-              (axes[5], trace.weights, "weights")]
+              (axes[5], trace.weights, "weights (fused)" if feedback else "weights")]
+    if feedback:
+        panels.append((axes[6], trace.policy_weights, "own weights\n(before feedback)"))
     for ax, data, label in panels:
         for j, s in enumerate(SENSORS):
             ax.plot(t, data[:, j], color=rgb(SENSOR_COLORS[s]), label=s, lw=0.8)

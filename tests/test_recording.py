@@ -23,7 +23,7 @@ rr = pytest.importorskip("rerun")
 SCENARIO = ScenarioConfig(duration=3.0)  # 30 steps
 DEFENDER, ATTACKER, SEED, FRAME_EVERY = "kalman", "switching", 4321, 5
 STATE = ["spacing/actual", "spacing/optimal", "spacing/believed", "deviation", "regret", "speed/leader", "speed/follower"]
-MOVES = ["speed/estimated"] + [f"{g}/{s}" for g in ("readings", "attack", "weights") for s in SENSORS]
+MOVES = ["speed/estimated"] + [f"{g}/{s}" for g in ("readings", "attack", "weights", "policy_weights") for s in SENSORS]
 ROAD = ["road/leader", "road/follower", "road/target", "road/believed_leader"]
 
 
@@ -136,6 +136,7 @@ def test_logged_values_equal_the_env_trajectory(recorded):
             assert scalar(data, f"{p}/readings/{s}", k) == pytest.approx(info["readings"][j], abs=1e-12)
             assert scalar(data, f"{p}/attack/{s}", k) == pytest.approx(info["attack"][j], abs=1e-12)
             assert scalar(data, f"{p}/weights/{s}", k) == pytest.approx(info["weights"][j], abs=1e-12)
+            assert scalar(data, f"{p}/policy_weights/{s}", k) == pytest.approx(info["weights"][j], abs=1e-12)  # no feedback
     # The switching attacker really attacks something, so the comparison above is not all zeros.
     assert any(abs(v) > 0 for s in SENSORS for v in series(data, f"{p}/attack/{s}").values())
     # Road view: leader rear at the spacing, target (ghost follower) front at the deviation.
@@ -241,6 +242,34 @@ def test_png_summary(recorded, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     img = imread(png)
     assert img.shape[0] > 500 and img[..., :3].std() > 0.05
+
+
+def test_with_the_spacing_feedback_the_own_weights_are_a_series_and_a_png_panel(tmp_path):
+    """The fused weights carry the feedback's pick, the policy's own weights are logged beside them:
+    for oracle_feedback, the oracle's weights themselves."""
+    from matplotlib.image import imread
+
+    scenario = ScenarioConfig(duration=3.0, spacing_feedback={"gain": 5.0})
+    path = tmp_path / "feedback.rrd"
+    d, a = factories("oracle_feedback", "constant:beacon")
+    summary = recording.record_episodes(path, scenario, d, a, episodes=1, seed=SEED, frame_every=FRAME_EVERY)
+    data, infos = read_rrd(path), env_trajectory(scenario, "oracle_feedback", "constant:beacon", SEED)
+    p, oracle, differ = "episode_0/plots", game.oracle_weights(1 / np.square([0.3, 0.5, 0.1, 1.0]), np.array([0, 0, 1.0, 0])), 0
+    for k, info in enumerate(infos[1:], start=1):
+        own = [scalar(data, f"{p}/policy_weights/{s}", k) for s in SENSORS]
+        fused = [scalar(data, f"{p}/weights/{s}", k) for s in SENSORS]
+        np.testing.assert_allclose(own, oracle, atol=1e-12)
+        np.testing.assert_allclose(fused, info["weights"], atol=1e-12)
+        differ += not np.allclose(own, fused)
+    assert differ > 10
+    small = imread(recording.write_png_summary(tmp_path / "plain.png", recorded_trace_without_feedback(tmp_path)))
+    big = imread(recording.write_png_summary(tmp_path / "fb.png", summary.traces[0]))
+    assert big.shape[0] > small.shape[0]  # the extra panel
+
+
+def recorded_trace_without_feedback(tmp_path):
+    d, a = factories()
+    return recording.record_episodes(tmp_path / "plain.rrd", SCENARIO, d, a, episodes=1, seed=SEED).traces[0]
 
 
 # ------------------------------------------------------------------ command line

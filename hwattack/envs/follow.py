@@ -206,7 +206,7 @@ class FollowEnv(AbstractEnv):
         self.optimal_spacing = optimal
         self.deviation = self.spacing - optimal
         self.estimated_speed = self.measured_leader_speed = self.leader_speed
-        self.weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
+        self.weights = self.policy_weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
         self.injection = np.zeros(game.N_SENSORS)
         self.braking_left = 0
         self.filtered_error = 0.0
@@ -333,9 +333,19 @@ class FollowEnv(AbstractEnv):
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
         action = _finite_vector(action, f"{role} action")
         if role == "defender":
-            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature,
-                                                self.defender_prior))
+            return self.spacing_feedback(game.softmax_weights(game.clip(action, -1.0, 1.0),
+                                                              self.params.defender_temperature, self.defender_prior))
         return game.clip(action, -1.0, 1.0) * self.tau
+
+    def spacing_feedback(self, weights: np.ndarray) -> Defence:
+        """``weights`` with the scenario's opt-in spacing feedback through the weights
+        (game.spacing_feedback_weights, off by default) on the current readings and deviation; the
+        rewards score ``weights`` themselves, so a learner is taught the same fusion with it on or off."""
+        fb = self.params.spacing_feedback
+        if fb.gain == 0.0:
+            return Defence(weights)
+        fused = game.spacing_feedback_weights(weights, self.readings, self.deviation, fb.gain, fb.max_share, fb.candidates)
+        return Defence(fused, scored=weights)
 
     def _play(self, defence: Defence) -> None:
         """Advance the game one step with the defender's move (the attack is already applied)."""
@@ -345,10 +355,13 @@ class FollowEnv(AbstractEnv):
             raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {self.weights.tolist()}")
         if defence.estimate is not None and not np.isfinite(defence.estimate):
             raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
+        self.policy_weights = self.weights if defence.scored is None else _finite_vector(defence.scored, "defender scored weights")
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
-        error = self.estimated_speed - self.leader_speed
+        # the privileged rewards score the policy's own fusion (the same one without the opt-in feedback)
+        error = (self.estimated_speed if defence.scored is None else float(game.fuse(self.policy_weights, self.readings))) \
+            - self.leader_speed
 
         self.follower_speed = self._next_follower_speed(estimate)
         self.leader_speed = self._next_leader_speed()
@@ -368,7 +381,7 @@ class FollowEnv(AbstractEnv):
         if self.crashed:
             self.follower.crashed = self.leader.crashed = True
             self.follower.color = self.leader.color = CRASH_COLOR
-        self._costs = {
+        self._costs = {  # estimation errors are the policy's own (before the opt-in spacing feedback)
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
             "estimation_error": float(error**2),
             "collision": float(self.crashed),
@@ -379,29 +392,30 @@ class FollowEnv(AbstractEnv):
             self._draw_noise()
 
     def _expected_costs(self, defence: Defence, error: float) -> None:
-        """The privileged rewards' expectations over the sensor noise, given this step's weights and
-        attack. A defence that replaces w^T z (a filter with a prior) has no closed form: it is scored
-        by its sampled error instead."""
+        """The privileged rewards' expectations over the sensor noise, given this step's (own) weights
+        and attack. A defence that replaces w^T z (a filter with a prior) has no closed form: it is
+        scored by its sampled error instead."""
         filtered = defence.estimate is not None
+        weights = self.policy_weights
         if self.track_expected_oracle_gap:
             # with every sensor attacked the oracle has no clean sensor left; reward.all_attacked_reference
             # says whether the gap is then to the oracle's inverse-variance fusion or to the true speed
             to_truth = self.params.reward.all_attacked_reference == "true_speed" and bool(np.all(self.injection != 0.0))
             oracle = game.oracle_weights(self.precision, self.injection)
             if filtered:
-                gap = error**2 if to_truth else (self.estimated_speed - float(game.fuse(oracle, self.readings))) ** 2
+                gap = error**2 if to_truth else (error + self.measured_leader_speed - float(game.fuse(oracle, self.readings))) ** 2
             elif to_truth:
-                gap = game.expected_estimation_error(self.weights, self.injection, self.variance)
+                gap = game.expected_estimation_error(weights, self.injection, self.variance)
             else:
-                gap = game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance)
+                gap = game.expected_oracle_gap(weights, oracle, self.injection, self.variance)
             self._costs["oracle_gap_expected"] = float(gap)
         if self.track_expected_error:
             self._costs["estimation_error_expected"] = (
-                float(error**2) if filtered else game.expected_estimation_error(self.weights, self.injection, self.variance))
+                float(error**2) if filtered else game.expected_estimation_error(weights, self.injection, self.variance))
         if self.track_steady_regret:
             self._costs["steady_regret_expected"] = (
                 float((self.steady_bias_gain * error) ** 2) if filtered
-                else game.expected_steady_regret(self.weights, self.injection, self.variance,
+                else game.expected_steady_regret(weights, self.injection, self.variance,
                                                  self.steady_bias_gain, self.steady_noise_gain))
 
     def _next_follower_speed(self, estimate: float) -> float:
@@ -510,6 +524,8 @@ class FollowEnv(AbstractEnv):
             "readings": self.played_readings.copy(),  # as the defender saw them at this step
             "attack": self.played_injection.copy(),
             "weights": self.weights.copy(),
+            # the defender's own weights, before the opt-in spacing feedback (the same array without it)
+            "policy_weights": self.policy_weights.copy(),
             "crashed": self.crashed,
             "opponent": self.opponent.name if self.opponent is not None else None,
             "rewards": dict(self._costs),
