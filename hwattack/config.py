@@ -184,6 +184,9 @@ class RewardWeights(_Strict):
     # E[delta^2] if this step's weights and attack were held (game.expected_steady_regret), privileged,
     # gm_feedback only: the regret the fusion would settle at, bias and noise weighed as the spacing does
     steady_regret_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+    # sqrt(steady_regret_expected): the RMS deviation [m] the step's fusion would settle at. The same
+    # optimum for a known attack, on the scale of the mean |deviation| that the defender is judged by
+    steady_deviation_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
     collision: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # 1 on the crash step
 
 

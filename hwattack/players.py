@@ -169,19 +169,20 @@ class RandomBiasAttack(Attacker):
 
 class PiecewiseAttack(Attacker):
     """Constant pieces that span the threat model: each piece attacks a random non-empty subset of the
-    targeted sensors (at most scenario.attack.max_attacked of them; k sensors with probability in
-    proportion to 2^-k, since an attacker who reaches fewer sensors is the likelier one), each with
-    its own sign and size,
-    and holds for a log-uniform time in [``MIN_DWELL``, the episode]; a piece is no attack with
-    probability ``P_QUIET``. A size is the full tau_k with probability ``P_FULL``, otherwise log-uniform
-    in [``LOW``, 1] tau_k, where a bias hides in the noise and still moves the spacing.
+    targeted sensors (its size uniform in 1..scenario.attack.max_attacked), and holds for a log-uniform
+    time in [``MIN_DWELL``, the episode]; a piece is no attack with probability ``P_QUIET``. With
+    probability ``P_COORDINATED`` the piece pushes every sensor it hits the same way (the attack that
+    moves the spacing most), otherwise each sensor draws its own sign; with probability ``P_FULL`` every
+    sensor it hits carries its full tau_k, otherwise each a size log-uniform in [``LOW``, 1] tau_k,
+    where a bias hides in the noise and still moves the spacing.
 
-    Constant biases of any sign, size and sensor subset, switching and hopping targets and clean
-    stretches are all special cases: a defender trained on it is trained for the threat model, not for
-    the scripted attacks it is scored on."""
+    Constant biases of any sign, size and sensor subset, the all-sensor attack, switching and hopping
+    targets and clean stretches are all special cases: a defender trained on it is trained for the
+    threat model, not for the scripted attacks it is scored on."""
 
     MIN_DWELL = 2.0  # [s] about the gm_feedback loop's settling time, so that most pieces settle
     P_QUIET = 0.15
+    P_COORDINATED = 0.75
     P_FULL = 0.5
     LOW = 0.03
 
@@ -203,11 +204,10 @@ class PiecewiseAttack(Attacker):
         self.bias = np.zeros(N_SENSORS)
         if rng.random() < self.P_QUIET:
             return
-        sizes = np.arange(1, self.most + 1)
-        count = int(rng.choice(sizes, p=0.5**sizes / np.sum(0.5**sizes)))  # sparse attacks are likelier
-        chosen = rng.choice(self.targets, size=count, replace=False)
-        size = np.where(rng.random(len(chosen)) < self.P_FULL, 1.0, np.exp(rng.uniform(np.log(self.LOW), 0.0, len(chosen))))
-        self.bias[chosen] = rng.choice([-1.0, 1.0], len(chosen)) * size * env.tau[chosen]
+        chosen = rng.choice(self.targets, size=int(rng.integers(1, self.most + 1)), replace=False)
+        sign = rng.choice([-1.0, 1.0]) if rng.random() < self.P_COORDINATED else rng.choice([-1.0, 1.0], len(chosen))
+        size = 1.0 if rng.random() < self.P_FULL else np.exp(rng.uniform(np.log(self.LOW), 0.0, len(chosen)))
+        self.bias[chosen] = sign * size * env.tau[chosen]
 
     def act(self, env):
         if env.step_count >= self.until:

@@ -118,10 +118,10 @@ class FollowEnv(AbstractEnv):
         rewards = (p.reward.defender, p.reward.attacker)
         self.track_expected_oracle_gap = any(r.oracle_gap_expected for r in rewards)
         self.track_expected_error = any(r.estimation_error_expected for r in rewards)
-        self.track_steady_regret = any(r.steady_regret_expected for r in rewards)
+        self.track_steady_regret = any(r.steady_regret_expected or r.steady_deviation_expected for r in rewards)
         if self.track_steady_regret:
             if p.follower.law != "gm_feedback":
-                raise ConfigError(f"reward steady_regret_expected needs follower.law gm_feedback (got {p.follower.law!r}): "
+                raise ConfigError(f"rewards steady_regret_expected and steady_deviation_expected need follower.law gm_feedback (got {p.follower.law!r}): "
                                   "without the spacing term a held bias never settles")
             self.steady_bias_gain = p.lam / p.follower.spacing_gain
             self.steady_noise_gain = theory.feedback_noise_gain(p.lam, p.follower.spacing_gain, p.dt)
@@ -218,7 +218,8 @@ class FollowEnv(AbstractEnv):
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
         for key, tracked in (("oracle_gap_expected", self.track_expected_oracle_gap),
                              ("estimation_error_expected", self.track_expected_error),
-                             ("steady_regret_expected", self.track_steady_regret)):
+                             ("steady_regret_expected", self.track_steady_regret),
+                             ("steady_deviation_expected", self.track_steady_regret)):
             if tracked:
                 self._costs[key] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
@@ -359,9 +360,9 @@ class FollowEnv(AbstractEnv):
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
+        error = self.estimated_speed - self.leader_speed
         # the privileged rewards score the policy's own fusion (the same one without the opt-in feedback)
-        error = (self.estimated_speed if defence.scored is None else float(game.fuse(self.policy_weights, self.readings))) \
-            - self.leader_speed
+        own_error = error if defence.scored is None else float(game.fuse(self.policy_weights, self.readings)) - self.leader_speed
 
         self.follower_speed = self._next_follower_speed(estimate)
         self.leader_speed = self._next_leader_speed()
@@ -381,12 +382,12 @@ class FollowEnv(AbstractEnv):
         if self.crashed:
             self.follower.crashed = self.leader.crashed = True
             self.follower.color = self.leader.color = CRASH_COLOR
-        self._costs = {  # estimation errors are the policy's own (before the opt-in spacing feedback)
+        self._costs = {
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
-            "estimation_error": float(error**2),
+            "estimation_error": float(own_error**2),
             "collision": float(self.crashed),
         }
-        self._expected_costs(defence, error)
+        self._expected_costs(defence, own_error)
         self._push_history()
         if not (self.crashed or self.step_count >= self.max_steps):
             self._draw_noise()
@@ -413,10 +414,11 @@ class FollowEnv(AbstractEnv):
             self._costs["estimation_error_expected"] = (
                 float(error**2) if filtered else game.expected_estimation_error(weights, self.injection, self.variance))
         if self.track_steady_regret:
-            self._costs["steady_regret_expected"] = (
-                float((self.steady_bias_gain * error) ** 2) if filtered
-                else game.expected_steady_regret(weights, self.injection, self.variance,
-                                                 self.steady_bias_gain, self.steady_noise_gain))
+            steady = (float((self.steady_bias_gain * error) ** 2) if filtered
+                      else game.expected_steady_regret(weights, self.injection, self.variance,
+                                                       self.steady_bias_gain, self.steady_noise_gain))
+            self._costs["steady_regret_expected"] = steady
+            self._costs["steady_deviation_expected"] = float(np.sqrt(steady))
 
     def _next_follower_speed(self, estimate: float) -> float:
         """The follower's law (scenario.follower.law) on the fused estimate of the leader's speed."""
