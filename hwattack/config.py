@@ -294,18 +294,26 @@ class AlgoConfig(_Strict):
         return self
 
 
+#: Upper bounds of counts: far past any run these machines (or any) can play, low enough that
+#: arithmetic on them stays exact and no loop over them runs for days doing nothing.
+MAX_STEPS = 10**10  # env steps of one phase (about four months at 1000 steps/s)
+MAX_ROUNDS = 10_000
+MAX_EPISODES = 100_000
+MAX_SEED = 2**31 - 1
+
+
 class ScheduleConfig(_Strict):
-    warmup_steps: int = Field(60_000, ge=0)  # defender against scripted attackers
-    rounds: int = Field(2, ge=0)
-    defender_steps: int = Field(40_000, ge=0)  # per round, against the attacker pool
-    attacker_steps: int = Field(20_000, ge=0)  # per round, against the frozen defender
+    warmup_steps: int = Field(60_000, ge=0, le=MAX_STEPS)  # defender against scripted attackers
+    rounds: int = Field(2, ge=0, le=MAX_ROUNDS)
+    defender_steps: int = Field(40_000, ge=0, le=MAX_STEPS)  # per round, against the attacker pool
+    attacker_steps: int = Field(20_000, ge=0, le=MAX_STEPS)  # per round, against the frozen defender
     warmup_attackers: list[AttackerSpec] = Field(
         default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
     )
     pool_scripted: list[AttackerSpec] = Field(
         default_factory=lambda: ["constant:beacon", "switching", "ramp:beacon", "constant", "random", "none"]
     )
-    pool_snapshots: int = Field(3, ge=0)  # keep the last K attacker snapshots in the pool
+    pool_snapshots: int = Field(3, ge=0, le=MAX_ROUNDS)  # keep the last K attacker snapshots in the pool
     # Sensors the learning attacker reaches in training; default scenario.attack.surface. Over the
     # whole surface it finds the shared bias of the all-sensor attack, which no defender removes; a
     # smaller surface makes it find what a defender can learn to answer.
@@ -321,14 +329,29 @@ class ScheduleConfig(_Strict):
     def _attacker_surface(cls, v):
         return None if v is None else check_surface(v)
 
+    @model_validator(mode="after")
+    def _phases_take_steps(self):
+        # a round whose defender phase takes no step only writes checkpoints (thousands of them)
+        if self.rounds and not self.defender_steps:
+            raise ValueError(f"defender_steps = 0 with rounds = {self.rounds}: every round would take no step; "
+                             "give defender_steps >= 1 or rounds = 0")
+        if self.warmup_steps and not self.warmup_attackers:
+            raise ValueError("warmup_attackers is empty; the warm-up needs at least one attacker spec "
+                             "(or warmup_steps = 0)")
+        if self.rounds and not self.pool_scripted and not (self.pool_snapshots and self.attacker_steps):
+            raise ValueError("pool_scripted is empty and no attacker snapshot joins the pool (pool_snapshots = "
+                             f"{self.pool_snapshots}, attacker_steps = {self.attacker_steps}): the rounds' defender "
+                             "would meet no attacker; give pool_scripted at least one spec")
+        return self
+
     @property
     def total_steps(self) -> int:
         return self.warmup_steps + self.rounds * (self.defender_steps + self.attacker_steps)
 
 
 class EvaluationConfig(_Strict):
-    episodes: int = Field(5, ge=1)
-    seed: int = Field(1_000_000, ge=0)  # evaluation seeds are seed, seed+1, ...; apart from training
+    episodes: int = Field(5, ge=1, le=MAX_EPISODES)
+    seed: int = Field(1_000_000, ge=0, le=MAX_SEED - MAX_EPISODES)  # evaluation seeds are seed, seed+1, ...; apart from training
     attacks: list[AttackerSpec] = Field(
         default_factory=lambda: ["none", "constant:beacon", "switching", "ramp:beacon", "random", "constant"]
     )
@@ -345,24 +368,31 @@ class ValidationConfig(_Strict):
     last defender instead.
     """
 
-    every: int = Field(30_000, ge=0)  # defender env steps between validations (and at each phase end)
-    episodes: int = Field(2, ge=1)
-    seed: int = Field(900_000, ge=0)
+    every: int = Field(30_000, ge=0, le=MAX_STEPS)  # defender env steps between validations (and at each phase end)
+    episodes: int = Field(2, ge=1, le=MAX_EPISODES)
+    seed: int = Field(900_000, ge=0, le=MAX_SEED - MAX_EPISODES)
     # whole-surface attacks by default, valid on any surface; follow.yaml targets the beacon
     attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
     # false: validate (and keep) only defenders of the rounds, which have met a learned attacker;
     # with no rounds nothing is validated and the last defender is kept
     include_warmup: bool = True
 
+    @model_validator(mode="after")
+    def _attacks_to_score(self):
+        if self.every and not self.attacks:
+            raise ValueError("attacks is empty; validation scores the defender against at least one attacker "
+                             "spec (or set every = 0 to keep the last defender)")
+        return self
+
 
 class RecordingConfig(_Strict):
     """Rerun recordings of evaluation episodes during training, one .rrd per recorded round."""
 
     enabled: bool = True  # `hwattack train --no-record` turns it off
-    every: int = Field(1, ge=1)  # after the warm-up (round 0) and every N-th round
+    every: int = Field(1, ge=1, le=MAX_ROUNDS)  # after the warm-up (round 0) and every N-th round
     attack: AttackerSpec = "switching"  # the scripted attacker the recorded episodes play against
-    episodes: int = Field(1, ge=1)  # seeds evaluation.seed, evaluation.seed + 1, ...
-    frame_every: int = Field(10, ge=0)  # highway-env picture every K steps (0: none)
+    episodes: int = Field(1, ge=1, le=1000)  # seeds evaluation.seed, evaluation.seed + 1, ...
+    frame_every: int = Field(10, ge=0, le=10**6)  # highway-env picture every K steps (0: none)
 
 
 class TrainConfig(_Strict):
@@ -412,18 +442,54 @@ class TrainConfig(_Strict):
 # Loading, merging and reporting
 
 
+#: Bounds on what a config may hold. Real configs are a few hundred values a few levels deep; far
+#: past that is garbage or a YAML alias bomb (a few lines that expand to millions of values), refused
+#: before pydantic walks it or an error message repeats it.
+MAX_CONFIG_BYTES = 1_000_000
+MAX_DEPTH = 32
+MAX_VALUES = 100_000
+MAX_SET_CHARS = 10_000
+MAX_QUOTE_CHARS = 120  # of a value quoted in an error message
+MAX_PROBLEMS = 5  # problems listed in one error line
+
+
+def quote(value) -> str:
+    """``repr(value)``, bounded in time and length (reprlib stops at a depth and a width, so a
+    shared alias expansion is never walked whole)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxdict, r.maxlist, r.maxtuple, r.maxset = 3, 6, 6, 6, 6
+    r.maxstring = r.maxother = r.maxlong = MAX_QUOTE_CHARS
+    try:
+        text = r.repr(value)
+    except ValueError:  # an int too long to print
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= MAX_QUOTE_CHARS else text[: MAX_QUOTE_CHARS - 3] + "..."
+
+
+def one_line(text: str, limit: int = 400) -> str:
+    """``text`` on one line, cut at ``limit`` characters."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def format_validation_error(err: ValidationError, prefix: str = "") -> str:
-    """One line per problem: the dotted key, the value and what is allowed."""
+    """One line for all problems: the dotted key, the value and what is allowed (the first few
+    problems, each bounded)."""
     lines = []
-    for e in err.errors():
+    errors = err.errors()
+    for e in errors[:MAX_PROBLEMS]:
         loc = ".".join(str(p) for p in (prefix, *e["loc"]) if p != "")
         if e["type"] == "extra_forbidden":
             lines.append(_unknown_key_message(err.title, e["loc"], loc))
             continue
-        msg = e["msg"].removeprefix("Value error, ")
+        msg = one_line(e["msg"].removeprefix("Value error, "))
         value = e.get("input")
-        shown = "" if isinstance(value, dict) else f" (got {value!r})"
+        shown = "" if isinstance(value, dict) else f" (got {quote(value)})"
         lines.append(f"{loc or 'config'}: {msg}{shown}")
+    if len(errors) > MAX_PROBLEMS:
+        lines.append(f"and {len(errors) - MAX_PROBLEMS} more problem(s)")
     return "; ".join(lines)
 
 
@@ -453,17 +519,81 @@ def deep_merge(base: dict, override: dict) -> dict:
     return out
 
 
+def check_size(data, where: str) -> None:
+    """Refuse a parsed config deeper than MAX_DEPTH or with more than MAX_VALUES values counted
+    with aliases expanded; the walk stops at the bound, so a bomb costs no more than that."""
+    stack, seen = [(data, 1)], 0
+    while stack:
+        node, depth = stack.pop()
+        seen += 1
+        if seen > MAX_VALUES:
+            raise ConfigError(f"{where}: more than {MAX_VALUES} values (YAML aliases that expand too far?); "
+                              "a config holds a few hundred")
+        if depth > MAX_DEPTH:
+            raise ConfigError(f"{where}: nested deeper than {MAX_DEPTH} levels")
+        if isinstance(node, dict):
+            stack.extend((v, depth + 1) for v in node.values())
+        elif isinstance(node, list):
+            stack.extend((v, depth + 1) for v in node)
+
+
+_RAISE = object()
+
+
+def parse_yaml(text: str, where: str, not_yaml=_RAISE):
+    """``yaml.safe_load`` whose every failure is a one-line ConfigError naming ``where``; text that
+    is not YAML gives ``not_yaml`` instead when it is passed."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        if not_yaml is not _RAISE:
+            return not_yaml
+        _raise_yaml_error(e, where)
+    except RecursionError:
+        raise ConfigError(f"{where}: nested deeper than {MAX_DEPTH} levels") from None
+    except (ValueError, TypeError) as e:  # e.g. an integer of more than 4300 digits
+        raise ConfigError(f"{where}: a value cannot be read: {one_line(e, 200)}") from None
+    check_size(data, where)
+    return data
+
+
+def _raise_yaml_error(e: yaml.YAMLError, where: str):
+    if isinstance(e, yaml.MarkedYAMLError):
+        mark = e.problem_mark
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{where}: not valid YAML{at}: {one_line(e.problem or e, 200)}") from None
+    raise ConfigError(f"{where}: not valid YAML: {one_line(e, 200)}") from None  # e.g. a control character
+
+
+def decode_config(raw: bytes, where: str) -> str:
+    """UTF-8 (a BOM allowed); any other encoding is named in the error."""
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{where}: {len(raw)} bytes; a config is at most {MAX_CONFIG_BYTES} bytes")
+    import codecs
+
+    for bom, name in ((codecs.BOM_UTF32_LE, "UTF-32"), (codecs.BOM_UTF32_BE, "UTF-32"),
+                      (codecs.BOM_UTF16_LE, "UTF-16"), (codecs.BOM_UTF16_BE, "UTF-16")):
+        if raw.startswith(bom):
+            raise ConfigError(f"{where}: {name} text; save it as UTF-8")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{where}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start}); "
+                          "save it as UTF-8") from None
+
+
 def load_yaml(path: str | Path) -> dict:
     """Read a YAML mapping with safe loading only."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {str(path)!r} is a folder")
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
     try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: not valid YAML{where}: {getattr(e, 'problem', e)}") from None
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {e.strerror}") from None
+    data = parse_yaml(decode_config(raw, str(path)), str(path))
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -473,16 +603,18 @@ def load_yaml(path: str | Path) -> dict:
 
 def parse_override(item: str) -> dict:
     """``a.b.c=value`` -> {"a": {"b": {"c": value}}}, the value parsed as YAML."""
+    if len(item) > MAX_SET_CHARS:
+        raise ConfigError(f"--set {quote(item)}: {len(item)} characters; at most {MAX_SET_CHARS}")
     if "=" not in item:
-        raise ConfigError(f"--set {item!r}: expected key=value with a dotted key, e.g. schedule.rounds=3")
+        raise ConfigError(f"--set {quote(item)}: expected key=value with a dotted key, e.g. schedule.rounds=3")
     key, raw = item.split("=", 1)
     parts = key.strip().split(".")
     if not all(parts):
-        raise ConfigError(f"--set {item!r}: empty part in the dotted key {key!r}")
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
-        value = raw
+        raise ConfigError(f"--set {quote(item)}: empty part in the dotted key {quote(key)}")
+    if len(parts) > MAX_DEPTH:
+        raise ConfigError(f"--set {quote(item)}: the dotted key has more than {MAX_DEPTH} parts")
+    # text that is not YAML stands for itself (e.g. a spec such as constant:beacon)
+    value = parse_yaml(raw, f"--set {quote(item)}", not_yaml=raw) if raw.strip() else ""
     out: dict = {}
     node = out
     for p in parts[:-1]:
@@ -495,6 +627,7 @@ def apply_overrides(data: dict, items: list[str]) -> dict:
     """Merge ``--set key=value`` items over ``data``, in order."""
     for item in items:
         data = deep_merge(data, parse_override(item))
+    check_size(data, "--set")
     return data
 
 
