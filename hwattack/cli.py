@@ -2,20 +2,58 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Callable, Optional
 
+import click
 import typer
+import typer.core
 import yaml
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from hwattack.config import ConfigError, TrainConfig, format_validation_error, load_yaml, resolve_train_config
+from hwattack.config import ConfigError, TrainConfig, format_validation_error, load_yaml, one_line, resolve_train_config
+from hwattack.interrupt import exit_code, signals_raise
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Attacks on AV car following, and defenders that stay safe.")
+#: ENOSPC and EDQUOT: the machine, not the input, is at fault (exit 1, not 2).
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class _Boundary(typer.core.TyperGroup):
+    """The one place where whatever a command raises becomes one line on stderr and an exit code:
+    2 for bad input (ConfigError, a path that cannot be written), 1 for a full disk or a failure of
+    the program itself (HWATTACK_TRACEBACK=1 shows its traceback), 130 / 143 for SIGINT / SIGTERM.
+    The signals raise inside the command (interrupt.signals_raise), so its ``finally`` blocks end
+    child processes and remove temp files first."""
+
+    def invoke(self, ctx):
+        with signals_raise():
+            try:
+                return super().invoke(ctx)
+            except (typer.Exit, typer.Abort, click.ClickException):
+                raise
+            except KeyboardInterrupt as e:  # interrupt.Signalled included
+                name = getattr(e, "signal_name", "SIGINT")
+                console.print(f"[bold yellow]{name}[/]: stopped", highlight=False)
+                raise typer.Exit(code=exit_code(e)) from None
+            except ConfigError as e:
+                fail(str(e))
+            except OSError as e:
+                os_error(e)
+            except Exception as e:
+                if os.environ.get("HWATTACK_TRACEBACK"):
+                    raise
+                _print_error(f"unexpected {type(e).__name__}: {one_line(e, 300)} (HWATTACK_TRACEBACK=1 shows where)")
+                raise typer.Exit(code=1) from None
+
+
+app = typer.Typer(cls=_Boundary, add_completion=False, no_args_is_help=True,
+                  help="Attacks on AV car following, and defenders that stay safe.")
 # Logs and pipes get a wide table instead of rich's 80-column default.
 console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
 out = Console(width=None if sys.stdout.isatty() else 120)
@@ -32,9 +70,22 @@ def _single_torch_thread() -> None:
     torch.set_num_threads(1)
 
 
+def _print_error(message: str) -> None:
+    # markup off: a quoted value may hold [brackets]; one line, bounded, whatever the message holds
+    console.print("[bold red]error:[/] ", end="", highlight=False)
+    console.print(one_line(message, 2000), markup=False, highlight=False, soft_wrap=True)
+
+
 def fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    _print_error(message)
     raise typer.Exit(code=2)
+
+
+def os_error(e: OSError, what: str | None = None) -> None:
+    """One line for a file that cannot be written or read: exit 1 for a full disk, else 2."""
+    target = what or (repr(e.filename) if e.filename else None)
+    _print_error(f"{target}: {e.strerror or e}" if target else f"{type(e).__name__}: {e}")
+    raise typer.Exit(code=1 if e.errno in DISK_FULL else 2)
 
 
 def run_script(main: Callable[[], None]) -> None:
@@ -84,7 +135,7 @@ def train(
     """
     from hwattack import evaluation, runs
     from hwattack.interrupt import Interrupted, StopFlag
-    from hwattack.training import check_constructible
+    from hwattack.training import Checkpoint, check_constructible
     from hwattack.training import train as run_training
 
     if resume is not None:
@@ -96,8 +147,7 @@ def train(
         status = runs.read_status(resume)
         if status.get("state") == "finished":
             fail(f"{str(resume)!r} finished already; nothing to resume")
-        if not (resume / "checkpoint" / "state.json").is_file():
-            fail(f"{str(resume)!r} has no checkpoint to resume from")
+        Checkpoint(resume).verify()  # a damaged or partial checkpoint is refused before anything is written
         run, seed = resume, cfg.seed
         console.print(f"resuming [bold]{run}[/] (seed {seed}, stopped during {status.get('stopped_during', '?')})")
     else:
@@ -117,8 +167,7 @@ def train(
         if seed is None:
             seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
         cfg.seed = seed
-        run = runs.new_run_dir(out_dir, scenario)
-        runs.write_bundle(run, cfg.model_dump(mode="json"), seed)
+        run = _new_run(out_dir, scenario, cfg, seed)
         console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]  (warning: {PICKLE_WARNING})")
     for role in ("defender", "attacker"):
         a = getattr(cfg, role)
@@ -132,8 +181,9 @@ def train(
 
     runs.write_status(run, "running")
     started = time.perf_counter()
-    with StopFlag() as stop:
-        try:
+    stage = "training"
+    try:
+        with StopFlag() as stop:
             with _progress() as bar:
                 task = bar.add_task("training", total=max(1, s.total_steps))
                 result = run_training(
@@ -147,44 +197,97 @@ def train(
                     resume=resume is not None,
                 )
             train_seconds = time.perf_counter() - started
+            stage = "saving the models"
             runs.atomic_save_model(result.defender, run / "defender.zip")
             runs.atomic_save_model(result.attacker, run / "attacker.zip")
             trained_attacker = result.attacker if result.attacker_steps else None
+            stage = "evaluation"
             rows, episodes, eval_seconds = _evaluate(cfg, result.defender, trained_attacker, stop=stop)
-        except Interrupted as e:
-            _stop_cleanly(run, seed, e)
-        except ConfigError as e:
-            fail(str(e))
-    metrics = {  # deterministic for a seed; wall-clock figures go to timings.json
-        "seed": seed,
-        "total_steps": sum(p["steps"] for p in result.phases),
-        "attacker_trained_steps": result.attacker_steps,
-        "phases": result.phases,
-        "validation": result.validation,
-        "evaluation": evaluation.as_dicts(rows),
-        "evaluation_episodes": evaluation.as_dicts(episodes),
-    }
-    caption = _caption(cfg, metrics["total_steps"])
-    _write_tables(run, rows, caption)
-    runs.atomic_write_json(run / "metrics.json", metrics)
-    timings = {"train_seconds": round(train_seconds, 2), "eval_seconds": round(eval_seconds, 2), "phases": result.timings}
-    runs.atomic_write_json(run / "timings.json", timings)
-    runs.write_status(run, "finished")
+        stage = "writing the results"
+        metrics = {  # deterministic for a seed; wall-clock figures go to timings.json
+            "seed": seed,
+            "total_steps": sum(p["steps"] for p in result.phases),
+            "attacker_trained_steps": result.attacker_steps,
+            "phases": result.phases,
+            "validation": result.validation,
+            "evaluation": evaluation.as_dicts(rows),
+            "evaluation_episodes": evaluation.as_dicts(episodes),
+        }
+        caption = _caption(cfg, metrics["total_steps"])
+        _write_tables(run, rows, caption)
+        runs.atomic_write_json(run / "metrics.json", metrics)
+        timings = {"train_seconds": round(train_seconds, 2), "eval_seconds": round(eval_seconds, 2), "phases": result.timings}
+        runs.atomic_write_json(run / "timings.json", timings)
+        runs.write_status(run, "finished")
+    except Interrupted as e:
+        _stop_cleanly(run, seed, e)
+    except typer.Exit:
+        raise
+    except Exception as e:  # the boundary prints the line; the status says where it stopped
+        _mark_stopped(run, cfg, stage, "failed", error=_error_text(e))
+        raise
+    except KeyboardInterrupt as e:  # a second signal: no graceful stop, the checkpoint still holds
+        _mark_stopped(run, cfg, stage, "interrupted", signal=getattr(e, "signal_name", "SIGINT"))
+        raise
     out.print(evaluation.to_rich_table(rows, title=caption))
     console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
 
 
-def _stop_cleanly(run: Path, seed: int, e) -> None:
-    """Leave the last completed phase's models and metrics in the run folder, and a status marker."""
+def _new_run(out_dir: Path, scenario: str, cfg: TrainConfig, seed: int) -> Path:
+    """A new numbered run folder under ``out_dir`` with its bundle; a folder that cannot be made
+    or written is one line (and no half-made run folder is left)."""
     import shutil
 
     from hwattack import runs
 
-    state = json.loads((run / "checkpoint" / "state.json").read_text())
+    if out_dir.exists() and not out_dir.is_dir():
+        fail(f"--out {str(out_dir)!r} is a file; give a folder (run folders are made inside it)")
+    try:
+        run = runs.new_run_dir(out_dir, scenario)
+    except OSError as e:
+        os_error(e, f"--out {str(out_dir)!r}")
+    try:
+        runs.write_bundle(run, cfg.model_dump(mode="json"), seed)
+    except BaseException:
+        shutil.rmtree(run, ignore_errors=True)
+        raise
+    return run
+
+
+def _error_text(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.filename:
+        return f"{e.filename}: {e.strerror}"
+    return one_line(f"{type(e).__name__}: {e}" if not isinstance(e, ConfigError) else e, 500)
+
+
+def _mark_stopped(run: Path, cfg: TrainConfig, stage: str, state: str, **details) -> None:
+    """status.json after a run stopped on an error or a second signal: where, and why. Best effort:
+    on a full disk even this small write can fail, and the error line says it all."""
+    from hwattack import runs
+    from hwattack.training import Checkpoint, schedule_plan
+
+    if stage == "training":
+        try:
+            completed = Checkpoint(run).verify()[1]["completed"]
+            plan = schedule_plan(cfg)
+            stage = plan[completed].name if completed < len(plan) else "training"
+            details["completed_phases"] = completed
+        except ConfigError:  # stopped before the first checkpoint
+            details["completed_phases"] = 0
+    try:
+        runs.write_status(run, state, stopped_during=stage, **details)
+    except OSError:
+        pass
+
+
+def _stop_cleanly(run: Path, seed: int, e) -> None:
+    """Leave the last completed phase's models and metrics in the run folder, and a status marker."""
+    from hwattack import runs
+    from hwattack.training import Checkpoint
+
+    unit, state = Checkpoint(run).verify()
     for role in ("defender", "attacker"):
-        tmp = run / f".{role}.tmp.zip"
-        shutil.copyfile(run / "checkpoint" / f"{role}.zip", tmp)
-        tmp.replace(run / f"{role}.zip")
+        runs.atomic_write_bytes(run / f"{role}.zip", (unit / f"{role}.zip").read_bytes())
     runs.atomic_write_json(
         run / "metrics.json",
         {"seed": seed, "interrupted": {"signal": e.signal_name, "during": e.where}, "phases": state["phases"]},
@@ -240,7 +343,7 @@ def _evaluate(cfg: TrainConfig, defender_model=None, attacker_model=None, defend
         try:
             episodes = evaluation.evaluate(cfg.scenario, defender_factories, attacker_factories, e.episodes, e.seed, advance)
         except ValueError as err:
-            fail(str(err))
+            raise ConfigError(str(err)) from None
     return evaluation.summarize(episodes), episodes, time.perf_counter() - start
 
 
@@ -280,12 +383,15 @@ def evaluate(
     as_json: bool = typer.Option(False, "--json", help="Print the table as JSON."),
 ) -> None:
     """Print the evaluation table of a run folder, or of named defenders and attackers."""
-    from hwattack import evaluation
+    from hwattack import evaluation, runs
     from hwattack.players import validate_spec
 
+    trained = None
     try:
         if run_dir is not None:
             cfg = _override(_load_run_config(run_dir), set_)
+            if (run_dir / "metrics.json").is_file():  # read before the episodes are replayed
+                trained = runs.read_json(run_dir / "metrics.json").get("total_steps")
         else:
             cfg = resolve_train_config(scenario, None, set_)
     except ConfigError as e:
@@ -322,9 +428,6 @@ def evaluate(
     if as_json:
         sys.stdout.write(json.dumps(evaluation.as_dicts(rows), indent=2) + "\n")
     else:
-        trained = None
-        if run_dir is not None and (run_dir / "metrics.json").is_file():
-            trained = json.loads((run_dir / "metrics.json").read_text()).get("total_steps")
         out.print(evaluation.to_rich_table(rows, title=_caption(cfg, trained)))
 
 

@@ -96,8 +96,10 @@ def record(
             frame_every=frame_every,
             round_label=label,
         )
-    except (ConfigError, ValueError, OSError) as e:
+    except (ConfigError, ValueError) as e:
         cli.fail(str(e))
+    except OSError as e:  # a read-only or full disk: the temp file is gone already
+        cli.os_error(e, f"--out {str(out_file)!r}")
     for r in summary.results:
         cli.console.print(
             f"seed {r.seed}: {r.defender} vs {r.attacker}, {r.steps} steps, mean |dev| {r.mean_abs_deviation:.3g} m, "
@@ -135,11 +137,9 @@ def view(
     cli.console.print(plan.message, highlight=False, soft_wrap=True)
     if plan.url:
         cli.out.print(plan.url, highlight=False, soft_wrap=True)
-    try:
-        code = subprocess.call(plan.argv)
-    except KeyboardInterrupt:
-        code = 0
-    raise typer.Exit(code=code)
+    # SIGINT / SIGTERM raise here (the CLI boundary's handlers): call() kills the server and waits
+    # for it before the exception leaves, so no viewer is left listening
+    raise typer.Exit(code=subprocess.call(plan.argv))
 
 
 def _slug(name: str) -> str:

@@ -1,8 +1,20 @@
-"""Graceful stops: SIGINT / SIGTERM become a flag that long loops poll between env steps."""
+"""Stops on SIGINT / SIGTERM.
+
+Two ways, one per kind of command:
+
+- :class:`StopFlag` (train, reproduce): the first signal sets a flag that long loops poll between
+  env steps, so the phase in progress is dropped cleanly and the run can be resumed;
+- :func:`signals_raise` (every command, at the CLI boundary): a signal raises :class:`Signalled`
+  wherever the program is, so that ``finally`` blocks remove temp files and end child processes,
+  and the command exits 128 + the signal number.
+"""
 
 from __future__ import annotations
 
 import signal
+from contextlib import contextmanager
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class Interrupted(Exception):
@@ -14,11 +26,46 @@ class Interrupted(Exception):
         self.where = where
 
 
+class Signalled(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived. A KeyboardInterrupt, so that code which ends children or removes
+    temp files on Ctrl-C does the same on SIGTERM, and ``except Exception`` never swallows it."""
+
+    def __init__(self, signal_name: str = "SIGINT"):
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + int(signal.Signals[self.signal_name])
+
+
+def exit_code(e: BaseException) -> int:
+    """128 + signal number: 130 for SIGINT (and a plain KeyboardInterrupt), 143 for SIGTERM."""
+    return e.exit_code if isinstance(e, Signalled) else 128 + int(signal.SIGINT)
+
+
+def _raise(signum, frame) -> None:
+    raise Signalled(signal.Signals(signum).name)
+
+
+@contextmanager
+def signals_raise():
+    """SIGINT and SIGTERM raise :class:`Signalled` inside the block. Installed before any library
+    starts: SDL (pygame, for highway-env's pictures) takes over SIGTERM only while it is SIG_DFL,
+    and would otherwise turn it into a quit event nobody reads."""
+    previous = {sig: signal.signal(sig, _raise) for sig in SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 class StopFlag:
     """Context manager: the first SIGINT or SIGTERM sets :attr:`requested` (the signal's name); a
-    second one restores the default handlers and interrupts at once."""
+    second one restores the previous handlers and raises :class:`Signalled` at once."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = SIGNALS
 
     def __init__(self) -> None:
         self.requested: str | None = None
@@ -30,7 +77,7 @@ class StopFlag:
     def _handle(self, signum, frame) -> None:
         if self.requested is not None:
             self._restore()
-            raise KeyboardInterrupt
+            raise Signalled(signal.Signals(signum).name)
         self.requested = signal.Signals(signum).name
 
     def __enter__(self) -> StopFlag:

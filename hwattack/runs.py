@@ -143,4 +143,29 @@ def write_status(run: Path, state: str, **details) -> None:
 
 def read_status(run: Path) -> dict:
     path = run / STATUS
-    return json.loads(path.read_text()) if path.is_file() else {}
+    return read_json(path) if path.is_file() else {}
+
+
+def read_json(path: str | Path) -> dict:
+    """A JSON object this package wrote; a missing, truncated or foreign file is a one-line
+    ConfigError that names it."""
+    from hwattack.config import ConfigError
+
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{path} does not exist") from None
+    except OSError as e:
+        raise ConfigError(f"{path} cannot be read: {e.strerror}") from None
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not UTF-8 text: the file is damaged") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path} is not valid JSON ({e.msg} at line {e.lineno}): truncated or damaged") from None
+    except RecursionError:
+        raise ConfigError(f"{path} is nested too deeply: the file is damaged") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} holds a JSON {type(data).__name__}, not an object: the file is damaged")
+    return data

@@ -12,10 +12,13 @@ inside the env (the RARL / ATLA pattern):
 from __future__ import annotations
 
 import copy
+import hashlib
 import inspect
 import json
 import math
 import os
+import shutil
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -31,11 +34,14 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
-from hwattack.config import ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig, deep_merge
+from pydantic import ValidationError
+
+from hwattack.config import (ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig, deep_merge, format_validation_error,
+                             one_line, quote)
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
 from hwattack.interrupt import StopFlag
-from hwattack.runs import atomic_save_model, atomic_write_json
+from hwattack.runs import atomic_save_model, atomic_write_bytes, atomic_write_json, read_json
 
 DEFAULT_POLICY = {"recurrent_ppo": "MlpLstmPolicy", "paper_dqn": "LstmHistoryPolicy"}
 
@@ -61,13 +67,21 @@ def algo_class(name: str):
     return classes[name]
 
 
-# Ranges SB3 does not check itself before training starts (a batch size of 0 fails mid-rollout).
+# Ranges SB3 does not check itself before training starts (a batch size of 0 fails mid-rollout; a
+# learning rate of 1e308 turns the weights into NaN at the first update; 10^9 rollout steps ask for
+# terabytes). The upper bounds are far past any value that trains, not tuning advice.
 HYPERPARAM_RANGES = {
-    "n_steps": (1, None), "batch_size": (1, None), "n_epochs": (1, None), "buffer_size": (1, None),
-    "learning_starts": (0, None), "gradient_steps": (1, None), "learning_rate": (0, None),
-    "gamma": (0, 1), "gae_lambda": (0, 1), "ent_coef": (0, None), "vf_coef": (0, None),
-    "max_grad_norm": (0, None), "tau": (0, 1),
+    "n_steps": (1, 2**20), "batch_size": (1, 2**20), "n_epochs": (1, 10_000), "buffer_size": (1, 10**8),
+    "learning_starts": (0, 10**10), "gradient_steps": (1, 10**5), "learning_rate": (0, 1),
+    "gamma": (0, 1), "gae_lambda": (0, 1), "ent_coef": (0, 100), "vf_coef": (0, 100),
+    "max_grad_norm": (0, 1e6), "tau": (0, 1), "clip_range": (0, 100),
+    "train_freq": (1, 10**6), "target_update_interval": (1, 10**10),
+    "exploration_fraction": (0, 1), "exploration_initial_eps": (0, 1), "exploration_final_eps": (0, 1),
 }
+#: Transitions one rollout of an on-policy algorithm holds (n_steps * n_envs), and layer widths.
+MAX_ROLLOUT = 2**22
+MAX_WIDTH = 8192
+STRICTLY_POSITIVE = ("learning_rate", "max_grad_norm", "clip_range")
 
 
 class LinearSchedule:
@@ -101,22 +115,26 @@ def parse_schedule(key: str, value, role: str):
     return LinearSchedule(initial)
 
 
-def check_hyperparams(algo: str, hyperparams: dict, role: str) -> None:
+def check_hyperparams(algo: str, hyperparams: dict, role: str, n_envs: int = 1) -> None:
     """Unknown constructor arguments and out-of-range values are config errors, found before any
     run folder exists."""
-    parse_schedule("learning_rate", hyperparams.get("learning_rate"), role)
+    schedule = parse_schedule("learning_rate", hyperparams.get("learning_rate"), role)
+    if isinstance(schedule, LinearSchedule) and schedule.initial > 1:
+        raise ConfigError(f"{role}.hyperparams.learning_rate = {hyperparams['learning_rate']!r}; lin_<x> needs x in (0, 1]")
     for key, (low, high) in HYPERPARAM_RANGES.items():
         value = hyperparams.get(key)
-        if value is None or isinstance(value, str):  # strings: SB3 schedules such as "auto"
+        if value is None or isinstance(value, (str, list, tuple)):  # "auto", lin_..., train_freq [4, step]
             continue
         bad = not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
-        bad = bad or value < low or (high is not None and value > high)
-        bad = bad or (low == 0 and key in ("learning_rate", "max_grad_norm") and value == 0)
+        bad = bad or value < low or value > high or (key in STRICTLY_POSITIVE and value == 0)
         if bad:
-            allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
-            if key in ("learning_rate", "max_grad_norm"):
-                allowed = "> 0"
-            raise ConfigError(f"{role}.hyperparams.{key} = {value!r}; it must be a number {allowed}")
+            allowed = f"in ({low}, {high}]" if key in STRICTLY_POSITIVE else f"in [{low}, {high}]"
+            raise ConfigError(f"{role}.hyperparams.{key} = {quote(value)}; it must be a number {allowed}")
+    n_steps = hyperparams.get("n_steps")
+    if isinstance(n_steps, int) and n_steps * n_envs > MAX_ROLLOUT:
+        raise ConfigError(f"{role}.hyperparams.n_steps = {n_steps} with n_envs = {n_envs}: a rollout of "
+                          f"{n_steps * n_envs} transitions; at most {MAX_ROLLOUT}")
+    check_widths(hyperparams.get("policy_kwargs"), role)
     cls = algo_class(algo)
     valid = sorted(p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "env"))
     valid = [p for p in valid if p not in ("seed", "tensorboard_log", "device", "verbose", "_init_setup_model")]
@@ -125,12 +143,31 @@ def check_hyperparams(algo: str, hyperparams: dict, role: str) -> None:
         raise ConfigError(f"{role}.hyperparams: unknown {algo} hyperparameter(s) {unknown}; valid hyperparameters: {valid}")
 
 
+def check_widths(policy_kwargs, role: str) -> None:
+    """Layer sizes in policy_kwargs (every integer under net_arch, and keys such as lstm_hidden_size
+    or n_lstm_layers) in [1, MAX_WIDTH]: torch fails on -1 and 10^6 asks for a terabyte of weights."""
+
+    def sizes(node, where: str, in_arch: bool):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                yield from sizes(v, f"{where}.{k}", in_arch or k == "net_arch")
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                yield from sizes(v, f"{where}[{i}]", in_arch)
+        elif isinstance(node, int) and not isinstance(node, bool) and (in_arch or where.endswith(("_size", "_dim", "_layers"))):
+            yield where, node
+
+    for where, v in sizes(policy_kwargs or {}, f"{role}.hyperparams.policy_kwargs", False):
+        if not 1 <= v <= MAX_WIDTH:
+            raise ConfigError(f"{where} = {quote(v)}; a layer size must be an integer in [1, {MAX_WIDTH}]")
+
+
 def check_constructible(cfg: TrainConfig) -> None:
     """Build both models once on a one-env copy of their view, so that a bad hyperparameter value
     (or policy_kwargs entry) stops the command before any run folder exists."""
     for role in ("defender", "attacker"):
         algo = getattr(cfg, role)
-        check_hyperparams(algo.algo, algo.hyperparams, role)
+        check_hyperparams(algo.algo, algo.hyperparams, role, algo.n_envs)
         env = make_role_env(cfg, role, 1, 0)
         try:
             with warnings.catch_warnings():  # e.g. PPO's batch-size hint, about this one-env copy only
@@ -150,8 +187,8 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
         hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
     try:
         model = cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
-    except (TypeError, ValueError, AssertionError) as e:  # e.g. an unknown policy_kwargs entry
-        raise ConfigError(f"{algo} hyperparameters {hp}: {type(e).__name__}: {e}") from None
+    except Exception as e:  # an unknown policy_kwargs entry, a RuntimeError of torch, a MemoryError
+        raise ConfigError(f"{algo} hyperparameters {quote(hp)}: {type(e).__name__}: {one_line(e, 300)}") from None
     if tensorboard_log is None:
         # without it SB3's learn() makes an empty $TMPDIR/SB3-<time> folder at every call
         model.set_logger(Logger(folder=None, output_formats=[]))
@@ -325,7 +362,15 @@ def scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
         raise ConfigError("--timesteps: the schedule has no steps to scale (all step counts are 0)")
     f = timesteps / total
     update = {k: int(round(getattr(s, k) * f)) for k in ("warmup_steps", "defender_steps", "attacker_steps")}
-    return cfg.model_copy(update={"schedule": s.model_copy(update=update)})
+    emptied = [k for k, v in update.items() if v == 0 and getattr(s, k) > 0 and (k == "warmup_steps" or s.rounds)]
+    if emptied:
+        need = math.ceil(total / min(getattr(s, k) for k in emptied) / 2)
+        raise ConfigError(f"--timesteps {timesteps}: scaled to it, {', '.join(f'schedule.{k}' for k in emptied)} "
+                          f"get 0 steps (schedule.rounds = {s.rounds}); give --timesteps >= {need} or fewer rounds")
+    try:
+        return TrainConfig.model_validate({**cfg.model_dump(), "schedule": {**s.model_dump(), **update}})
+    except ValidationError as e:
+        raise ConfigError(f"--timesteps {timesteps}: {format_validation_error(e)}") from None
 
 
 def phase_seed(seed: int, index: int) -> int:
@@ -355,52 +400,145 @@ def effective_steps(model, steps: int) -> int:
 
 
 CHECKPOINT = "checkpoint"
+MANIFEST = "manifest.json"
+CHECKPOINT_FORMAT = 2
 
 
 class Checkpoint:
     """The state at a phase boundary: both models (with optimiser state, and replay buffers for
-    off-policy algorithms), the attacker snapshots so far and the phase summaries. Written
-    atomically after every phase, so an interrupted run loses at most the phase in progress."""
+    off-policy algorithms), the best validated defender, the attacker snapshots so far and the phase
+    summaries. Saved after every phase, so an interrupted run loses at most the phase in progress.
+
+    One atomic unit, whatever kills the process when: every file goes into a fresh folder
+    ``checkpoint/phase-<k>-<random>/`` and is synced; only then is ``checkpoint/manifest.json``
+    (which unit, and the size and SHA-256 of each of its files and of the snapshots it names)
+    replaced, atomically. Until that rename the previous unit is the checkpoint; after it the new
+    one, and the old unit is deleted. A resume verifies every hash and refuses anything else.
+    """
 
     def __init__(self, run: Path):
         self.dir = run / CHECKPOINT
         self.run = run
+        self.manifest = self.dir / MANIFEST
+        #: written by validation in the middle of a phase; each unit keeps its own copy
+        self.best_path = self.dir / "defender_best.zip"
 
     def exists(self) -> bool:
-        return (self.dir / "state.json").is_file()
+        return self.manifest.is_file()
 
     def save(self, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
              snapshots: list[Path], validation: dict | None = None) -> None:
         self.dir.mkdir(exist_ok=True)
-        for role, model in (("defender", defender), ("attacker", attacker)):
-            atomic_save_model(model, self.dir / f"{role}.zip")
-            if getattr(model, "replay_buffer", None) is not None:
-                tmp = self.dir / f".{role}_replay.tmp.pkl"
-                model.save_replay_buffer(tmp)
-                os.replace(tmp, self.dir / f"{role}_replay.pkl")
-        state = {
-            "completed": completed,
-            "phases": phases,
-            "timings": timings,
-            "snapshots": [str(p.relative_to(self.run)) for p in snapshots],
-            "validation": validation,
-        }
-        atomic_write_json(self.dir / "state.json", state)
+        self._prune(keep=self._current_unit())  # units of saves that were killed before their manifest
+        unit = Path(tempfile.mkdtemp(dir=self.dir, prefix=f"phase-{completed}-"))
+        try:
+            for role, model in (("defender", defender), ("attacker", attacker)):
+                self._write(unit / f"{role}.zip", model.save)
+                if getattr(model, "replay_buffer", None) is not None:
+                    self._write(unit / f"{role}_replay.pkl", model.save_replay_buffer)
+            if self.best_path.is_file():
+                self._write(unit / self.best_path.name, lambda path: shutil.copyfile(self.best_path, path))
+            state = {
+                "completed": completed,
+                "phases": phases,
+                "timings": timings,
+                "snapshots": [str(p.relative_to(self.run)) for p in snapshots],
+                "validation": validation,
+            }
+            self._write(unit / "state.json", lambda path: Path(path).write_text(json.dumps(state, indent=2) + "\n"))
+            _fsync_dir(unit)
+            files = {p.name: _digest(p) for p in sorted(unit.iterdir())}
+            files |= {str(p.relative_to(self.run)): _digest(p) for p in snapshots}
+            self._commit({"format": CHECKPOINT_FORMAT, "unit": unit.name, "completed": completed, "files": files})
+        except BaseException:
+            if self._current_unit() != unit.name:
+                shutil.rmtree(unit, ignore_errors=True)
+            raise
+        self._prune(keep=unit.name)
+
+    @staticmethod
+    def _write(path: Path, write: Callable[[Path], None]) -> None:
+        """One file of a unit: written, then synced (the manifest that follows vouches for it)."""
+        write(path)
+        with open(path, "rb+") as f:
+            os.fsync(f.fileno())
+
+    def _commit(self, manifest: dict) -> None:
+        """The rename that makes a unit the checkpoint."""
+        atomic_write_json(self.manifest, manifest)
+        _fsync_dir(self.dir)
+
+    def _prune(self, keep: str | None) -> None:
+        for p in self.dir.glob("phase-*"):
+            if p.name != keep:
+                shutil.rmtree(p, ignore_errors=True)
+
+    def _current_unit(self) -> str | None:
+        try:
+            return json.loads(self.manifest.read_text()).get("unit")
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def verify(self) -> tuple[Path, dict]:
+        """The unit the manifest names, with every hash checked, and its state; else a ConfigError
+        that says what is wrong (the run folder is left as it is)."""
+        if not self.manifest.is_file():
+            if (self.dir / "state.json").is_file():
+                raise ConfigError(f"cannot resume: {self.dir} is a checkpoint of an older format (no {MANIFEST}); "
+                                  "start the run again")
+            raise ConfigError(f"cannot resume: {self.dir} holds no complete checkpoint (no {MANIFEST})")
+        manifest = read_json(self.manifest)
+        files = manifest.get("files")
+        unit = self.dir / str(manifest.get("unit", ""))
+        if manifest.get("format") != CHECKPOINT_FORMAT or not isinstance(files, dict) or not manifest.get("unit"):
+            raise ConfigError(f"cannot resume: {self.manifest} is not a checkpoint manifest of format {CHECKPOINT_FORMAT}")
+        for name, expected in files.items():
+            path = (unit if "/" not in name else self.run) / name
+            if not path.is_file() or _digest(path) != expected:
+                raise ConfigError(f"cannot resume: {path} is missing or differs from {self.manifest} "
+                                  "(the checkpoint is damaged)")
+        state = read_json(unit / "state.json") if "state.json" in files else {}
+        if state.get("completed") != manifest.get("completed") or not isinstance(state.get("phases"), list):
+            raise ConfigError(f"cannot resume: {unit / 'state.json'} does not match {self.manifest}")
+        return unit, state
 
     def load(self, cfg: TrainConfig, defender_env, attacker_env):
-        state = json.loads((self.dir / "state.json").read_text())
+        unit, state = self.verify()
+        self._prune(keep=unit.name)
         models = {}
         for role, env in (("defender", defender_env), ("attacker", attacker_env)):
             algo = getattr(cfg, role).algo
-            path = self.dir / f"{role}.zip"
+            path = unit / f"{role}.zip"
             try:
                 models[role] = algo_class(algo).load(path, env=env, device="cpu")
             except Exception as e:
-                raise ConfigError(f"cannot resume: {path} does not load ({type(e).__name__}: {e})") from None
-            replay = self.dir / f"{role}_replay.pkl"
+                raise ConfigError(f"cannot resume: {path} does not load ({type(e).__name__}: {one_line(e, 200)})") from None
+            replay = unit / f"{role}_replay.pkl"
             if replay.is_file():
                 models[role].load_replay_buffer(replay)
+        # the best defender as it was at the boundary, not one the interrupted phase saved later
+        best = unit / self.best_path.name
+        if best.is_file():
+            atomic_write_bytes(self.best_path, best.read_bytes())
+        else:
+            self.best_path.unlink(missing_ok=True)
         return state, models["defender"], models["attacker"]
+
+
+def _digest(path: Path) -> dict:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"bytes": path.stat().st_size, "sha256": h.hexdigest()}
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def train(
@@ -441,7 +579,7 @@ def train(
         checkpoint.save(0, defender, attacker, phases, timings, snapshot_paths)
     attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device="cpu") for p in snapshot_paths]
 
-    best_path = checkpoint.dir / "defender_best.zip"
+    best_path = checkpoint.best_path
     selector = None
     if cfg.validation.every > 0:
         selector = BestDefenderCallback(

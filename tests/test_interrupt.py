@@ -21,9 +21,9 @@ def train_cmd(out: Path, *extra: str) -> list[str]:
 
 
 def completed_phases(run: Path) -> int:
-    state = run / "checkpoint" / "state.json"
+    manifest = run / "checkpoint" / "manifest.json"
     try:
-        return json.loads(state.read_text())["completed"]
+        return json.loads(manifest.read_text())["completed"]
     except (FileNotFoundError, json.JSONDecodeError, KeyError):
         return -1
 
