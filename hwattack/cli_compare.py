@@ -45,6 +45,7 @@ def compare(
     from hwattack import runs
     from hwattack.cli import PICKLE_WARNING, _progress, console, fail, out
     from hwattack.config import ConfigError
+    from hwattack.interrupt import exit_code
 
     if backend not in cmp.BACKENDS:
         fail(f"--backend {backend!r}; valid choices: {list(cmp.BACKENDS)}")
@@ -56,6 +57,8 @@ def compare(
         except ConfigError as e:
             fail(str(e))
     out_path = out_dir or Path("runs") / f"compare-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    if out_path.exists() and not out_path.is_dir():
+        fail(f"--out {str(out_path)!r} is a file; give a folder")
     try:
         jobs = cmp.plan(
             _split(algos), _split(attacks), list(range(seeds)), timesteps, br_timesteps, episodes, eval_seed,
@@ -111,13 +114,13 @@ def compare(
             new = cmp.run_grid(todo, backend=backend, workers=workers, address=address, on_done=done)
         except ConfigError as e:
             fail(str(e))
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:  # SIGINT or SIGTERM; run_grid has ended the workers
             console.print(
-                f"[bold yellow]interrupted[/]: the finished runs are saved in {out_path / 'jobs'}; "
-                f"the same command continues from them",
+                f"[bold yellow]{getattr(e, 'signal_name', 'SIGINT')}[/]: stopped; the finished runs are saved in "
+                f"{out_path / 'jobs'} and the same command continues from them",
                 highlight=False,
             )
-            raise typer.Exit(code=130) from None
+            raise typer.Exit(code=exit_code(e)) from None
     wall = time.perf_counter() - started
 
     by_name = {r["name"]: r for r in [*finished.values(), *new]}

@@ -13,7 +13,6 @@ Finished jobs are written to ``OUT/jobs/`` as they end; running the same command
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import re
@@ -26,6 +25,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from hwattack.config import ALGOS, ConfigError, TrainConfig, resolve_train_config, scenario_names
+from hwattack.runs import read_json
 
 #: Short names of the paper's attack settings -> scenario YAMLs in configs/.
 SETTINGS = {"beacon": "beacon_only", "all": "all_sensors", "switching": "switching"}
@@ -272,18 +272,32 @@ def run_grid(
 
         # spawn: a forked child would inherit torch's and the progress bar's state
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers or default_workers(len(jobs)), mp_context=context) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers or default_workers(len(jobs)), mp_context=context)
+        try:
             pending = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
-            try:
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in done:
-                        finish(pending.pop(future), future.result())
-            except BaseException:
-                for future in pending:
-                    future.cancel()
-                raise
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    finish(pending.pop(future), future.result())
+        except BaseException:
+            _end_workers(pool)
+            raise
+        pool.shutdown()
     return [results[i] for i in range(len(jobs))]
+
+
+def _end_workers(pool) -> None:
+    """Stop a process pool now: cancelling futures leaves running jobs running (and shutdown()
+    would wait for them), so its worker processes are terminated and reaped; none is orphaned."""
+    processes = list((pool._processes or {}).values())  # the executor has no public handle on them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        p.terminate()
+    for p in processes:
+        p.join(timeout=10)
+        if p.is_alive():
+            p.kill()
+            p.join()
 
 
 def default_workers(n_jobs: int) -> int:
@@ -305,10 +319,15 @@ def _run_on_ray(jobs: list[Job], address: str | None, finish: Callable[[int, dic
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(run_job)
         pending = {task.remote(job): i for i, job in enumerate(jobs)}
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                finish(pending.pop(ref), ray.get(ref))
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    finish(pending.pop(ref), ray.get(ref))
+        except BaseException:
+            for ref in pending:  # tasks outlive the driver on a cluster unless cancelled
+                ray.cancel(ref, force=True)
+            raise
     finally:
         ray.shutdown()
 
@@ -340,12 +359,20 @@ def load_finished(out: Path, jobs: list[Job]) -> dict[int, dict]:
         path = job_file(out, job)
         if path.is_file():
             try:
-                data = json.loads(path.read_text())
-            except json.JSONDecodeError:
+                data = read_json(path)
+            except ConfigError:  # truncated, not UTF-8, not an object: the job is run again
                 continue
-            if data.get("job") == job.spec():
+            if data.get("job") == job.spec() and _complete(data):
                 found[i] = data
     return found
+
+
+def _complete(result: dict) -> bool:
+    """Holds every field the table reads (a damaged file is a job to run again)."""
+    seconds = result.get("seconds")
+    return (isinstance(result.get("episodes"), list) and all(isinstance(e, dict) for e in result["episodes"])
+            and isinstance(result.get("curve"), list) and isinstance(result.get("train_steps"), int)
+            and isinstance(seconds, dict) and isinstance(seconds.get("total"), (int, float)))
 
 
 # ------------------------------------------------------------------ the table
