@@ -37,19 +37,23 @@ class _Boundary(typer.core.TyperGroup):
                 return super().invoke(ctx)
             except (typer.Exit, typer.Abort, click.ClickException):
                 raise
+            except Exception:
+                if os.environ.get("HWATTACK_TRACEBACK"):  # for a bug report: the whole traceback
+                    raise
+                self._one_line(sys.exc_info()[1])
             except KeyboardInterrupt as e:  # interrupt.Signalled included
                 name = getattr(e, "signal_name", "SIGINT")
                 console.print(f"[bold yellow]{name}[/]: stopped", highlight=False)
                 raise typer.Exit(code=exit_code(e)) from None
-            except ConfigError as e:
-                fail(str(e))
-            except OSError as e:
-                os_error(e)
-            except Exception as e:
-                if os.environ.get("HWATTACK_TRACEBACK"):
-                    raise
-                _print_error(f"unexpected {type(e).__name__}: {one_line(e, 300)} (HWATTACK_TRACEBACK=1 shows where)")
-                raise typer.Exit(code=1) from None
+
+    @staticmethod
+    def _one_line(e: Exception) -> None:
+        if isinstance(e, ConfigError):
+            fail(str(e))
+        if isinstance(e, OSError):
+            os_error(e)
+        _print_error(f"unexpected {type(e).__name__}: {one_line(e, 300)} (HWATTACK_TRACEBACK=1 shows where)")
+        raise typer.Exit(code=1) from None
 
 
 app = typer.Typer(cls=_Boundary, add_completion=False, no_args_is_help=True,
@@ -224,6 +228,7 @@ def train(
     except typer.Exit:
         raise
     except Exception as e:  # the boundary prints the line; the status says where it stopped
+        _release(e)
         _mark_stopped(run, cfg, stage, "failed", error=_error_text(e))
         raise
     except KeyboardInterrupt as e:  # a second signal: no graceful stop, the checkpoint still holds
@@ -252,6 +257,20 @@ def _new_run(out_dir: Path, scenario: str, cfg: TrainConfig, seed: int) -> Path:
         shutil.rmtree(run, ignore_errors=True)
         raise
     return run
+
+
+def _release(e: BaseException) -> None:
+    """Drop the local variables of the frames ``e`` unwound: a writer that failed on a full disk
+    still holds its (deleted) file open there, and the space it took comes back only when closed."""
+    import gc
+    import traceback
+
+    seen = set()
+    while e is not None and id(e) not in seen:  # the exceptions it was raised during, too
+        seen.add(id(e))
+        traceback.clear_frames(e.__traceback__)
+        e = e.__context__ or e.__cause__
+    gc.collect()
 
 
 def _error_text(e: BaseException) -> str:

@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import re
-import subprocess
 from pathlib import Path
 from typing import Optional
 
@@ -127,6 +126,7 @@ def view(
 ) -> None:
     """Open a recording: a native viewer where there is a display, or `--web` on a headless machine."""
     from hwattack import cli, recording
+    from hwattack.interrupt import call_child
 
     try:
         plan = recording.plan_view(target, web=web, port=port, grpc_port=grpc_port)
@@ -137,9 +137,9 @@ def view(
     cli.console.print(plan.message, highlight=False, soft_wrap=True)
     if plan.url:
         cli.out.print(plan.url, highlight=False, soft_wrap=True)
-    # SIGINT / SIGTERM raise here (the CLI boundary's handlers): call() kills the server and waits
-    # for it before the exception leaves, so no viewer is left listening
-    raise typer.Exit(code=subprocess.call(plan.argv))
+    # SIGINT / SIGTERM raise here (the CLI boundary's handlers); call_child ends the server's
+    # whole process group before the exception leaves, so no viewer is left listening
+    raise typer.Exit(code=call_child(plan.argv))
 
 
 def _slug(name: str) -> str:

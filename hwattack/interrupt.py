@@ -96,3 +96,27 @@ class StopFlag:
     def check(self, where: str) -> None:
         if self.requested is not None:
             raise Interrupted(self.requested, where)
+
+
+def call_child(argv: list[str], grace: float = 5.0) -> int:
+    """``subprocess.call(argv)``, the child in a process group of its own that is ended whole when
+    this process is stopped. The group matters: ``rerun`` is a Python wrapper around the server
+    binary, and killing only the wrapper would leave the server listening under PID 1."""
+    import os
+    import subprocess
+
+    proc = subprocess.Popen(argv, start_new_session=True)
+    try:
+        return proc.wait()
+    except BaseException:
+        for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, None)):
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.wait(timeout=wait)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        raise

@@ -19,6 +19,7 @@ time cursor at step k shows every episode at step k and the blueprint has one ta
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -203,8 +204,11 @@ def record_episodes(
             recorder.finish(result)
             results.append(result)
             traces.append(recorder.trace())
-        stream.flush()
-        stream.disconnect()  # closes the file sink and writes the footer
+        try:
+            stream.flush()
+            stream.disconnect()  # closes the file sink and writes the footer
+        except RuntimeError as e:  # rerun's file-writer thread died: it says why only in its log
+            raise _sink_error(e, tmp, path) from None
         os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     except BaseException:
@@ -227,6 +231,14 @@ def record_episodes(
         bytes=path.stat().st_size,
         seconds=time.perf_counter() - started,
     )
+
+
+def _sink_error(e: RuntimeError, tmp: Path, path: Path) -> OSError:
+    """An OSError for ``path`` when rerun could not write the temp file: ENOSPC when the disk is
+    full (measured before the temp file is removed), else EIO with rerun's own words."""
+    if shutil.disk_usage(tmp.parent).free < 1 << 20:
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+    return OSError(errno.EIO, f"rerun could not write it ({e})", str(path))
 
 
 class _EpisodeRecorder:

@@ -13,6 +13,7 @@ import re
 import shlex
 import sys
 import tempfile
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -30,8 +31,25 @@ def default_file_mode() -> int:
 
 
 
+@contextmanager
+def naming(path: str | Path):
+    """OSErrors inside carry ``path`` when they name no file (a write() on a full disk names none),
+    so the one-line error says which file could not be written."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is None:
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+        raise
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     path = Path(path)
+    with naming(path):
+        return _atomic_write_bytes(path, data)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
@@ -67,8 +85,9 @@ def atomic_save_model(model, path: str | Path) -> Path:
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp.zip")
     try:
-        model.save(tmp)
-        os.replace(tmp, path)
+        with naming(path):
+            model.save(tmp)
+            os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

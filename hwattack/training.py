@@ -41,7 +41,8 @@ from hwattack.config import (ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig, de
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
 from hwattack.interrupt import StopFlag
-from hwattack.runs import atomic_save_model, atomic_write_bytes, atomic_write_json, read_json
+from hwattack.runs import (atomic_save_model, atomic_write_bytes, atomic_write_json, default_file_mode, naming,
+                           read_json)
 
 DEFAULT_POLICY = {"recurrent_ppo": "MlpLstmPolicy", "paper_dqn": "LstmHistoryPolicy"}
 
@@ -432,6 +433,7 @@ class Checkpoint:
         self._prune(keep=self._current_unit())  # units of saves that were killed before their manifest
         unit = Path(tempfile.mkdtemp(dir=self.dir, prefix=f"phase-{completed}-"))
         try:
+            os.chmod(unit, default_file_mode() | 0o111)  # mkdtemp's 0700: give a folder the usual mode
             for role, model in (("defender", defender), ("attacker", attacker)):
                 self._write(unit / f"{role}.zip", model.save)
                 if getattr(model, "replay_buffer", None) is not None:
@@ -459,9 +461,10 @@ class Checkpoint:
     @staticmethod
     def _write(path: Path, write: Callable[[Path], None]) -> None:
         """One file of a unit: written, then synced (the manifest that follows vouches for it)."""
-        write(path)
-        with open(path, "rb+") as f:
-            os.fsync(f.fileno())
+        with naming(path):
+            write(path)
+            with open(path, "rb+") as f:
+                os.fsync(f.fileno())
 
     def _commit(self, manifest: dict) -> None:
         """The rename that makes a unit the checkpoint."""
