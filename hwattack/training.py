@@ -18,7 +18,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -41,8 +40,7 @@ from hwattack.config import (ALGOS, DISCRETE_ALGOS, ConfigError, TrainConfig, de
 from hwattack.envs.follow import FollowEnv
 from hwattack.players import ModelPlayer, Player, make_player
 from hwattack.interrupt import StopFlag
-from hwattack.runs import (atomic_save_model, atomic_write_bytes, atomic_write_json, default_file_mode, naming,
-                           read_json)
+from hwattack.runs import atomic_save_model, atomic_write_bytes, naming, read_json
 
 DEFAULT_POLICY = {"recurrent_ppo": "MlpLstmPolicy", "paper_dqn": "LstmHistoryPolicy"}
 
@@ -129,7 +127,9 @@ def check_hyperparams(algo: str, hyperparams: dict, role: str, n_envs: int = 1) 
         bad = not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
         bad = bad or value < low or value > high or (key in STRICTLY_POSITIVE and value == 0)
         if bad:
-            allowed = f"in ({low}, {high}]" if key in STRICTLY_POSITIVE else f"in [{low}, {high}]"
+            allowed = f"{'>' if key in STRICTLY_POSITIVE else '>='} {low} and <= {high:g}"
+            if high <= 1:  # a fraction: the interval reads best
+                allowed = f"in ({low}, {high}]" if key in STRICTLY_POSITIVE else f"in [{low}, {high}]"
             raise ConfigError(f"{role}.hyperparams.{key} = {quote(value)}; it must be a number {allowed}")
     n_steps = hyperparams.get("n_steps")
     if isinstance(n_steps, int) and n_steps * n_envs > MAX_ROLLOUT:
@@ -411,29 +411,30 @@ class Checkpoint:
     summaries. Saved after every phase, so an interrupted run loses at most the phase in progress.
 
     One atomic unit, whatever kills the process when: every file goes into a fresh folder
-    ``checkpoint/phase-<k>-<random>/`` and is synced; only then is ``checkpoint/manifest.json``
-    (which unit, and the size and SHA-256 of each of its files and of the snapshots it names)
-    replaced, atomically. Until that rename the previous unit is the checkpoint; after it the new
-    one, and the old unit is deleted. A resume verifies every hash and refuses anything else.
+    ``checkpoint-<k>/`` and is synced, then its ``manifest.json`` (the size and SHA-256 of each
+    file, and of the snapshots it names) last; only then is the symlink ``checkpoint`` renamed to
+    point at it. Until that rename the previous unit is the checkpoint, after it the new one (and
+    the old one is deleted). A resume verifies every hash and refuses anything else.
     """
 
     def __init__(self, run: Path):
-        self.dir = run / CHECKPOINT
         self.run = run
+        self.dir = run / CHECKPOINT  # the symlink to the current unit
         self.manifest = self.dir / MANIFEST
-        #: written by validation in the middle of a phase; each unit keeps its own copy
-        self.best_path = self.dir / "defender_best.zip"
+        #: the best validated defender so far, written in the middle of a phase (each unit keeps a copy)
+        self.best_path = run / "defender_best.zip"
 
     def exists(self) -> bool:
         return self.manifest.is_file()
 
     def save(self, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
              snapshots: list[Path], validation: dict | None = None) -> None:
-        self.dir.mkdir(exist_ok=True)
-        self._prune(keep=self._current_unit())  # units of saves that were killed before their manifest
-        unit = Path(tempfile.mkdtemp(dir=self.dir, prefix=f"phase-{completed}-"))
+        unit = self.run / f"{CHECKPOINT}-{completed}"
+        current = self._current_unit()
+        assert unit.name != current, "a unit is never rewritten"
+        self._prune(keep=current)  # units of saves killed before their rename
+        unit.mkdir()
         try:
-            os.chmod(unit, default_file_mode() | 0o111)  # mkdtemp's 0700: give a folder the usual mode
             for role, model in (("defender", defender), ("attacker", attacker)):
                 self._write(unit / f"{role}.zip", model.save)
                 if getattr(model, "replay_buffer", None) is not None:
@@ -448,10 +449,12 @@ class Checkpoint:
                 "validation": validation,
             }
             self._write(unit / "state.json", lambda path: Path(path).write_text(json.dumps(state, indent=2) + "\n"))
-            _fsync_dir(unit)
             files = {p.name: _digest(p) for p in sorted(unit.iterdir())}
             files |= {str(p.relative_to(self.run)): _digest(p) for p in snapshots}
-            self._commit({"format": CHECKPOINT_FORMAT, "unit": unit.name, "completed": completed, "files": files})
+            manifest = {"format": CHECKPOINT_FORMAT, "completed": completed, "files": files}
+            self._write(unit / MANIFEST, lambda path: Path(path).write_text(json.dumps(manifest, indent=2) + "\n"))
+            _fsync_dir(unit)
+            self._commit(unit)
         except BaseException:
             if self._current_unit() != unit.name:
                 shutil.rmtree(unit, ignore_errors=True)
@@ -466,43 +469,53 @@ class Checkpoint:
             with open(path, "rb+") as f:
                 os.fsync(f.fileno())
 
-    def _commit(self, manifest: dict) -> None:
-        """The rename that makes a unit the checkpoint."""
-        atomic_write_json(self.manifest, manifest)
-        _fsync_dir(self.dir)
+    def _commit(self, unit: Path) -> None:
+        """The rename that makes ``unit`` the checkpoint: a new symlink renamed over the old one."""
+        tmp = self.run / f".{CHECKPOINT}.{unit.name}.tmp"
+        tmp.unlink(missing_ok=True)
+        with naming(self.dir):
+            os.symlink(unit.name, tmp)  # relative: the run folder can be moved
+            try:
+                os.replace(tmp, self.dir)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            _fsync_dir(self.run)
 
     def _prune(self, keep: str | None) -> None:
-        for p in self.dir.glob("phase-*"):
+        for p in self.run.glob(f"{CHECKPOINT}-*"):
             if p.name != keep:
                 shutil.rmtree(p, ignore_errors=True)
+        for p in self.run.glob(f".{CHECKPOINT}.*.tmp"):  # a link a killed commit left
+            p.unlink(missing_ok=True)
 
     def _current_unit(self) -> str | None:
-        try:
-            return json.loads(self.manifest.read_text()).get("unit")
-        except (OSError, ValueError, AttributeError):
-            return None
+        return os.readlink(self.dir) if self.dir.is_symlink() else None
 
     def verify(self) -> tuple[Path, dict]:
-        """The unit the manifest names, with every hash checked, and its state; else a ConfigError
-        that says what is wrong (the run folder is left as it is)."""
-        if not self.manifest.is_file():
-            if (self.dir / "state.json").is_file():
-                raise ConfigError(f"cannot resume: {self.dir} is a checkpoint of an older format (no {MANIFEST}); "
-                                  "start the run again")
-            raise ConfigError(f"cannot resume: {self.dir} holds no complete checkpoint (no {MANIFEST})")
-        manifest = read_json(self.manifest)
+        """The current unit, with every hash checked, and its state; else a ConfigError that says
+        what is wrong (the run folder is left as it is)."""
+        if self.dir.is_dir() and not self.dir.is_symlink():
+            raise ConfigError(f"cannot resume: {self.dir} is a checkpoint of an older format (a folder, not a link "
+                              "to a verified unit); start the run again")
+        if not self.dir.is_symlink():
+            raise ConfigError(f"cannot resume: {self.run} holds no complete checkpoint (no {CHECKPOINT} link)")
+        target = os.readlink(self.dir)
+        unit = self.run / target
+        if "/" in target or not unit.is_dir():
+            raise ConfigError(f"cannot resume: {self.dir} points at {target!r}, not a checkpoint unit of this run folder")
+        manifest = read_json(unit / MANIFEST)
         files = manifest.get("files")
-        unit = self.dir / str(manifest.get("unit", ""))
-        if manifest.get("format") != CHECKPOINT_FORMAT or not isinstance(files, dict) or not manifest.get("unit"):
-            raise ConfigError(f"cannot resume: {self.manifest} is not a checkpoint manifest of format {CHECKPOINT_FORMAT}")
+        if manifest.get("format") != CHECKPOINT_FORMAT or not isinstance(files, dict) or "state.json" not in files:
+            raise ConfigError(f"cannot resume: {unit / MANIFEST} is not a checkpoint manifest of format {CHECKPOINT_FORMAT}")
         for name, expected in files.items():
             path = (unit if "/" not in name else self.run) / name
             if not path.is_file() or _digest(path) != expected:
-                raise ConfigError(f"cannot resume: {path} is missing or differs from {self.manifest} "
+                raise ConfigError(f"cannot resume: {path} is missing or differs from {unit / MANIFEST} "
                                   "(the checkpoint is damaged)")
-        state = read_json(unit / "state.json") if "state.json" in files else {}
+        state = read_json(unit / "state.json")
         if state.get("completed") != manifest.get("completed") or not isinstance(state.get("phases"), list):
-            raise ConfigError(f"cannot resume: {unit / 'state.json'} does not match {self.manifest}")
+            raise ConfigError(f"cannot resume: {unit / 'state.json'} does not match {unit / MANIFEST}")
         return unit, state
 
     def load(self, cfg: TrainConfig, defender_env, attacker_env):
