@@ -543,6 +543,8 @@ _RAISE = object()
 def parse_yaml(text: str, where: str, not_yaml=_RAISE):
     """``yaml.safe_load`` whose every failure is a one-line ConfigError naming ``where``; text that
     is not YAML gives ``not_yaml`` instead when it is passed."""
+    if _flow_depth(text) > MAX_DEPTH:  # PyYAML takes seconds (quadratic) to fail on thousands of [
+        raise ConfigError(f"{where}: nested deeper than {MAX_DEPTH} levels")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -555,6 +557,23 @@ def parse_yaml(text: str, where: str, not_yaml=_RAISE):
         raise ConfigError(f"{where}: a value cannot be read: {one_line(e, 200)}") from None
     check_size(data, where)
     return data
+
+
+def _flow_depth(text: str) -> int:
+    """The deepest nesting of [ and { outside quotes (an upper bound of the YAML's flow depth)."""
+    depth = deepest = 0
+    quote = None
+    for ch in text:
+        if quote is not None:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(0, depth - 1)
+    return deepest
 
 
 def _raise_yaml_error(e: yaml.YAMLError, where: str):

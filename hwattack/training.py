@@ -124,7 +124,9 @@ def check_hyperparams(algo: str, hyperparams: dict, role: str, n_envs: int = 1) 
         value = hyperparams.get(key)
         if value is None or isinstance(value, (str, list, tuple)):  # "auto", lin_..., train_freq [4, step]
             continue
-        bad = not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
+        # math.isfinite of an int past 1e308 raises OverflowError: only floats can be inf or nan
+        bad = not isinstance(value, (int, float)) or isinstance(value, bool)
+        bad = bad or (isinstance(value, float) and not math.isfinite(value))
         bad = bad or value < low or value > high or (key in STRICTLY_POSITIVE and value == 0)
         if bad:
             allowed = f"{'>' if key in STRICTLY_POSITIVE else '>='} {low} and <= {high:g}"
@@ -663,7 +665,9 @@ def train(
             attacker_snapshots.append(_freeze(attacker, cfg.attacker.algo, path))
             snapshot_paths.append(path)
         else:
-            if phase.round == 0:
+            if phase.steps == 0:
+                pass  # a warm-up of 0 steps learns nothing: it needs no (and may have no) attackers
+            elif phase.round == 0:
                 set_pool(defender_env, scripted(sched.warmup_attackers))
             else:
                 recent = attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else []

@@ -213,8 +213,8 @@ def test_a_kill_before_the_first_checkpoint_is_refused(tmp_path, killed_at):
 
 def _calls_in_an_uninterrupted_run() -> list[tuple[str, int]]:
     """Every call of the checkpoint's write, commit and prune in the reference run, in order (6
-    saves: 29 writes, 6 commits, 12 prunes), and a step in the middle of each phase."""
-    points = [(WRITE, n) for n in range(1, 30)] + [(COMMIT, n) for n in range(1, 7)] + [(PRUNE, n) for n in range(1, 13)]
+    saves: 27 writes, 6 commits, 12 prunes), and a step in the middle of each phase."""
+    points = [(WRITE, n) for n in range(1, 28)] + [(COMMIT, n) for n in range(1, 7)] + [(PRUNE, n) for n in range(1, 13)]
     return points + [(STEP, n) for n in (16, 48, 80, 112, 144)] + [(EVALUATE, 1), (RESULTS, 1)]
 
 
@@ -234,5 +234,5 @@ def test_every_kill_point_resumes_to_the_uninterrupted_result_or_is_refused(tmp_
 @pytest.mark.slow
 def test_the_sweep_reaches_every_checkpoint_call(tmp_path, killed_at):
     """The sweep's call counts are the reference run's: one call past the last of each never kills."""
-    for target, last in ((WRITE, 29), (COMMIT, 6), (PRUNE, 12)):
+    for target, last in ((WRITE, 27), (COMMIT, 6), (PRUNE, 12)):
         assert killed_at(target, last + 1, *train_args(tmp_path / f"{target[-6:]}")).returncode == 0
