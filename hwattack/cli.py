@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 from typing import Callable, Optional
 
-import click
 import typer
 import typer.core
+import typer.exceptions
 import yaml
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -35,7 +35,7 @@ class _Boundary(typer.core.TyperGroup):
         with signals_raise():
             try:
                 return super().invoke(ctx)
-            except (typer.Exit, typer.Abort, click.ClickException):
+            except (typer.Exit, typer.Abort, typer.exceptions.TyperException):  # usage errors: typer prints them
                 raise
             except Exception:
                 if os.environ.get("HWATTACK_TRACEBACK"):  # for a bug report: the whole traceback
