@@ -30,7 +30,8 @@ runner = CliRunner()
 # warm-up, 2 rounds of attacker + defender: 5 phases and 6 checkpoints, each with 4-5 files (the
 # best validated defender from the first save after the warm-up on)
 SCHEDULE = ["--set", "schedule.warmup_steps=64", "--set", "schedule.rounds=2", "--set", "schedule.attacker_steps=64",
-            "--set", "schedule.defender_steps=64", "--set", "evaluation.episodes=1", "--no-record"]
+            "--set", "schedule.defender_steps=64", "--set", "evaluation.episodes=1", "--no-record",
+            "--set", "evaluation.defenders=[equal]", "--set", "evaluation.attacks=[none,switching]"]
 
 # One process imports hwattack once (torch alone takes seconds) and forks a fresh child per run;
 # the child wraps one function so that its n-th call SIGKILLs the child, then runs the real CLI.
@@ -176,7 +177,7 @@ CHAIN = [
     (STEP, 40),  # resume: in the middle of round 1 defender
     (COMMIT, 1),  # resume: save 3's files and manifest are written, the rename not done
     (RESULTS, 1),  # resume of the rest: evaluated, killed before the tables and metrics.json are written
-]
+]  # about 5 s a process
 
 
 def test_a_run_killed_at_every_kind_of_point_resumes_to_the_uninterrupted_result(tmp_path, killed_at, reference):
