@@ -17,6 +17,8 @@ import os
 import platform
 import re
 import shutil
+import signal
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -272,7 +274,8 @@ def run_grid(
 
         # spawn: a forked child would inherit torch's and the progress bar's state
         context = multiprocessing.get_context("spawn")
-        pool = ProcessPoolExecutor(max_workers=workers or default_workers(len(jobs)), mp_context=context)
+        pool = ProcessPoolExecutor(max_workers=workers or default_workers(len(jobs)), mp_context=context,
+                                   initializer=_die_with_parent)
         try:
             pending = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
             while pending:
@@ -284,6 +287,19 @@ def run_grid(
             raise
         pool.shutdown()
     return [results[i] for i in range(len(jobs))]
+
+
+def _die_with_parent() -> None:
+    """Worker start (Linux): the kernel SIGKILLs this worker when the compare process dies, even of
+    a SIGKILL, which no handler of its own can answer by ending the workers."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() == 1:  # the parent died before the line above
+        os._exit(1)
 
 
 def _end_workers(pool) -> None:
