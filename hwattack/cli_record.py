@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import re
-import subprocess
 from pathlib import Path
 from typing import Optional
 
@@ -96,8 +95,10 @@ def record(
             frame_every=frame_every,
             round_label=label,
         )
-    except (ConfigError, ValueError, OSError) as e:
+    except (ConfigError, ValueError) as e:
         cli.fail(str(e))
+    except OSError as e:  # a read-only or full disk: the temp file is gone already
+        cli.os_error(e, f"--out {str(out_file)!r}")
     for r in summary.results:
         cli.console.print(
             f"seed {r.seed}: {r.defender} vs {r.attacker}, {r.steps} steps, mean |dev| {r.mean_abs_deviation:.3g} m, "
@@ -125,6 +126,7 @@ def view(
 ) -> None:
     """Open a recording: a native viewer where there is a display, or `--web` on a headless machine."""
     from hwattack import cli, recording
+    from hwattack.interrupt import call_child
 
     try:
         plan = recording.plan_view(target, web=web, port=port, grpc_port=grpc_port)
@@ -135,11 +137,9 @@ def view(
     cli.console.print(plan.message, highlight=False, soft_wrap=True)
     if plan.url:
         cli.out.print(plan.url, highlight=False, soft_wrap=True)
-    try:
-        code = subprocess.call(plan.argv)
-    except KeyboardInterrupt:
-        code = 0
-    raise typer.Exit(code=code)
+    # SIGINT / SIGTERM raise here (the CLI boundary's handlers); call_child ends the server's
+    # whole process group before the exception leaves, so no viewer is left listening
+    raise typer.Exit(code=call_child(plan.argv))
 
 
 def _slug(name: str) -> str:
