@@ -55,25 +55,25 @@ def _check_per_sensor(value: dict[str, float], what: str, strictly_positive: boo
     value = {**default, **value}
     for name, v in value.items():
         # 1/v^2 must stay finite too: inverse-variance weights divide by it
-        if not math.isfinite(v) or v < 0 or (strictly_positive and (v * v == 0 or not math.isfinite(1.0 / (v * v)))):
-            bound = "> 0 (at least 1e-150)" if strictly_positive else ">= 0"
+        if not math.isfinite(v) or v < 0 or v > 1000 or (strictly_positive and (v * v == 0 or not math.isfinite(1.0 / (v * v)))):
+            bound = "> 0 (at least 1e-150) and <= 1000" if strictly_positive else ">= 0 and <= 1000"
             raise ValueError(f"{what} of {name} is {v}; it must be finite and {bound}")
     return {s: float(value[s]) for s in SENSORS}
 
 
 class LeaderConfig(_Strict):
-    mean_speed: float = Field(25.0, gt=0, allow_inf_nan=False)  # nu [m/s]
+    mean_speed: float = Field(25.0, gt=0, le=70, allow_inf_nan=False)  # nu [m/s]
     process: Literal["ou", "constant"] = "ou"  # leader speed: Ornstein-Uhlenbeck or constant
-    ou_theta: float = Field(0.1, ge=0, allow_inf_nan=False)  # mean reversion [1/s]
-    ou_sigma: float = Field(0.3, ge=0, allow_inf_nan=False)  # diffusion [m/s/sqrt(s)]
-    braking_rate: float = Field(0.0, ge=0, allow_inf_nan=False)  # braking events [1/s]
-    braking_decel: float = Field(3.0, ge=0, allow_inf_nan=False)  # [m/s^2]
-    braking_duration: float = Field(2.0, ge=0, allow_inf_nan=False)  # [s]
+    ou_theta: float = Field(0.1, ge=0, le=100, allow_inf_nan=False)  # mean reversion [1/s]
+    ou_sigma: float = Field(0.3, ge=0, le=20, allow_inf_nan=False)  # diffusion [m/s/sqrt(s)]
+    braking_rate: float = Field(0.0, ge=0, le=100, allow_inf_nan=False)  # braking events [1/s]
+    braking_decel: float = Field(3.0, ge=0, le=50, allow_inf_nan=False)  # [m/s^2]
+    braking_duration: float = Field(2.0, ge=0, le=3600, allow_inf_nan=False)  # [s]
 
 
 class FollowerConfig(_Strict):
-    accel_min: float = Field(-6.0, le=0, allow_inf_nan=False)  # [m/s^2]
-    accel_max: float = Field(3.0, ge=0, allow_inf_nan=False)  # [m/s^2]
+    accel_min: float = Field(-6.0, ge=-1e6, le=0, allow_inf_nan=False)  # [m/s^2]
+    accel_max: float = Field(3.0, ge=0, le=1e6, allow_inf_nan=False)  # [m/s^2]
     # optimal: start at o(nu), at speed nu. proposition1: start from rest at the paper's d*(nu).
     # convergent: start from rest at the spacing that the GM model (law gm) really converges from to o(nu).
     initial_spacing: Literal["optimal", "proposition1", "convergent"] = "optimal"
@@ -120,8 +120,8 @@ class AttackConfig(_Strict):
     surface: list[str] = Field(default_factory=lambda: list(SENSORS))  # sensors the attacker can reach
     # Thresholds of the paper's simulation section [m/s].
     tau: dict[str, float] = _per_sensor(TAU)
-    switch_period: float = Field(25.0, gt=0, allow_inf_nan=False)  # switching attacker [s]
-    ramp_duration: float = Field(50.0, gt=0, allow_inf_nan=False)  # ramp attacker reaches tau [s]
+    switch_period: float = Field(25.0, gt=0, le=36_000, allow_inf_nan=False)  # switching attacker [s]
+    ramp_duration: float = Field(50.0, gt=0, le=36_000, allow_inf_nan=False)  # ramp attacker reaches tau [s]
     # +1: the follower over-estimates the leader speed and closes in (collision risk); -1: it falls
     # back (lost capacity); random: +1 or -1 drawn per episode. The full bias of constant,
     # switching, hopping and ramp; bias and random draw their own signs.
@@ -142,18 +142,19 @@ class AttackConfig(_Strict):
 
 
 class SpacingConfig(_Strict):
-    standstill: float = Field(2.0, ge=0, allow_inf_nan=False)  # s0 [m]
+    standstill: float = Field(2.0, ge=0, le=1000, allow_inf_nan=False)  # s0 [m]
     # h [s]; 0.9 s = (1 - lambda T)/lambda is the headway the GM model holds by itself.
-    headway: float = Field(0.9, ge=0, allow_inf_nan=False)
+    headway: float = Field(0.9, ge=0, le=20, allow_inf_nan=False)
 
 
 class ObservationConfig(_Strict):
     history: int = Field(1, ge=1, le=1000)  # steps stacked; Theorem 1's n_hat (66) for MLP policies
     # Defender only: its readings relative to the median reading or to its last fused estimate.
     readings: Literal["none", "residual_to_median", "residual_to_fused"] = "residual_to_median"
-    deviation_scale: float = Field(10.0, gt=0, le=1e4, allow_inf_nan=False)  # [m] deviation / scale
+    # [m] deviation / scale: gm_feedback holds deviations of centimetres to a few metres
+    deviation_scale: float = Field(1.0, ge=1e-3, le=1e4, allow_inf_nan=False)
     # [m/s] residuals / scale: 0.15 puts a full beacon bias at ~7, clean residuals at ~1-2
-    readings_scale: float = Field(0.15, gt=0, le=1e3, allow_inf_nan=False)
+    readings_scale: float = Field(0.15, ge=1e-3, le=1e3, allow_inf_nan=False)
     # scale: every residual / readings_scale. noise_std: sensor k's residual / its own noise std
     # (a z-score, so that a noisy sensor's residuals do not sit at the clip); readings_scale unused.
     readings_normalize: Literal["scale", "noise_std"] = "scale"
@@ -163,10 +164,13 @@ class ObservationConfig(_Strict):
     readings_smoothing: float = Field(5.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
     # Defender only, with readings_smoothing: a second, slower average over this many steps (a
     # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.
-    readings_smoothing_slow: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+    readings_smoothing_slow: float = Field(50.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
+        for name in ("readings_smoothing", "readings_smoothing_slow"):
+            if 0 < getattr(self, name) < 1:
+                raise ValueError(f"{name} = {getattr(self, name):g}: an average over fewer than 1 step; give 0 (off) or >= 1")
         if self.readings_smoothing_slow and not self.readings_smoothing:
             raise ValueError("readings_smoothing_slow needs readings_smoothing > 0 (the slow average is the second one)")
         return self
@@ -178,26 +182,17 @@ class RewardWeights(_Strict):
     # E[(v_hat - the oracle's estimate)^2 | weights, attack] over the sensor noise
     # (game.expected_oracle_gap), privileged: zero exactly when the defender fuses like the oracle
     oracle_gap_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
-    # E[(v_hat - v_leader)^2 | weights, attack] over the sensor noise (game.expected_estimation_error),
-    # privileged: needs no oracle, so all-sensor attacks are scored by the bias they pass through
-    estimation_error_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
-    # E[delta^2] if this step's weights and attack were held (game.expected_steady_regret), privileged,
-    # gm_feedback only: the regret the fusion would settle at, bias and noise weighed as the spacing does
-    steady_regret_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
-    # sqrt(steady_regret_expected): the RMS deviation [m] the step's fusion would settle at. The same
-    # optimum for a known attack, on the scale of the mean |deviation| that the defender is judged by
+    # sqrt(E[delta^2]) if this step's weights and attack were held (game.expected_steady_regret),
+    # privileged, gm_feedback only: the RMS deviation [m] the fusion would settle at, bias and noise
+    # weighed as the spacing weighs them, on the scale of the mean |deviation| a defender is judged by
     steady_deviation_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
     collision: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # 1 on the crash step
 
 
 class RewardConfig(_Strict):
-    deviation_scale: float = Field(10.0, gt=0, le=1e4, allow_inf_nan=False)  # [m]
-    # The oracle gap's reference at steps where every sensor carries an injection: the oracle's own
-    # fusion (inverse variance over all four, which passes the attack through) or the true speed
-    # (the gap is then the estimation error, which ranks weights by the bias they let through)
-    all_attacked_reference: Literal["inverse_variance", "true_speed"] = "inverse_variance"
+    deviation_scale: float = Field(10.0, ge=1e-3, le=1e4, allow_inf_nan=False)  # [m]
     # Costs; the defender receives -sum(w * cost), the attacker +sum(w * cost).
-    defender: RewardWeights = Field(default_factory=lambda: RewardWeights(oracle_gap_expected=1.0, collision=10.0))
+    defender: RewardWeights = Field(default_factory=lambda: RewardWeights(steady_deviation_expected=1.0, collision=10.0))
     attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))
 
 
@@ -217,15 +212,15 @@ class SpacingFeedbackConfig(_Strict):
 
 
 class BaselineConfig(_Strict):
-    kalman_gate: float = Field(6.635, gt=0, allow_inf_nan=False)  # chi2(1 dof) 99% quantile
+    kalman_gate: float = Field(6.635, gt=0, le=1e6, allow_inf_nan=False)  # chi2(1 dof) 99% quantile
 
 
 class ScenarioConfig(_Strict):
     """The ``follow`` scenario: every parameter of the game and the picture."""
 
-    duration: float = Field(100.0, gt=0, allow_inf_nan=False)  # episode length [s]
+    duration: float = Field(100.0, gt=0, le=36_000, allow_inf_nan=False)  # episode length [s] (up to 10 h)
     dt: float = Field(0.1, gt=0, allow_inf_nan=False)  # sampling period T [s] (policy frequency 1/T)
-    lam: float = Field(1.0, gt=0, allow_inf_nan=False)  # GM reaction parameter lambda [1/s]
+    lam: float = Field(1.0, gt=0, le=1000, allow_inf_nan=False)  # GM reaction parameter lambda [1/s]
     history_eps: float = Field(1e-3, gt=0, lt=1)  # epsilon of Theorem 1
     lanes_count: int = Field(3, ge=1, le=8)
     player: Literal["defender", "attacker"] = "defender"  # which role the gym action controls
@@ -258,8 +253,15 @@ class ScenarioConfig(_Strict):
             bound = (4.0 - 2.0 * self.lam * self.dt) / self.dt**2
             raise ValueError(f"follower.spacing_gain = {f.spacing_gain:g} 1/s^2 makes gm_feedback unstable at dt = "
                              f"{self.dt:g} s: it needs kappa < (4 - 2 lam dt) / dt^2 = {bound:g} (docs/theory.md)")
+        for role in ("defender", "attacker"):
+            if f.law != "gm_feedback" and getattr(self.reward, role).steady_deviation_expected:
+                raise ValueError(f"reward.{role}.steady_deviation_expected needs follower.law gm_feedback (got {f.law!r}): "
+                                 f"without the spacing term a held bias never settles; set it to 0 and weigh "
+                                 f"reward.{role}.oracle_gap_expected instead")
         if not (3.0 <= 1.0 / self.dt <= 1000.0):
             raise ValueError(f"dt = {self.dt} s gives a policy frequency outside [3, 1000] Hz")
+        if self.steps > 10**6:
+            raise ValueError(f"duration / dt = {self.duration:g} / {self.dt:g} = {self.steps} steps; an episode may have at most 1,000,000")
         return self
 
     @field_validator("opponent")

@@ -178,18 +178,6 @@ def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.n
     return float(((weights - oracle) @ injection) ** 2 + np.square(weights - oracle) @ variance)
 
 
-def expected_estimation_error(weights: np.ndarray, injection: np.ndarray, variance: np.ndarray) -> float:
-    """E[(w^T (z + a) - v)^2 | w, a] over the sensor noise: (w^T a)^2 + sum_k w_k^2 sigma_k^2.
-
-    From eq. (estimationUattack), v_tilde = v + w^T e + w^T a: the squared bias the attack passes
-    through w plus the variance of the fused noise. Unlike the oracle gap it needs no reference
-    estimator, so it also ranks the weights when every sensor is attacked (the oracle gap then
-    teaches inverse-variance weights, whatever the injections are).
-    """
-    weights = np.asarray(weights, dtype=float)
-    return float((weights @ injection) ** 2 + np.square(weights) @ variance)
-
-
 def expected_steady_regret(weights: np.ndarray, injection: np.ndarray, variance: np.ndarray,
                            bias_gain: float, noise_gain: float) -> float:
     """E[delta^2] once the spacing has settled under a fusion w and an attack a held still, with white

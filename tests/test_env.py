@@ -82,7 +82,7 @@ def test_render_returns_a_real_frame_with_distinct_vehicle_colours():
 
 def test_collision_terminates():
     # The all-sensor constant attack pushes every reading up: the printed GM follower closes in and crashes.
-    env = FollowEnv(config={"opponent": "constant", "duration": 200.0, "follower": {"law": "gm"}})
+    env = FollowEnv(config={"opponent": "constant", "duration": 200.0, "follower": {"law": "gm"}, "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}}})
     env.reset(seed=0)
     terminated = False
     for _ in range(2000):
@@ -147,6 +147,7 @@ def test_initial_spacing_modes(mode, expected_final):
             "opponent": "none",
             # the paper's model: no spacing term, no acceleration limit
             "follower": {"initial_spacing": mode, "accel_max": 1e6, "law": "gm"},
+            "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}},
             "spacing": {"standstill": 2.0, "headway": 2.0},
         }
     )
@@ -165,6 +166,7 @@ def test_convergent_start_reaches_the_optimal_spacing_under_acceleration_limits(
             "sensors": {"noise_std": {s: 1e-12 for s in game.SENSORS}},
             "opponent": "none",
             "follower": {"initial_spacing": "convergent", "accel_max": 3.0, "law": "gm"},
+            "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}},
             "spacing": {"standstill": 2.0, "headway": 6.0},
         }
     )
@@ -195,7 +197,7 @@ def test_history_window_stacks_the_last_n_hat_steps():
     rows = []
     for _ in range(3):
         obs, _, _, _, info = env.step(rng.uniform(-1, 1, 4))
-        rows.append(np.r_[info["weights"], info["deviation"] / 10.0])
+        rows.append(np.r_[info["weights"], info["deviation"] / env.params.observation.deviation_scale])
     window = obs.reshape(n_hat, 5)
     assert np.allclose(window[-3:], rows, atol=1e-6)  # newest last, the paper's (w, delta) pairs
     assert np.allclose(window[:-4], 0.0)  # zero-padded before the episode start
@@ -218,7 +220,7 @@ def test_braking_events_decelerate_the_leader():
 def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
     n_avg = 10.0
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
-                            "observation": {"readings_smoothing": n_avg, "readings_scale": 0.5}})
+                            "observation": {"readings_smoothing": n_avg, "readings_smoothing_slow": 0, "readings_scale": 0.5}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 4 + 4,) == env.observation_space.shape
     avg = np.zeros(4)
@@ -300,90 +302,11 @@ def test_expected_oracle_gap_is_the_mean_of_the_sampled_gap():
     assert game.expected_oracle_gap(oracle, oracle, a, sigma**2) == 0.0
 
 
-def test_expected_estimation_error_is_the_mean_of_the_squared_error():
-    """game.expected_estimation_error against a Monte Carlo mean of (w^T (z + a) - v)^2 (eq. (estimationUattack))."""
-    rng = np.random.default_rng(4)
-    sigma = np.array([0.3, 0.5, 0.1, 1.0])
-    w, a, v = np.array([0.1, 0.2, 0.6, 0.1]), np.array([0.5, -1.0, 0.7, 1.5]), 25.0
-    z = v + rng.standard_normal((400_000, 4)) * sigma + a
-    sampled = np.square(z @ w - v)
-    expected = game.expected_estimation_error(w, a, sigma**2)
-    assert sampled.mean() == pytest.approx(expected, abs=4 * sampled.std() / np.sqrt(len(sampled)))
-    # no attack: inverse-variance weights are its minimum on the simplex, 1 / sum(1 / sigma^2)
-    iv = game.inverse_variance_weights(sigma)
-    assert game.expected_estimation_error(iv, np.zeros(4), sigma**2) == pytest.approx(1.0 / np.sum(sigma**-2.0))
-    for other in rng.dirichlet(np.ones(4), 200):
-        assert game.expected_estimation_error(other, np.zeros(4), sigma**2) >= 1.0 / np.sum(sigma**-2.0) - 1e-12
-    # every sensor attacked by its full tau: all weight on the smallest tau beats inverse variance
-    tau = np.array([0.5, 1.0, 1.0, 1.5])
-    camera = np.array([1.0, 0.0, 0.0, 0.0])
-    assert game.expected_estimation_error(camera, tau, sigma**2) < game.expected_estimation_error(iv, tau, sigma**2)
-
-
-def test_env_expected_estimation_error_per_step_and_on_average():
-    from hwattack.players import make_player
-
-    env = FollowEnv(config={"duration": 100.0, "opponent": "random",
-                            "reward": {"defender": {"estimation_error": 1.0, "estimation_error_expected": 1.0,
-                                                    "oracle_gap_expected": 0.0}}})
-    env.reset(seed=5)
-    player = make_player("equal", "defender")
-    player.reset(env)
-    sampled, expected = [], []
-    for _ in range(1000):
-        injection = env.injection.copy()
-        _, reward, _, _, info = env.step(player.act(env))
-        cost = info["rewards"]["estimation_error_expected"]
-        assert cost == pytest.approx((info["weights"] @ injection) ** 2 + np.square(info["weights"]) @ env.noise_std**2,
-                                     abs=1e-12)
-        assert reward == pytest.approx(-(cost + info["rewards"]["estimation_error"]))
-        sampled.append(info["rewards"]["estimation_error"]), expected.append(cost)
-    sampled = np.array(sampled)
-    assert np.mean(sampled) == pytest.approx(np.mean(expected), abs=4 * sampled.std() / np.sqrt(len(sampled)))
-    assert np.std(expected) < np.std(sampled)
-    # a filter defence has no closed form: its sampled error
-    env.reset(seed=5)
-    kalman = make_player("kalman", "defender")
-    kalman.reset(env)
-    info = env.step(kalman.act(env))[4]
-    assert info["rewards"]["estimation_error_expected"] == info["rewards"]["estimation_error"]
-
-
-@pytest.mark.parametrize("opponent", ["constant", "random", "switching"])
-def test_all_attacked_reference_true_speed(opponent):
-    """With reward.all_attacked_reference: true_speed the oracle gap is the estimation error at the
-    steps where every sensor is attacked, and unchanged where one sensor is clean."""
-    from hwattack.players import make_player
-
-    def run(reference):
-        env = FollowEnv(config={"duration": 20.0, "opponent": opponent, "attack": {"switch_period": 2.0},
-                                "reward": {"all_attacked_reference": reference, "defender": {
-                                    "estimation_error": 0.0, "oracle_gap_expected": 1.0}}})
-        env.reset(seed=6)
-        player = make_player("equal", "defender")
-        player.reset(env)
-        rows = []
-        for _ in range(200):
-            injection = env.injection.copy()
-            info = env.step(player.act(env))[4]
-            rows.append((injection, info["weights"], info["rewards"], env.noise_std**2, info))
-        return rows
-
-    for (injection, weights, truth, variance, _), (_, _, oracle, _, _) in zip(run("true_speed"), run("inverse_variance")):
-        if np.all(injection != 0.0):
-            assert truth["oracle_gap_expected"] == pytest.approx(game.expected_estimation_error(weights, injection, variance))
-            assert truth["oracle_gap_expected"] != pytest.approx(oracle["oracle_gap_expected"])
-        else:
-            assert truth == oracle
-    with pytest.raises(ValueError, match="all_attacked_reference"):
-        FollowEnv(config={"reward": {"all_attacked_reference": "median"}})
-
-
 def test_env_expected_oracle_gap_per_step_and_on_average():
     from hwattack.players import make_player
 
     env = FollowEnv(config={"duration": 100.0, "opponent": "switching", "attack": {"switch_period": 2.0},
-                            "reward": {"defender": {"estimation_error": 0.0, "oracle_gap_expected": 1.0}}})
+                            "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}}})
     env.reset(seed=2)
     player = make_player("inverse_variance", "defender")
     player.reset(env)

@@ -48,7 +48,7 @@ def test_the_pick_moves_the_estimate_by_the_expected_maximum_of_two_readings(sig
 def test_the_learned_defender_plays_the_feedback_and_the_rewards_score_its_own_weights():
     config = {"duration": 30.0, "opponent": "switching", "attack": {"switch_period": 5.0},
               "defender_prior": "inverse_variance", "spacing_feedback": {"gain": 2.0},
-              "reward": {"defender": {"estimation_error": 1.0, "oracle_gap_expected": 1.0}}}
+              "reward": {"defender": {"estimation_error": 1.0, "oracle_gap_expected": 1.0, "steady_deviation_expected": 0.0}}}
     env = FollowEnv(config=config)
     env.reset(seed=3)
     fed_back = 0
@@ -85,7 +85,7 @@ def test_feedback_holds_the_spacing_under_a_bias_below_the_noise():
     a drift of 0.086 m/s that the GM model never corrects (2.6 m on average over 60 s in closed
     form); the same weights with the feedback hold the spacing to a fraction of a metre."""
     env = make_eval_env(FollowEnv(config={"duration": 60.0, "spacing_feedback": {"gain": 3.0},
-                                          "follower": {"law": "gm"}}).params)
+                                          "follower": {"law": "gm"}, "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}}}).params)
     attack = lambda: FixedBiasAttack(-0.1, ("beacon",))  # noqa: E731
     plain = run_episode(env, make_player("inverse_variance", "defender"), attack, seed=5)
     fed_back = run_episode(env, make_player("inverse_variance_feedback", "defender"), attack, seed=5)
@@ -123,7 +123,7 @@ def test_the_spacing_settles_where_the_pick_cancels_the_bias_it_lets_through():
     expected_max = bias * 0.5 * (1 + erf(a / sqrt(2))) + theta * exp(-a * a / 2) / sqrt(2 * pi)
     settled = -beta / (expected_max - beta) / gain  # 0.17 m behind o(v)
     env = make_eval_env(FollowEnv(config={"spacing_feedback": {"gain": gain, "candidates": 2},
-                                          "follower": {"law": "gm"}}).params)
+                                          "follower": {"law": "gm"}, "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}}}).params)
     defender, deviations = make_player("inverse_variance_feedback", "defender"), []
     for seed in range(4):
         env.set_opponents([lambda: FixedBiasAttack(bias, ("beacon",))])

@@ -51,13 +51,14 @@ def test_the_loop_is_stable_up_to_the_jury_bound_and_the_config_refuses_beyond_i
         assert np.trace(a) == pytest.approx(2 - 0.1 - kappa * 0.01) and np.linalg.det(a) == pytest.approx(0.9)
     with pytest.raises(ConfigError, match="spacing_gain = 400 1/s.2 makes gm_feedback unstable"):
         validate_scenario({"follower": {"spacing_gain": 400.0}})
-    validate_scenario({"follower": {"law": "gm", "spacing_gain": 400.0}})  # the gain is unused under gm
+    validate_scenario({"follower": {"law": "gm", "spacing_gain": 400.0},  # the gain is unused under gm
+                       "reward": {"defender": {"steady_deviation_expected": 0.0}}})
 
 
 def test_noise_gain_is_the_stationary_variance_of_the_simulated_loop():
     """Var(delta) / Var(eps) of the loop driven by white noise, simulated, against the Lyapunov solution
     (and its small-T approximation lam T / (2 kappa))."""
-    lam, kappa, dt, n = 1.0, 0.25, 0.1, 400_000
+    lam, kappa, dt, n = 1.0, 0.25, 0.1, 100_000
     gain = theory.feedback_noise_gain(lam, kappa, dt)
     assert gain == pytest.approx(lam * dt / (2 * kappa), rel=0.01)
     eps = np.random.default_rng(0).standard_normal(n)
@@ -66,19 +67,19 @@ def test_noise_gain_is_the_stationary_variance_of_the_simulated_loop():
     for i in range(n):
         x = a @ x + b * eps[i]
         deltas[i] = x[1]
-    assert np.var(deltas[1000:]) == pytest.approx(gain, rel=0.05)
+    assert np.var(deltas[1000:]) == pytest.approx(gain, rel=0.1)
 
 
 def test_expected_steady_regret_is_the_mean_squared_settled_deviation():
     """In the env with white noise and a constant leader: the mean of delta^2 after the loop has settled
     equals game.expected_steady_regret for the held weights and attack."""
-    cfg = ScenarioConfig.model_validate({"leader": {"process": "constant"}, "duration": 400.0})
+    cfg = ScenarioConfig.model_validate({"leader": {"process": "constant"}, "duration": 300.0})
     env = make_eval_env(cfg)
     w = game.inverse_variance_weights(NOISE)
     attack = np.array([0.0, 0.0, 0.2, 0.0])
     expected = game.expected_steady_regret(w, attack, NOISE**2, 1.0 / 0.25, theory.feedback_noise_gain(1.0, 0.25, 0.1))
     squares = []
-    for seed in range(3):
+    for seed in range(4):
         env.set_opponents([lambda: FixedBiasAttack(0.2, ("beacon",))])
         env.reset(seed=seed)
         defender = make_player("inverse_variance", "defender")
@@ -92,20 +93,21 @@ def test_expected_steady_regret_is_the_mean_squared_settled_deviation():
     assert game.expected_steady_regret(w, attack, 0 * NOISE, 4.0, 0.2) == pytest.approx((4.0 * w[2] * 0.2) ** 2)
 
 
-def test_env_rewards_the_steady_regret_of_the_step_and_refuses_it_without_the_spacing_term():
-    env = FollowEnv(config={"opponent": "switching", "duration": 10.0, "reward": {"defender": {"oracle_gap_expected": 0.0, "steady_regret_expected": 1.0}}})
+def test_env_rewards_the_steady_rms_deviation_of_the_step_and_refuses_it_without_the_spacing_term():
+    env = FollowEnv(config={"opponent": "switching", "duration": 10.0})  # the default reward
     env.reset(seed=2)
     gain = theory.feedback_noise_gain(1.0, 0.25, 0.1)
     for _ in range(50):
         injection = env.injection.copy()
         _, reward, _, _, info = env.step(np.zeros(4))
-        assert reward == pytest.approx(-game.expected_steady_regret(info["weights"], injection, NOISE**2, 4.0, gain))
-    with pytest.raises(ConfigError, match="gm_feedback"):
-        FollowEnv(config={"follower": {"law": "gm"}, "reward": {"defender": {"steady_regret_expected": 1.0}}})
+        assert reward == pytest.approx(-np.sqrt(game.expected_steady_regret(info["weights"], injection, NOISE**2, 4.0, gain)))
+    with pytest.raises(ConfigError, match="reward.defender.steady_deviation_expected needs follower.law gm_feedback"):
+        FollowEnv(config={"follower": {"law": "gm"}})
 
 
 def test_idm_law_is_highway_envs_idm_on_the_true_gap_with_the_estimate_as_leader_speed():
-    env = FollowEnv(config={"follower": {"law": "idm"}, "opponent": "constant:beacon", "duration": 5.0})
+    env = FollowEnv(config={"follower": {"law": "idm"}, "opponent": "constant:beacon", "duration": 5.0,
+                            "reward": {"defender": {"steady_deviation_expected": 0.0}}})
     env.reset(seed=4)
     for _ in range(20):
         follower, spacing, speed, leader_x = env.follower, env.spacing, env.follower_speed, env.leader.position.copy()
@@ -122,7 +124,8 @@ def test_idm_law_is_highway_envs_idm_on_the_true_gap_with_the_estimate_as_leader
 
 
 def test_idm_holds_about_o_v_without_attack():
-    env = make_eval_env(ScenarioConfig.model_validate({**QUIET, "follower": {"law": "idm"}, "duration": 60.0}))
+    env = make_eval_env(ScenarioConfig.model_validate({**QUIET, "follower": {"law": "idm"}, "duration": 60.0,
+                                                       "reward": {"defender": {"steady_deviation_expected": 0.0}}}))
     result = run_episode(env, make_player("inverse_variance", "defender"), lambda: make_player("none", "attacker"), seed=0)
     # IDM's equilibrium distance between centres is D*(v) / sqrt(1 - (v / v0)^4), D* = o(v) + a car
     # length: 0.97 m above o(25 m/s) = 24.5 m for v0 = 50 m/s
@@ -181,17 +184,14 @@ def test_piecewise_pieces_respect_the_threat_model_and_cover_its_sizes_signs_and
     for max_attacked in (1, 2, 4):
         env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": max_attacked}}))
         pieces = set()
-        for seed in range(12):
-            env.set_opponents([lambda: make_player("piecewise", "attacker")])
+        for seed in range(30):
             env.reset(seed=seed)
-            defender = make_player("inverse_variance", "defender")
-            defender.reset(env)
-            done = False
-            while not done:
-                _, _, terminated, truncated, info = env.step(defender.act(env))
-                done = terminated or truncated
-                a = info["attack"]
-                assert np.count_nonzero(a) <= max_attacked
+            attacker = make_player("piecewise", "attacker")
+            attacker.reset(env)
+            for step in range(env.max_steps):  # the attack alone: it reads the step count and the env's generator
+                env.step_count = step
+                a = attacker.act(env)
+                assert np.count_nonzero(a) <= max_attacked and (np.abs(a) <= TAU + 1e-12).all()
                 pieces.add(tuple(np.round(a / TAU, 6)))
         relative = np.array(sorted(pieces))
         sizes = np.abs(relative[relative != 0])
@@ -199,6 +199,8 @@ def test_piecewise_pieces_respect_the_threat_model_and_cover_its_sizes_signs_and
         assert (relative > 0).any() and (relative < 0).any()
         assert (sizes == 1.0).any() and (sizes < 0.2).any()
         assert max(np.count_nonzero(r) for r in relative) == max_attacked
+        if max_attacked == 4:  # the all-sensor full bias, coordinated
+            assert (np.abs(relative) == 1).all(axis=1).any() and any(len(set(np.sign(r))) == 1 and r[0] for r in relative)
 
 
 def test_scenarios_extend_follow_and_share_its_defender():

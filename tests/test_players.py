@@ -134,7 +134,8 @@ def test_gated_kalman_filter_rejects_a_gross_fault():
 
 @pytest.mark.parametrize("law", ["gm", "gm_feedback"])
 def test_oracle_beats_every_baseline_under_the_beacon_attack_and_nobody_survives_all_sensors_without_feedback(law):
-    cfg = ScenarioConfig(duration=60.0, follower={"law": law})
+    cfg = ScenarioConfig(duration=60.0, follower={"law": law},
+                         reward={"defender": {"steady_deviation_expected": 0.0 if law == "gm" else 1.0}})
     specs = ["equal", "inverse_variance", "kalman", "median", "kalman_gated", "oracle"]
     rows = summarize(evaluate(
         cfg, {s: (lambda s=s: make_player(s, "defender")) for s in specs},
@@ -191,7 +192,8 @@ def test_static_sensor_defender_drifts_at_the_closed_form_rate_under_the_all_sen
     from hwattack import theory
 
     _, infos = play("constant", "static:camera", steps=200, leader={"process": "constant"},
-                    sensors={"noise_std": {s: 1e-9 for s in game.SENSORS}}, follower={"law": "gm"})
+                    sensors={"noise_std": {s: 1e-9 for s in game.SENSORS}}, follower={"law": "gm"},
+                    reward={"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}})
     assert np.allclose(infos[-1]["weights"], [1, 0, 0, 0])
     drift = np.diff([i["spacing"] for i in infos[-50:]])
     assert np.allclose(drift, theory.steady_state_drift_per_step(TAU[0], 0.1), atol=1e-6)

@@ -227,14 +227,9 @@ def test_numeric_extremes_are_refused_in_one_line_or_playable(tmp_path_factory, 
     assert not cfg.validation.every or cfg.validation.attacks
 
 
-SCENARIO_RANGES = False  # the scenario's own ranges come with the game rewrite: set True then
-
-
 SCENARIO_EXTREMES = [1.0e308, -1.0e308, 1.0e300, 10**12, 5e-324, 10**400]
 
 
-@pytest.mark.xfail(not SCENARIO_RANGES, run=False, reason="scenario ranges (attack.tau.beacon=1e308, leader.mean_speed"
-                   "=1e308, duration=1e300, ...) belong to the game rewrite; set SCENARIO_RANGES = True with it")
 @pytest.mark.parametrize("key", SCENARIO_NUMERIC_KEYS + SENSOR_KEYS)
 def test_scenario_extremes_are_refused_or_play_a_finite_episode(tmp_path, key):
     for value in SCENARIO_EXTREMES:

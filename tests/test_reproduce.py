@@ -170,7 +170,7 @@ def test_collision_time_and_the_bias_behind_the_papers_10_m():
     assert 49.0 < t < 51.0 and theory.bias_deviation(0.5, round(t / 0.1), 1.0, 0.1) <= -24.5
     assert theory.collision_time(0.0, 24.5, 1.0, 0.1, 1000) is None
     # a 10 m deviation after 100 s needs a mean bias of ~0.1 m/s, a fifth of the smallest tau
-    b = reproduce.closed_forms(TrainConfig(scenario={"follower": {"law": "gm"}}))["bias_for_10m_in_100s"]
+    b = reproduce.closed_forms(TrainConfig(scenario={"follower": {"law": "gm"}, "reward": {"defender": {"steady_deviation_expected": 0.0}}}))["bias_for_10m_in_100s"]
     assert theory.bias_deviation(b, 1000, 1.0, 0.1) == pytest.approx(-10.0)
     assert b == pytest.approx(10.0 / (100.0 - 0.9 * (1 - 0.9**1000)), rel=1e-12) and math.isclose(b, 0.1009, abs_tol=1e-4)
     # with the spacing feedback (kappa = 0.25) the deviation settles at -lam b / kappa: 10 m takes 2.5 m/s

@@ -69,6 +69,7 @@ def test_env_with_constant_bias_and_no_noise_drifts_at_minus_T_b():
             "opponent": "constant:beacon",
             "duration": 20.0,
             "follower": {"law": "gm"},  # the printed model: no spacing term
+            "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}},
             "defender_prior": "none",
             "defender_temperature": 3.0,
         }
@@ -105,7 +106,7 @@ def test_paper_regret_equals_spacing_regret_with_a_constant_leader():
     """eq. (regret): lambda^2 T^4 delta_paper^2 = (d - o)^2 when the leader's speed is constant, in the
     paper's own model (the spacing term of gm_feedback is not in eq. (deviationprocess))."""
     env = FollowEnv(config={"leader": {"process": "constant"}, "opponent": "random", "duration": 30.0,
-                            "follower": {"law": "gm"}})
+                            "follower": {"law": "gm"}, "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}}})
     env.reset(seed=3)
     rng = np.random.default_rng(1)
     for _ in range(300):

@@ -117,12 +117,8 @@ class FollowEnv(AbstractEnv):
         # the privileged expectations cost a few dot products per step: computed only when a reward weighs them
         rewards = (p.reward.defender, p.reward.attacker)
         self.track_expected_oracle_gap = any(r.oracle_gap_expected for r in rewards)
-        self.track_expected_error = any(r.estimation_error_expected for r in rewards)
-        self.track_steady_regret = any(r.steady_regret_expected or r.steady_deviation_expected for r in rewards)
-        if self.track_steady_regret:
-            if p.follower.law != "gm_feedback":
-                raise ConfigError(f"rewards steady_regret_expected and steady_deviation_expected need follower.law gm_feedback (got {p.follower.law!r}): "
-                                  "without the spacing term a held bias never settles")
+        self.track_steady_deviation = any(r.steady_deviation_expected for r in rewards)
+        if self.track_steady_deviation:  # gm_feedback only (ScenarioConfig checks it)
             self.steady_bias_gain = p.lam / p.follower.spacing_gain
             self.steady_noise_gain = theory.feedback_noise_gain(p.lam, p.follower.spacing_gain, p.dt)
         self.surface = game.sensor_mask(p.attack.surface)
@@ -217,9 +213,7 @@ class FollowEnv(AbstractEnv):
         self.crashed = False
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
         for key, tracked in (("oracle_gap_expected", self.track_expected_oracle_gap),
-                             ("estimation_error_expected", self.track_expected_error),
-                             ("steady_regret_expected", self.track_steady_regret),
-                             ("steady_deviation_expected", self.track_steady_regret)):
+                             ("steady_deviation_expected", self.track_steady_deviation)):
             if tracked:
                 self._costs[key] = 0.0
         self._history = {r: np.zeros((self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
@@ -399,25 +393,14 @@ class FollowEnv(AbstractEnv):
         filtered = defence.estimate is not None
         weights = self.policy_weights
         if self.track_expected_oracle_gap:
-            # with every sensor attacked the oracle has no clean sensor left; reward.all_attacked_reference
-            # says whether the gap is then to the oracle's inverse-variance fusion or to the true speed
-            to_truth = self.params.reward.all_attacked_reference == "true_speed" and bool(np.all(self.injection != 0.0))
             oracle = game.oracle_weights(self.precision, self.injection)
-            if filtered:
-                gap = error**2 if to_truth else (error + self.measured_leader_speed - float(game.fuse(oracle, self.readings))) ** 2
-            elif to_truth:
-                gap = game.expected_estimation_error(weights, self.injection, self.variance)
-            else:
-                gap = game.expected_oracle_gap(weights, oracle, self.injection, self.variance)
+            gap = ((error + self.measured_leader_speed - float(game.fuse(oracle, self.readings))) ** 2 if filtered
+                   else game.expected_oracle_gap(weights, oracle, self.injection, self.variance))
             self._costs["oracle_gap_expected"] = float(gap)
-        if self.track_expected_error:
-            self._costs["estimation_error_expected"] = (
-                float(error**2) if filtered else game.expected_estimation_error(weights, self.injection, self.variance))
-        if self.track_steady_regret:
+        if self.track_steady_deviation:
             steady = (float((self.steady_bias_gain * error) ** 2) if filtered
                       else game.expected_steady_regret(weights, self.injection, self.variance,
                                                        self.steady_bias_gain, self.steady_noise_gain))
-            self._costs["steady_regret_expected"] = steady
             self._costs["steady_deviation_expected"] = float(np.sqrt(steady))
 
     def _next_follower_speed(self, estimate: float) -> float:
