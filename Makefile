@@ -2,8 +2,11 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# torch is pinned here, not in pyproject: 2.13.0 is the CPU wheel; an unpinned torch pulls a CUDA build.
+# torch is pinned here, not in pyproject: an unpinned torch pulls a CUDA build of several GB. Where the
+# package index serves the CUDA build of 2.13.0 too (the public PyPI does on x86_64 Linux), take the CPU
+# build from PyTorch's own index: make train TORCH_INDEX=https://download.pytorch.org/whl/cpu
 TORCH_PIN := torch==2.13.0
+TORCH_INDEX ?=
 STAMP := $(VENV)/.installed
 
 .PHONY: install train test test-all clean
@@ -13,7 +16,7 @@ $(BIN)/python:
 	$(BIN)/pip install --quiet --upgrade pip
 
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet $(TORCH_PIN)
+	$(BIN)/pip install --quiet $(TORCH_PIN) $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install --quiet -e '.[test,ray]'
 	touch $(STAMP)
 
