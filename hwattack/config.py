@@ -82,8 +82,9 @@ class FollowerConfig(_Strict):
     # (Section V, after Fig. "att2all"); idm is highway-env's IDM driving on the true gap with the fused
     # estimate as the leader speed it perceives, its desired gap set from o(v).
     law: Literal["gm", "gm_feedback", "idm"] = "gm_feedback"
-    # kappa [1/s^2] of gm_feedback: lambda^2 / 4 = 0.25 is the critically damped gain for lambda = 1
-    spacing_gain: float = Field(0.25, gt=0, le=1e4, allow_inf_nan=False)
+    # kappa [1/s^2] of gm_feedback: lambda^2 / 4 = 0.25 is the critically damped gain for lambda = 1;
+    # below 0.01 a bias leaves lambda / kappa > 100 times itself in the spacing (use law gm for none)
+    spacing_gain: float = Field(0.25, ge=0.01, le=1e4, allow_inf_nan=False)
     idm_target_speed: float = Field(50.0, gt=0, le=200, allow_inf_nan=False)  # v0 of idm [m/s]
 
     @property

@@ -52,7 +52,7 @@ SENSOR_COLORS: dict[str, tuple[int, int, int]] = {
 }
 ESTIMATE_COLOR = (23, 190, 207)  # cyan: the follower's estimate of the leader's speed
 OPTIMAL_COLOR = (127, 127, 127)  # grey: the optimal safe spacing / the target position
-BELIEVED_COLOR = (*LEADER_COLOR, 140)  # the leader's colour, translucent: where the follower thinks it is
+BELIEVED_COLOR = (188, 189, 34, 200)  # olive, apart from the leader's orange: where the follower thinks the leader is
 DEVIATION_COLOR = (0, 0, 0)
 REGRET_COLOR = (227, 119, 194)
 CAR_LENGTH = 5.0  # [m] highway_env.vehicle.kinematics.Vehicle.LENGTH
@@ -466,7 +466,7 @@ One tab per episode; each episode has its own `step` and `sim_time` clock starti
 * `episode_i/road`: the road in metres in the follower's frame: its front bumper at x = 0.
   `leader` (orange) sits at the true spacing; `target` (grey ghost follower) is where the follower's
   front would hold the optimal safe spacing o(v) = {scenario.spacing.standstill:g} m + {scenario.spacing.headway:g} s * v
-  behind the leader; `believed_leader` (translucent orange) is where the follower believes the leader
+  behind the leader; `believed_leader` (olive) is where the follower believes the leader
   is: the spacing dead-reckoned from the reset with its *estimated* leader speed,
   d_b(n+1) = d_b(n) + T (v_est(n) - v_follower(n+1)). Under a biased estimate the believed leader stays
   put while the real one closes in.
@@ -573,7 +573,7 @@ def write_png_summary(path_png: str | Path, trace: EpisodeTrace, title: str | No
         for ax in axes:
             ax.axvline(trace.collision_step * trace.dt, color="red", lw=1.0)
     for ax in axes:
-        ax.legend(loc="upper right", fontsize=7, ncol=5)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7, frameon=False)  # beside the data, never on it
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(

@@ -85,7 +85,7 @@ def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():
     assert cfg.defender.history == 66 and cfg.attacker.history == 66
     env = make_role_env(cfg, "defender", 1, 0)
     assert env.action_space == spaces.Discrete(35)
-    assert env.observation_space.shape == (66 * 5 + 4 + 4,)  # history, residuals, averaged residuals
+    assert env.observation_space.shape == (66 * 5 + 3 * 4,)  # history; residuals, fast and slow averages
     env.close()
     assert make_role_env(cfg, "attacker", 1, 0).action_space == spaces.Discrete(81)
     with pytest.raises(ConfigError, match="action_grid applies to the discrete algorithms"):
