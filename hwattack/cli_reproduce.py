@@ -17,20 +17,23 @@ def reproduce(
     out_dir: Optional[Path] = typer.Option(
         None, "--out", help="Folder for every artefact; new or empty (default: a new runs/reproduce_N)."
     ),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Training seed of both experiments; drawn and printed when not given."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Training seed of every experiment of every pass; drawn and printed when not given."),
     episodes: int = typer.Option(10, "--episodes", min=1, help="Seeded episodes per (defender, attacker) cell."),
     timesteps: Optional[int] = typer.Option(
         None, "--timesteps", "-n", min=1, help="Env steps of EACH experiment's training, the schedule scaled to it (default: the scenarios' own schedule)."
     ),
-    set_: list[str] = typer.Option([], "--set", help="Override a dotted key in both experiments' configs, e.g. scenario.duration=20 (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a dotted key in every experiment's config, in every pass, e.g. scenario.duration=20 (repeatable)."),
     algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm (default: the scenario's, recurrent_ppo)."),
+    law: str = typer.Option("both", "--law", help="Follower law of the pass(es): gm (the paper's printed model), gm_feedback (its suggested fix, the default scenarios'), or both."),
 ) -> None:
     """The paper's three experiments: attack on the beacon only (Fig. att2beacon), on all sensors
-    (Fig. att2all), and the learned defender against the Kalman baseline (Fig. comp).
+    (Fig. att2all), and the learned defender against the Kalman baseline (Fig. comp), once per
+    follower law (--law): gm, the paper's printed model, and gm_feedback, the fix it suggests.
 
-    Writes into --out: att2beacon/ and att2all/ (run folders, as `hwattack train` writes them),
-    att2beacon.png, att2all.png, comp.png, att2beacon.rrd, att2all.rrd, results.json (every number,
-    deterministic for a seed) and timings.json.
+    Writes into --out, per law: LAW/att2beacon/ and LAW/att2all/ (run folders, as `hwattack train`
+    writes them), LAW/att2beacon.png, LAW/att2all.png, LAW/comp.png, LAW/att2beacon.rrd,
+    LAW/att2all.rrd; and for all passes results.json (every number, deterministic for a seed, with
+    the paper's "close to 10 m" beside each law) and timings.json.
     """
     from hwattack import cli, runs
     from hwattack import reproduce as rp
@@ -38,7 +41,8 @@ def reproduce(
     from hwattack.interrupt import Interrupted, StopFlag
 
     try:
-        configs = rp.resolve_configs(set_, algo, timesteps)
+        laws = rp.parse_laws(law)
+        configs = rp.resolve_configs(set_, algo, timesteps, laws)
     except ConfigError as e:
         cli.fail(str(e))
     if out_dir is None:
@@ -50,18 +54,19 @@ def reproduce(
     if seed is None:
         seed = int(time.time_ns() % (2**31 - 1))
         cli.console.print(f"drew seed [bold]{seed}[/] (repeat with --seed {seed})")
-    args = rp.Args(out=out_dir, seed=seed, episodes=episodes, timesteps=timesteps, overrides=list(set_), algo=algo)
+    args = rp.Args(out=out_dir, seed=seed, episodes=episodes, timesteps=timesteps, overrides=list(set_), algo=algo, laws=laws)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs.atomic_write_text(out_dir / "command.txt", runs.command_line() + "\n")
     cli.console.print(f"reproducing into [bold]{out_dir}[/]  seed [bold]{seed}[/]  (warning: {cli.PICKLE_WARNING})")
-    for name, cfg in configs.items():
-        s = cfg.schedule
-        cli.console.print(
-            f"{name} ({rp.EXPERIMENTS[name]}): defender {cfg.defender.algo}, attacker {cfg.attacker.algo}; warm-up "
-            f"{s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender {s.defender_steps} steps; "
-            f"{episodes} episode(s) of {cfg.scenario.duration:g} s per cell",
-            highlight=False,
-        )
+    for law_name, law_configs in configs.items():
+        for name, cfg in law_configs.items():
+            s = cfg.schedule
+            cli.console.print(
+                f"{law_name}/{name} ({rp.EXPERIMENTS[name]}): defender {cfg.defender.algo}, attacker {cfg.attacker.algo}; warm-up "
+                f"{s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender {s.defender_steps} steps; "
+                f"{episodes} episode(s) of {cfg.scenario.duration:g} s per cell",
+                highlight=False,
+            )
 
     started = time.perf_counter()
     with StopFlag() as stop:
@@ -86,9 +91,11 @@ def reproduce(
                 )
                 results = rp.run(args, configs, hooks)
         except Interrupted as e:
-            for name in configs:
-                if runs.read_status(out_dir / name).get("state") == "running":
-                    runs.write_status(out_dir / name, "interrupted", stopped_during=e.where, signal=e.signal_name)
+            for law_name, law_configs in configs.items():
+                for name in law_configs:
+                    run = out_dir / law_name / name
+                    if runs.read_status(run).get("state") == "running":
+                        runs.write_status(run, "interrupted", stopped_during=e.where, signal=e.signal_name)
             cli.console.print(
                 f"[bold yellow]{e.signal_name}[/] during {e.where}: stopped; {out_dir} holds what was finished. "
                 "reproduce does not resume: run it again into a new folder.",
@@ -97,15 +104,19 @@ def reproduce(
             raise typer.Exit(code=130 if e.signal_name == "SIGINT" else 143)
         except (ConfigError, ValueError, OSError) as e:
             cli.fail(str(e))
-    cli.out.print(_table(rp.headline(results), results))
+    rows = rp.headline(results)
+    for law_name in results["laws"]:  # one table per law: eleven columns fit no wider terminal
+        cli.out.print(_table([r for r in rows if r["law"] == law_name], results, law_name))
+    cli.out.print(_claim_table(results["claim_10m"]))
     cli.console.print(f"done in {time.perf_counter() - started:.0f} s; results in [bold]{out_dir / 'results.json'}[/]")
 
 
-def _table(rows: list[dict], results: dict):
+def _table(rows: list[dict], results: dict, law: str):
     from rich.table import Table
 
     seeds = results["episode_seeds"]
-    table = Table(title=f"{results['episodes']} episode(s) per cell, seeds {seeds[0]}..{seeds[1]}; training seed {results['seed']}")
+    table = Table(title=f"follower law {law}: {results['episodes']} episode(s) per cell, seeds {seeds[0]}..{seeds[1]}; "
+                        f"training seed {results['seed']}")
     columns = [("experiment", "experiment"), ("attacker", "attacker"), ("defender", "defender"),
                ("mean_abs_deviation", "mean |dev| m"), ("final_deviation", "final dev m"),
                ("mean_regret", "regret m^2"), ("beacon_weight_first_10s", "w_beacon 0-10 s"),
@@ -119,6 +130,25 @@ def _table(rows: list[dict], results: dict):
             table.add_section()
         previous = (r["experiment"], r["attacker"])
         table.add_row(*(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k, _ in columns))
+    return table
+
+
+def _claim_table(claim: dict):
+    """The paper's "close to 10 m" under the all-sensor attack beside each law: final deviation [m]."""
+    from rich.table import Table
+
+    table = Table(title=f"att2all: the paper's deviation \"close to {claim['paper_deviation_m']:g} m\" after 100 s, per law (final deviation m, collisions)")
+    table.add_column("law")
+    table.add_column("s", justify="right")
+    table.add_column("closed form w_iv^T tau", justify="right")
+    first = claim["rows"][0]["measured"]
+    for m in first:
+        table.add_column(f"{m['defender']} vs {m['attacker']}", justify="right")
+    for r in claim["rows"]:
+        cf = r["closed_form_inverse_variance"]
+        closed = f"{cf['deviation_at_end']:.3g}" + (f" (coll. {cf['collision_time']:g} s)" if cf["collision_time"] is not None else "")
+        measured = [f"{m['final_deviation']:.3g} ({m['collisions']}/{m['episodes']})" for m in r["measured"]]
+        table.add_row(r["law"], f"{r['seconds']:g}", closed, *measured)
     return table
 
 

@@ -6,17 +6,22 @@
    paper's Kalman baseline (static inverse-variance weights from the known noise, and a Kalman
    filter), on the same seeded episodes and against the same attackers.
 
+All three run once per follower law of :data:`LAWS`: ``gm``, the paper's printed eq. (GMdisc) (its
+figures as printed), and ``gm_feedback``, the spacing feedback the paper suggests after Fig.
+"att2all" (the project's default). Each law's pass writes under its own subfolder of the output.
+
 Each experiment trains with :func:`hwattack.training.train` into its own run folder, then plays
 seeded episodes of every defender in :data:`DEFENDERS` against every attacker in
 :data:`ATTACKERS`, with :func:`hwattack.evaluation.run_episode` and an observer that keeps the
 per-step series. Every number in ``results.json`` is computed from those series; the closed forms of
-:mod:`hwattack.theory` sit next to them. :func:`run` is the whole procedure, top to bottom;
-``docs/paper-reproduction.md`` reports a full run.
+:mod:`hwattack.theory`, for the pass's own law, sit next to them. :func:`run` is the whole
+procedure, top to bottom; ``docs/paper-reproduction.md`` reports a run.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import math
 import time
 import warnings
@@ -39,12 +44,34 @@ DEFENDERS = ("learned", "inverse_variance", "kalman")
 ATTACKERS = ("learned", "constant", "none")
 WINDOW = 10.0  # [s] "first" and "last" windows of an episode (the paper's claims are about trends)
 
+#: The follower laws of the two passes, in the order they run (``scenario.follower.law``).
+LAWS = ("gm", "gm_feedback")
+#: ``--set`` items each law's pass applies before the user's own (so a user's --set still wins, in both
+#: passes). Recorded in results.json and in each run folder's run.json. The gm pass pins the defender's
+#: training reward to the expected oracle gap: ``steady_regret_expected`` (the held-bias regret under
+#: the spacing feedback) is defined only under gm_feedback, and the env refuses it under gm.
+LAW_OVERRIDES: dict[str, list[str]] = {
+    "gm": [
+        "scenario.follower.law=gm",
+        "scenario.reward.defender.oracle_gap_expected=1.0",
+        "scenario.reward.defender.steady_regret_expected=0.0",
+    ],
+    "gm_feedback": ["scenario.follower.law=gm_feedback"],
+}
+LAW_NAMES = {
+    "gm": "the paper's printed eq. (GMdisc), no spacing term",
+    "gm_feedback": "eq. (GMdisc) with the spacing feedback kappa delta the paper suggests",
+}
+#: The paper's claim about Fig. "att2all" that both laws are set beside (Section V).
+CLAIM_10M = "when the attacker can attack all of the sensor values ... the spacing deviation reaches a value close to 10 meter"
+
 #: The paper's parameters (Section V; T = 0.1 s as docs/theory.md explains).
 PAPER = {
     "lam": 1.0,
     "dt": 0.1,
     "history_eps": 1e-3,
     "duration": 100.0,
+    "law": "gm",  # eq. (GMdisc) as printed; gm_feedback is the fix the paper suggests but does not run
     "tau": {"camera": 0.5, "radar": 1.0, "beacon": 1.0, "roadside": 1.5},
     "noise_order": ["roadside", "radar", "camera", "beacon"],  # descending noise power
 }
@@ -63,34 +90,62 @@ class Args:
     timesteps: int | None = None
     """Env steps of each experiment's schedule (scaled as ``hwattack train --timesteps``); None: as configured."""
     overrides: list[str] = field(default_factory=list)
-    """``--set key=value`` items, applied to both experiments' configs."""
+    """``--set key=value`` items, applied to every experiment's config in every pass."""
     algo: str | None = None
     """Defender algorithm; None: the scenario's."""
+    laws: tuple[str, ...] = LAWS
+    """The follower laws to run a pass for, in :data:`LAWS` order."""
 
 
 # ---------------------------------------------------------------------------------------------
 # configuration
 
 
-def resolve_configs(overrides: list[str], algo: str | None, timesteps: int | None) -> dict[str, TrainConfig]:
-    """Both experiments' training configs; raises :class:`ConfigError` before anything is written."""
+def parse_laws(value: str) -> tuple[str, ...]:
+    """``--law`` as the laws to run: one of :data:`LAWS`, or ``both``."""
+    if value == "both":
+        return LAWS
+    if value in LAWS:
+        return (value,)
+    raise ConfigError(f"--law {value!r}: choose one of {', '.join(LAWS)}, both")
+
+
+def pass_overrides(law: str, overrides: list[str]) -> list[str]:
+    """The ``--set`` items of ``law``'s pass: the law's own (:data:`LAW_OVERRIDES`), then the user's."""
+    return [*LAW_OVERRIDES[law], *overrides]
+
+
+def resolve_configs(overrides: list[str], algo: str | None, timesteps: int | None,
+                    laws: tuple[str, ...] = LAWS) -> dict[str, dict[str, TrainConfig]]:
+    """Every pass's experiment configs, ``{law: {experiment: config}}``; raises :class:`ConfigError`
+    (naming ``law/experiment``) before anything is written."""
     from hwattack.training import scale_schedule  # the one scaling rule, shared with `hwattack train`
     from hwattack.training import check_constructible
 
     extra = {"defender": {"algo": algo}} if algo else None
-    configs = {}
-    for name, scenario in EXPERIMENTS.items():
-        cfg = resolve_train_config(scenario, None, overrides, extra)
-        if timesteps is not None:
-            cfg = scale_schedule(cfg, timesteps)
-        s = cfg.schedule
-        if s.rounds < 1 or s.attacker_steps < 1:
-            raise ConfigError(
-                f"{name}: the experiments play the learned attacker, so the schedule must train one: "
-                f"schedule.rounds = {s.rounds} and schedule.attacker_steps = {s.attacker_steps} must both be >= 1"
-            )
-        check_constructible(cfg)
-        configs[name] = cfg
+    configs: dict[str, dict[str, TrainConfig]] = {}
+    for law in laws:
+        configs[law] = {}
+        for name, scenario in EXPERIMENTS.items():
+            try:
+                cfg = resolve_train_config(scenario, None, pass_overrides(law, overrides), extra)
+                if timesteps is not None:
+                    cfg = scale_schedule(cfg, timesteps)
+                if cfg.scenario.follower.law != law:  # the user's --set came after the pass's own
+                    raise ConfigError(
+                        f"--set makes scenario.follower.law {cfg.scenario.follower.law!r} in the {law} pass; "
+                        f"reproduce picks the law with --law ({', '.join(LAWS)}, both)"
+                    )
+                s = cfg.schedule
+                if s.rounds < 1 or s.attacker_steps < 1:
+                    raise ConfigError(
+                        "the experiments play the learned attacker, so the schedule must train one: "
+                        f"schedule.rounds = {s.rounds} and schedule.attacker_steps = {s.attacker_steps} must both be >= 1"
+                    )
+                check_constructible(cfg)
+            except ConfigError as e:
+                raise ConfigError(f"{law}/{name}: {e}") from None
+            configs[law][name] = cfg
     return configs
 
 
@@ -101,6 +156,10 @@ def differences_from_paper(cfg: TrainConfig) -> list[str]:
     for key in ("lam", "dt", "history_eps", "duration"):
         if getattr(sc, key) != PAPER[key]:
             out.append(f"scenario.{key} = {getattr(sc, key):g} (paper: {PAPER[key]:g})")
+    f = sc.follower
+    if f.law != PAPER["law"]:
+        gain = f", spacing_gain = {f.spacing_gain:g}" if f.law == "gm_feedback" else ""
+        out.append(f"scenario.follower.law = {f.law}{gain} (paper: {PAPER['law']}, eq. (GMdisc))")
     if sc.attack.tau != PAPER["tau"]:
         out.append(f"scenario.attack.tau = {sc.attack.tau} (paper: {PAPER['tau']})")
     noise = sc.sensors.noise_std
@@ -131,27 +190,29 @@ def closed_forms(cfg: TrainConfig) -> dict:
     b_min = float(full.min())
     paper_d = 10.0  # [m] the deviation the paper reports for att2all after 100 s
     paper_n = int(round(PAPER["duration"] / dt))
+
+    def held(b: float) -> dict:
+        return {
+            "bias": b,
+            # once settled: gm drifts by -T b per step for ever; gm_feedback stops at -lam b / kappa
+            "drift_per_step": 0.0 if kappa else theory.steady_state_drift_per_step(b, dt),
+            "deviation_at_end": theory.bias_deviation(b, steps, lam, dt, kappa),
+            "collision_time": theory.collision_time(b, optimal, lam, dt, steps, kappa),
+            "settles_at": float(theory.feedback_steady_deviation(b, lam, kappa)) if kappa else None,
+        }
+
     return {
+        "law": sc.follower.law,
+        "kappa": kappa,
+        "duration": sc.duration,  # the horizon of every deviation_at_end [s]
+        "steps": steps,
         "n_hat": theory.history_length(lam, dt, sc.history_eps),
         "n_hat_seconds": theory.history_length(lam, dt, sc.history_eps) * dt,
         "optimal_spacing_at_nu": optimal,
         "proposition1_initial_spacing": theory.initial_spacing(optimal, nu, lam, dt, sc.history_eps),
         "spacing_gain_from_rest": theory.spacing_gain_from_rest(nu, lam, dt),
         "inverse_variance_weights": dict(zip(game.SENSORS, w_iv.tolist())),
-        "full_bias": {
-            "inverse_variance": {
-                "bias": b_iv,
-                "drift_per_step": theory.steady_state_drift_per_step(b_iv, dt),
-                "deviation_at_end": theory.bias_deviation(b_iv, steps, lam, dt, kappa),
-                "collision_time": theory.collision_time(b_iv, optimal, lam, dt, steps, kappa),
-            },
-            "best_weights": {
-                "bias": b_min,
-                "drift_per_step": theory.steady_state_drift_per_step(b_min, dt),
-                "deviation_at_end": theory.bias_deviation(b_min, steps, lam, dt, kappa),
-                "collision_time": theory.collision_time(b_min, optimal, lam, dt, steps, kappa),
-            },
-        },
+        "full_bias": {"inverse_variance": held(b_iv), "best_weights": held(b_min)},
         # The mean bias that yields the paper's ~10 m in 100 s: delta(N) is linear in b.
         "bias_for_10m_in_100s": paper_d / -theory.bias_deviation(1.0, paper_n, lam, dt, kappa),
     }
@@ -371,7 +432,8 @@ def plot_comparison(path: Path, by_experiment: dict[str, list[Episode]], configs
     """Fig. "comp": the mean deviation over time of each defender (line) and its range across
     episodes (band: min to max), one row per experiment, one column per attacker. Collided episodes
     drop out of the mean after their collision; the legend counts them. The dashed line is the
-    closed form of the inverse-variance weights under the full bias (:func:`hwattack.theory.bias_deviation`)."""
+    closed form of the inverse-variance weights under the full bias (:func:`hwattack.theory.bias_deviation`
+    with the kappa of the configs' follower law)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -403,7 +465,7 @@ def plot_comparison(path: Path, by_experiment: dict[str, list[Episode]], configs
                 optimal = closed[name]["optimal_spacing_at_nu"]
                 keep = curve >= -optimal  # up to the closed-form collision
                 ax.plot(n[keep] * sc.dt, curve[keep], color="tab:blue", ls="--", lw=0.8,
-                        label=f"closed form, bias w_iv^T tau = {cf['bias']:.3g} m/s")
+                        label=f"closed form ({sc.follower.law}), bias w_iv^T tau = {cf['bias']:.3g} m/s")
             ax.axhline(0.0, color="0.7", lw=0.6)
             ax.set_title(f"{name}: {'learned attacker' if attacker == 'learned' else 'full bias +tau on ' + '+'.join(sc.attack.surface)}", fontsize=9)
             ax.set_ylabel("deviation d - o [m]")
@@ -431,17 +493,21 @@ class Hooks:
     stop: object = None  # a hwattack.interrupt.StopFlag, polled at every env step of training
 
 
-def train_experiment(name: str, cfg: TrainConfig, run: Path, seed: int, hooks: Hooks):
+def train_experiment(label: str, cfg: TrainConfig, run: Path, seed: int, hooks: Hooks, record: dict | None = None):
     """Train one experiment into ``run``: the bundle and artefacts of a ``hwattack train`` run folder
     (config.yaml, command.txt, run.json, status.json, defender.zip, attacker.zip, metrics.json,
-    timings.json), so that ``hwattack evaluate`` and ``hwattack record`` accept it."""
+    timings.json), so that ``hwattack evaluate`` and ``hwattack record`` accept it. ``record`` goes
+    into run.json as its ``reproduce`` entry (the pass's law and overrides)."""
     from hwattack.training import train
 
     run.mkdir(parents=True)
     cfg = cfg.model_copy(update={"seed": seed})
     runs.write_bundle(run, cfg.model_dump(mode="json"), seed)
+    if record is not None:  # runs.write_bundle has no slot of its own for it
+        bundle = json.loads((run / "run.json").read_text())
+        runs.atomic_write_json(run / "run.json", {**bundle, "reproduce": record})
     runs.write_status(run, "running")
-    description = f"{name}: training"
+    description = f"{label}: training"
     advance = hooks.task(description, max(1, cfg.schedule.total_steps))
     started = time.perf_counter()
     result = train(cfg, run, seed, advance=advance, log=hooks.log,
@@ -461,16 +527,14 @@ def train_experiment(name: str, cfg: TrainConfig, run: Path, seed: int, hooks: H
     return result, metrics, seconds
 
 
-def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None) -> dict:
-    """All three experiments into ``args.out``; returns what results.json holds.
+def run(args: Args, configs: dict[str, dict[str, TrainConfig]], hooks: Hooks | None = None) -> dict:
+    """Every pass (``configs``: ``{law: {experiment: config}}``, from :func:`resolve_configs`) into
+    ``args.out/<law>/``; returns what results.json holds.
 
-    Deterministic for a seed: results.json and traces.npz carry no wall-clock figure and no path
-    outside ``args.out`` (times go to timings.json).
+    Both passes train from the same seed and play the same episode seeds, so they differ only by the
+    law (and its overrides). Deterministic for a seed: results.json and traces.npz carry no
+    wall-clock figure and no path outside ``args.out`` (times go to timings.json).
     """
-    from hwattack import recording
-    from hwattack.players import ModelPlayer, make_player
-    from hwattack.training import learned_player
-
     hooks = hooks or Hooks()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -483,17 +547,49 @@ def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None)
         "attackers": list(ATTACKERS),
         "window_seconds": WINDOW,
         "regret": "mean_regret is the env's regret (d - o)^2 [m^2]; mean_regret_paper is lambda^2 T^4 delta_paper^2 (eq. (regret))",
+        "overrides": list(args.overrides),
+        "laws": {},
+    }
+    timings: dict = {}
+    for law, law_configs in configs.items():
+        results["laws"][law], timings[law] = run_law(law, args, law_configs, hooks)
+        first = next(iter(law_configs.values())).evaluation.seed
+        results["episode_seeds"] = [first, first + args.episodes - 1]  # every pass plays the same seeds
+    results["claim_10m"] = claim_10m(results)
+    runs.atomic_write_json(out / "results.json", results)
+    runs.atomic_write_json(out / "timings.json", timings)
+    return results
+
+
+def run_law(law: str, args: Args, configs: dict[str, TrainConfig], hooks: Hooks) -> tuple[dict, dict]:
+    """One pass: the three experiments under follower law ``law``, into ``args.out/law/``; returns
+    its section of results.json and its timings."""
+    from hwattack import recording
+    from hwattack.players import ModelPlayer, make_player
+    from hwattack.training import learned_player
+
+    out = Path(args.out) / law
+    overrides = pass_overrides(law, args.overrides)
+    first_cfg = next(iter(configs.values()))  # the experiments share the law and the episode seeds
+    section: dict = {
+        "law": law,
+        "description": LAW_NAMES[law],
+        "kappa": first_cfg.scenario.follower.feedback_gain,
+        "folder": law,
+        "law_overrides": list(LAW_OVERRIDES[law]),
         "experiments": {},
     }
     timings: dict = {}
     by_experiment: dict[str, list[Episode]] = {}
     closed: dict[str, dict] = {}
     for name, cfg in configs.items():
-        sc = cfg.scenario
+        sc, label = cfg.scenario, f"{law}/{name}"
         differs = differences_from_paper(cfg)
         if differs:
-            hooks.log(f"{name}: not the paper's parameters: {'; '.join(differs)}")
-        result, metrics, train_seconds = train_experiment(name, cfg, out / name, args.seed, hooks)
+            hooks.log(f"{label}: not the paper's parameters: {'; '.join(differs)}")
+        record = {"experiment": name, "scenario": EXPERIMENTS[name], "law": law, "overrides": overrides,
+                  "algo": args.algo, "timesteps": args.timesteps}
+        result, metrics, train_seconds = train_experiment(label, cfg, out / name, args.seed, hooks, record)
 
         defender_model, attacker_model = result.defender, result.attacker
         defenders = {"learned": lambda m=defender_model: ModelPlayer(m, "defender", name="learned")}
@@ -501,29 +597,29 @@ def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None)
         attackers = {"learned": learned_player(cfg, attacker_model, "attacker")}
         attackers.update({a: (lambda a=a: make_player(a, "attacker")) for a in ATTACKERS if a != "learned"})
         started = time.perf_counter()
-        advance = hooks.task(f"{name}: episodes", len(defenders) * len(attackers) * args.episodes)
+        advance = hooks.task(f"{label}: episodes", len(defenders) * len(attackers) * args.episodes)
         episodes = play(cfg, defenders, attackers, args.episodes, advance)
         by_experiment[name] = episodes
         closed[name] = closed_forms(cfg)
-        results["episode_seeds"] = [cfg.evaluation.seed, cfg.evaluation.seed + args.episodes - 1]
 
         first = next(e for e in episodes if e.defender == "learned" and e.attacker == "learned")
         plot_attack_figure(out / f"{name}.png", first, cfg, _figure_title(name, cfg, first.seed, args.seed, metrics["total_steps"]))
         # The same episode again, through the recorder (it plays run_episode itself).
         rec = recording.record_episodes(
             out / f"{name}.rrd", sc, defenders["learned"], attackers["learned"], episodes=1, seed=first.seed,
-            frame_every=cfg.recording.frame_every, round_label=name,
+            frame_every=cfg.recording.frame_every, round_label=label,
         )
         _save_traces(out / name / "traces.npz", episodes)
         timings[name] = {"train_seconds": round(train_seconds, 2), "episodes_seconds": round(time.perf_counter() - started, 2)}
-        results["experiments"][name] = {
+        section["experiments"][name] = {
+            "law": law,
             "scenario": EXPERIMENTS[name],
             "surface": list(sc.attack.surface),
             "differences_from_paper": differs,
-            "run_folder": name,
-            "figure": f"{name}.png",
+            "run_folder": f"{law}/{name}",
+            "figure": f"{law}/{name}.png",
             "recording": {
-                "file": f"{name}.rrd",
+                "file": f"{law}/{name}.rrd",
                 "seed": first.seed,
                 "mean_abs_deviation": rec.results[0].mean_abs_deviation,
                 "final_abs_deviation": rec.results[0].final_abs_deviation,
@@ -534,39 +630,67 @@ def run(args: Args, configs: dict[str, TrainConfig], hooks: Hooks | None = None)
             "cells": summarize(episodes),
             "episodes": [{"defender": e.defender, "attacker": e.attacker, "seed": e.seed, **e.numbers} for e in episodes],
         }
-        hooks.log(f"{name}: wrote {name}.png, {name}.rrd and the run folder {name}/")
+        hooks.log(f"{label}: wrote {label}.png, {label}.rrd and the run folder {label}/")
 
-    plot_comparison(out / "comp.png", by_experiment, configs, closed, _comparison_title(results))
-    results["comparison"] = {"figure": "comp.png", "rows": comparison_rows(results)}
-    runs.atomic_write_json(out / "results.json", results)
-    runs.atomic_write_json(out / "timings.json", timings)
-    return results
+    plot_comparison(out / "comp.png", by_experiment, configs, closed,
+                    _comparison_title(first_cfg, args.episodes, args.seed))
+    section["comparison"] = {"figure": f"{law}/comp.png", "rows": comparison_rows(section)}
+    return section, timings
+
+
+def claim_10m(results: dict) -> dict:
+    """The paper's "close to 10 meter" (Fig. "att2all") beside every pass: the closed form of static
+    inverse-variance weights under the full bias, w_iv^T tau, held for the episode
+    (:func:`hwattack.theory.bias_deviation` with the pass's kappa), and the measured final deviation
+    of the learned defender and of those weights, against the learned attacker and the full bias."""
+    rows = []
+    for law, section in results["laws"].items():
+        exp = section["experiments"]["att2all"]
+        cf = exp["closed_forms"]
+        cells = {(c["defender"], c["attacker"]): c for c in exp["cells"]}
+        rows.append({
+            "law": law,
+            "kappa": cf["kappa"],
+            "seconds": cf["duration"],  # the episode's length: the paper's claim is after 100 s
+            "closed_form_inverse_variance": cf["full_bias"]["inverse_variance"],
+            "bias_for_10m_in_100s": cf["bias_for_10m_in_100s"],
+            "measured": [
+                {"defender": d, "attacker": a,
+                 **{k: cells[(d, a)][k] for k in ("final_deviation", "final_abs_deviation", "collisions", "episodes")}}
+                for a in ("learned", "constant") for d in ("learned", "inverse_variance")
+            ],
+        })
+    return {"paper": CLAIM_10M, "paper_deviation_m": 10.0, "experiment": "att2all", "rows": rows}
+
+
+def _law_label(cfg: TrainConfig) -> str:
+    f = cfg.scenario.follower
+    return f"follower law {f.law}" + (f" (kappa = {f.spacing_gain:g} 1/s^2)" if f.law == "gm_feedback" else " (printed eq. GMdisc)")
 
 
 def _figure_title(name: str, cfg: TrainConfig, episode_seed: int, seed: int, steps: int) -> str:
     surface = "+".join(cfg.scenario.attack.surface)
     return (
-        f"{name} ({EXPERIMENTS[name]}, attack surface {surface}): learned defender vs learned attacker\n"
+        f"{name} ({EXPERIMENTS[name]}, attack surface {surface}), {_law_label(cfg)}: learned defender vs learned attacker\n"
         f"episode seed {episode_seed}; training seed {seed}, {steps} env steps"
     )
 
 
-def _comparison_title(results: dict) -> str:
-    first, last = results["episode_seeds"]
+def _comparison_title(cfg: TrainConfig, episodes: int, seed: int) -> str:
+    first = cfg.evaluation.seed
     return (
-        f"spacing deviation over time: mean (line) and min..max (band) over {results['episodes']} episode(s), "
-        f"seeds {first}..{last}; training seed {results['seed']}"
+        f"{_law_label(cfg)}: spacing deviation over time: mean (line) and min..max (band) over {episodes} episode(s), "
+        f"seeds {first}..{first + episodes - 1}; training seed {seed}"
     )
 
 
-def load_episodes(out: Path, name: str) -> list[Episode]:
-    """The episodes of experiment ``name`` back from ``out/name/traces.npz`` and results.json."""
-    import json
-
+def load_episodes(out: Path, law: str, name: str) -> list[Episode]:
+    """The episodes of experiment ``name`` of ``law``'s pass back from its traces.npz and results.json."""
     results = json.loads((Path(out) / "results.json").read_text())
-    traces = np.load(Path(out) / name / "traces.npz")
+    exp = results["laws"][law]["experiments"][name]
+    traces = np.load(Path(out) / exp["run_folder"] / "traces.npz")
     episodes = []
-    for numbers in results["experiments"][name]["episodes"]:
+    for numbers in exp["episodes"]:
         key = f"{numbers['attacker']}/{numbers['defender']}/{numbers['seed']}"
         series = {k: traces[f"{key}/{k}"] for k in ("deviation", "regret", "regret_paper", "weights", "attack", "estimation_error")}
         crashed = np.zeros(len(series["deviation"]))
@@ -578,33 +702,34 @@ def load_episodes(out: Path, name: str) -> list[Episode]:
 
 
 def redraw(out: Path) -> list[Path]:
-    """Draw the three figures again from a finished reproduction (traces.npz, results.json and the
-    run folders' config.yaml), without training or playing anything."""
-    import json
-
+    """Draw every pass's three figures again from a finished reproduction (traces.npz, results.json
+    and the run folders' config.yaml), without training or playing anything."""
     from hwattack.config import load_yaml
 
     out = Path(out)
     results = json.loads((out / "results.json").read_text())
-    configs, by_experiment, closed, paths = {}, {}, {}, []
-    for name, exp in results["experiments"].items():
-        cfg = TrainConfig.model_validate(load_yaml(out / name / "config.yaml"))
-        configs[name], closed[name] = cfg, exp["closed_forms"]
-        by_experiment[name] = episodes = load_episodes(out, name)
-        first = next(e for e in episodes if e.defender == "learned" and e.attacker == "learned")
-        title = _figure_title(name, cfg, first.seed, results["seed"], exp["training"]["total_steps"])
-        paths.append(plot_attack_figure(out / exp["figure"], first, cfg, title))
-    paths.append(plot_comparison(out / "comp.png", by_experiment, configs, closed, _comparison_title(results)))
+    paths = []
+    for law, section in results["laws"].items():
+        configs, by_experiment, closed = {}, {}, {}
+        for name, exp in section["experiments"].items():
+            cfg = TrainConfig.model_validate(load_yaml(out / exp["run_folder"] / "config.yaml"))
+            configs[name], closed[name] = cfg, exp["closed_forms"]
+            by_experiment[name] = episodes = load_episodes(out, law, name)
+            first = next(e for e in episodes if e.defender == "learned" and e.attacker == "learned")
+            title = _figure_title(name, cfg, first.seed, results["seed"], exp["training"]["total_steps"])
+            paths.append(plot_attack_figure(out / exp["figure"], first, cfg, title))
+        title = _comparison_title(cfg, results["episodes"], results["seed"])
+        paths.append(plot_comparison(out / section["comparison"]["figure"], by_experiment, configs, closed, title))
     return paths
 
 
-def comparison_rows(results: dict) -> list[dict]:
-    """Experiment 3 in numbers: per experiment and attacker, each defender's deviation figures."""
+def comparison_rows(section: dict) -> list[dict]:
+    """Experiment 3 of one pass in numbers: per experiment and attacker, each defender's deviation figures."""
     rows = []
-    for name, exp in results["experiments"].items():
+    for name, exp in section["experiments"].items():
         for attacker in ("learned", "constant"):
             cells = {c["defender"]: c for c in exp["cells"] if c["attacker"] == attacker}
-            row = {"experiment": name, "attacker": attacker}
+            row = {"law": section["law"], "experiment": name, "attacker": attacker}
             for d in DEFENDERS:
                 c = cells[d]
                 row[d] = {k: c[k] for k in ("mean_abs_deviation", "final_abs_deviation", "drift_rate_last_10s", "collisions")}
@@ -629,13 +754,14 @@ def _save_traces(path: Path, episodes: list[Episode]) -> None:
 
 
 def headline(results: dict) -> list[dict]:
-    """The numbers the CLI prints: per experiment, attacker and defender."""
+    """The numbers the CLI prints: per law, experiment, attacker and defender."""
     rows = []
-    for name, exp in results["experiments"].items():
-        for c in exp["cells"]:
-            rows.append({"experiment": name, **{k: c[k] for k in (
-                "attacker", "defender", "episodes", "mean_abs_deviation", "final_deviation", "mean_regret",
-                "beacon_weight_first_10s", "beacon_weight_last_10s", "mean_bias", "collisions")}})
+    for law, section in results["laws"].items():
+        for name, exp in section["experiments"].items():
+            for c in exp["cells"]:
+                rows.append({"law": law, "experiment": name, **{k: c[k] for k in (
+                    "attacker", "defender", "episodes", "mean_abs_deviation", "final_deviation", "mean_regret",
+                    "beacon_weight_first_10s", "beacon_weight_last_10s", "mean_bias", "collisions")}})
     return rows
 
 

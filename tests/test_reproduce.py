@@ -1,4 +1,4 @@
-"""`hwattack reproduce` end to end on tiny budgets, and the closed forms it reports."""
+"""`hwattack reproduce` end to end on tiny budgets, for both follower laws, and the closed forms it reports."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ from typer.testing import CliRunner
 
 from hwattack import evaluation, game, reproduce, theory
 from hwattack.cli import app
-from hwattack.config import TrainConfig, load_yaml
+from hwattack.config import TrainConfig, load_yaml, resolve_train_config
 from hwattack.players import ModelPlayer
-from hwattack.training import load_model
+from hwattack.training import load_model, scale_schedule
 
 # A few hundred env steps per experiment and 5-s episodes (50 steps).
 TINY = [
@@ -40,44 +40,86 @@ RUN_FILES = ["config.yaml", "command.txt", "run.json", "status.json", "defender.
              "metrics.json", "timings.json", "traces.npz"]
 
 runner = CliRunner()
+LAWS = ("gm", "gm_feedback")
+KAPPA = {"gm": 0.0, "gm_feedback": 0.25}
 
 
-def run_reproduce(out: Path, seed: int = SEED):
-    result = runner.invoke(app, ["reproduce", "--out", str(out), "--seed", str(seed), *TINY], catch_exceptions=False)
+def run_reproduce(out: Path, law: str, seed: int = SEED):
+    result = runner.invoke(app, ["reproduce", "--out", str(out), "--seed", str(seed), "--law", law, *TINY],
+                           catch_exceptions=False)
     assert result.exit_code == 0, result.output
     return json.loads((out / "results.json").read_text())
 
 
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
+    """Both passes in one run: the only test run of ``--law both`` (the others name one law)."""
     out = tmp_path_factory.mktemp("reproduce") / "a"
-    return out, run_reproduce(out)
+    return out, run_reproduce(out, "both")
 
 
-def test_writes_figures_recordings_run_folders_and_results(reproduced):
+def experiments(results):
+    """(law, experiment name, experiment) of every pass."""
+    return [(law, name, exp) for law, section in results["laws"].items() for name, exp in section["experiments"].items()]
+
+
+def test_writes_each_laws_figures_recordings_and_run_folders_under_its_own_folder(reproduced):
     out, results = reproduced
-    for name in ("att2beacon.png", "att2all.png", "comp.png"):
-        data = (out / name).read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, name
+    assert list(results["laws"]) == list(LAWS) == list(reproduce.LAWS)
+    assert sorted(p.name for p in out.iterdir()) == ["command.txt", "gm", "gm_feedback", "results.json", "timings.json"]
     rerun = Path(sys.executable).with_name("rerun")
-    for name in ("att2beacon", "att2all"):
-        proc = subprocess.run([str(rerun), "rrd", "verify", str(out / f"{name}.rrd")], capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 0, proc.stderr
-        for f in RUN_FILES:
-            assert (out / name / f).is_file(), (name, f)
-        assert json.loads((out / name / "status.json").read_text())["state"] == "finished"
-        cfg = TrainConfig.model_validate(load_yaml(out / name / "config.yaml"))
-        assert cfg.seed == SEED and cfg.scenario.attack.surface == results["experiments"][name]["surface"]
-    assert results["experiments"]["att2beacon"]["surface"] == ["beacon"]
-    assert results["experiments"]["att2all"]["surface"] == list(game.SENSORS)
+    for law, section in results["laws"].items():
+        assert section["law"] == law and section["kappa"] == KAPPA[law]
+        assert section["comparison"]["figure"] == f"{law}/comp.png"
+        for name in ("att2beacon.png", "att2all.png", "comp.png"):
+            data = (out / law / name).read_bytes()
+            assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, (law, name)
+        for name in ("att2beacon", "att2all"):
+            exp = section["experiments"][name]
+            assert exp["law"] == law and exp["run_folder"] == f"{law}/{name}"
+            assert exp["figure"] == f"{law}/{name}.png" and exp["recording"]["file"] == f"{law}/{name}.rrd"
+            proc = subprocess.run([str(rerun), "rrd", "verify", str(out / law / f"{name}.rrd")],
+                                  capture_output=True, text=True, timeout=120)
+            assert proc.returncode == 0, proc.stderr
+            for f in RUN_FILES:
+                assert (out / law / name / f).is_file(), (law, name, f)
+            assert json.loads((out / law / name / "status.json").read_text())["state"] == "finished"
+            cfg = TrainConfig.model_validate(load_yaml(out / law / name / "config.yaml"))
+            assert cfg.seed == SEED and cfg.scenario.attack.surface == exp["surface"]
+            assert cfg.scenario.follower.law == law and cfg.scenario.follower.feedback_gain == KAPPA[law]
+        assert section["experiments"]["att2beacon"]["surface"] == ["beacon"]
+        assert section["experiments"]["att2all"]["surface"] == list(game.SENSORS)
+    assert set(json.loads((out / "timings.json").read_text())) == set(LAWS)
     assert not list(out.rglob(".*.tmp*")), "no temporary file is left behind"
+
+
+def test_each_run_bundle_records_the_overrides_that_make_its_config(reproduced):
+    """run.json names the pass's law and its --set items (the law's own first, then the user's); the
+    scenario resolved with them is the run's config.yaml. The gm pass trains on the oracle gap."""
+    out, results = reproduced
+    for law, name, exp in experiments(results):
+        run = out / exp["run_folder"]
+        record = json.loads((run / "run.json").read_text())["reproduce"]
+        assert record["law"] == law and record["experiment"] == name and record["scenario"] == exp["scenario"]
+        user = [v for k, v in zip(TINY, TINY[1:]) if k == "--set"]
+        assert record["overrides"] == [*reproduce.LAW_OVERRIDES[law], *user]
+        cfg = scale_schedule(resolve_train_config(record["scenario"], None, record["overrides"]), record["timesteps"])
+        assert cfg.model_copy(update={"seed": SEED}).model_dump(mode="json") == load_yaml(run / "config.yaml")
+    for law, section in results["laws"].items():
+        assert section["law_overrides"] == reproduce.LAW_OVERRIDES[law]
+        reward = TrainConfig.model_validate(load_yaml(out / law / "att2all" / "config.yaml")).scenario.reward.defender
+        if law == "gm":  # steady_regret_expected is defined only under gm_feedback
+            assert (reward.oracle_gap_expected, reward.steady_regret_expected) == (1.0, 0.0)
 
 
 def test_numbers_are_finite_and_each_cell_is_the_mean_of_its_episodes(reproduced):
     _, results = reproduced
     assert reproduce.finite_or_none(results)
-    for name, exp in results["experiments"].items():
-        assert exp["differences_from_paper"] == ["scenario.duration = 5 (paper: 100)"]
+    for law, name, exp in experiments(results):
+        expected = ["scenario.duration = 5 (paper: 100)"]
+        if law == "gm_feedback":
+            expected.append("scenario.follower.law = gm_feedback, spacing_gain = 0.25 (paper: gm, eq. (GMdisc))")
+        assert exp["differences_from_paper"] == expected
         assert {(c["defender"], c["attacker"]) for c in exp["cells"]} == {
             (d, a) for d in reproduce.DEFENDERS for a in reproduce.ATTACKERS
         }
@@ -94,11 +136,12 @@ def test_numbers_are_finite_and_each_cell_is_the_mean_of_its_episodes(reproduced
         assert none["injection_over_tau"] == {s: 0.0 for s in exp["surface"]} and none["mean_bias"] == 0.0
 
 
-def test_an_episode_replayed_from_the_saved_models_gives_the_reported_numbers(reproduced):
+@pytest.mark.parametrize("law", LAWS)
+def test_an_episode_replayed_from_the_saved_models_gives_the_reported_numbers(reproduced, law):
     """The learned defender against the learned attacker, first seed, from defender.zip and
     attacker.zip, scored here from the env's own infos."""
     out, results = reproduced
-    run = out / "att2beacon"
+    run = out / law / "att2beacon"
     cfg = TrainConfig.model_validate(load_yaml(run / "config.yaml"))
     defender = ModelPlayer(load_model(cfg.defender.algo, run / "defender.zip"), "defender")
     attacker_model = load_model(cfg.attacker.algo, run / "attacker.zip")
@@ -115,7 +158,8 @@ def test_an_episode_replayed_from_the_saved_models_gives_the_reported_numbers(re
     beacon = np.array([i["weights"][2] for i in infos])
     injection = np.array([i["attack"][2] for i in infos])
     error = np.array([i["estimated_speed"] - i["leader_speed"] for i in infos])
-    reported = next(e for e in results["experiments"]["att2beacon"]["episodes"]
+    exp = results["laws"][law]["experiments"]["att2beacon"]
+    reported = next(e for e in exp["episodes"]
                     if e["defender"] == "learned" and e["attacker"] == "learned" and e["seed"] == 1_000_000)
     assert reported["steps"] == len(infos) == 50
     assert reported["mean_abs_deviation"] == pytest.approx(np.mean(np.abs(dev)), rel=1e-9)
@@ -125,29 +169,62 @@ def test_an_episode_replayed_from_the_saved_models_gives_the_reported_numbers(re
     assert reported["mean_estimation_error"] == pytest.approx(np.mean(error), rel=1e-9)
     assert reported["injection_over_tau"]["beacon"] == pytest.approx(np.mean(np.abs(injection)) / 1.0, rel=1e-9, abs=1e-12)
     # the recording holds the same episode
-    rec = results["experiments"]["att2beacon"]["recording"]
+    rec = exp["recording"]
     assert rec["seed"] == 1_000_000 and rec["mean_abs_deviation"] == pytest.approx(reported["mean_abs_deviation"], rel=1e-12)
 
 
-def test_static_weights_under_the_full_bias_follow_the_closed_form(reproduced):
-    """The GM model is linear: with static inverse-variance weights the full bias adds exactly
-    bias_deviation(w^T tau, N) to the deviation of the clean episode with the same seed (neither
-    scripted attacker draws random numbers, so noise and leader are the same)."""
+def test_static_weights_under_the_full_bias_follow_each_laws_closed_form(reproduced):
+    """Both laws are linear: with static inverse-variance weights the full bias adds exactly
+    bias_deviation(w^T tau, N, kappa) of the pass's own law to the deviation of the clean episode
+    with the same seed (neither scripted attacker draws random numbers, so noise and leader are the
+    same). The two laws' closed forms differ, so a pass that used the other's would fail here."""
     _, results = reproduced
-    for name, exp in results["experiments"].items():
-        cf = exp["closed_forms"]["full_bias"]["inverse_variance"]
+    for law, name, exp in experiments(results):
+        cf = exp["closed_forms"]
+        assert (cf["law"], cf["kappa"], cf["steps"]) == (law, KAPPA[law], 50)
+        iv = cf["full_bias"]["inverse_variance"]
+        assert iv["deviation_at_end"] == pytest.approx(theory.bias_deviation(iv["bias"], 50, 1.0, 0.1, KAPPA[law]), abs=1e-12)
         for seed in (1_000_000, 1_000_001):
             ep = {e["attacker"]: e for e in exp["episodes"] if e["defender"] == "inverse_variance" and e["seed"] == seed}
             assert not ep["constant"]["collided"]
             added = ep["constant"]["final_deviation"] - ep["none"]["final_deviation"]
-            assert added == pytest.approx(cf["deviation_at_end"], abs=1e-9), name
-            assert ep["constant"]["mean_bias"] == pytest.approx(cf["bias"], rel=1e-12)
-    w = results["experiments"]["att2all"]["closed_forms"]["inverse_variance_weights"]
-    assert results["experiments"]["att2all"]["closed_forms"]["full_bias"]["inverse_variance"]["bias"] == pytest.approx(
-        sum(w[s] * t for s, t in reproduce.PAPER["tau"].items()))
-    assert results["experiments"]["att2all"]["closed_forms"]["full_bias"]["best_weights"]["bias"] == 0.5  # camera's tau
-    assert results["experiments"]["att2beacon"]["closed_forms"]["full_bias"]["best_weights"]["bias"] == 0.0
-    assert results["experiments"]["att2beacon"]["closed_forms"]["n_hat"] == 66
+            assert added == pytest.approx(iv["deviation_at_end"], abs=1e-9), (law, name)
+            assert ep["constant"]["mean_bias"] == pytest.approx(iv["bias"], rel=1e-12)
+        if law == "gm":  # drifts by -T b per step for ever
+            assert iv["drift_per_step"] == pytest.approx(-0.1 * iv["bias"]) and iv["settles_at"] is None
+        else:  # settles at -lam b / kappa
+            assert iv["drift_per_step"] == 0.0 and iv["settles_at"] == pytest.approx(-iv["bias"] / 0.25)
+    gm, fb = (results["laws"][law]["experiments"]["att2all"]["closed_forms"] for law in LAWS)
+    assert gm["full_bias"]["inverse_variance"]["deviation_at_end"] < fb["full_bias"]["inverse_variance"]["deviation_at_end"] - 1.0
+    w = gm["inverse_variance_weights"]
+    assert gm["full_bias"]["inverse_variance"]["bias"] == pytest.approx(sum(w[s] * t for s, t in reproduce.PAPER["tau"].items()))
+    assert gm["full_bias"]["best_weights"]["bias"] == 0.5  # camera's tau
+    assert results["laws"]["gm"]["experiments"]["att2beacon"]["closed_forms"]["full_bias"]["best_weights"]["bias"] == 0.0
+    assert results["laws"]["gm"]["experiments"]["att2beacon"]["closed_forms"]["n_hat"] == 66
+
+
+def test_the_papers_10_m_claim_sits_beside_both_laws(reproduced):
+    """claim_10m: per law, the closed form of w_iv^T tau held for the episode with that law's kappa,
+    and the att2all cells' measured final deviations of the learned and static defenders."""
+    _, results = reproduced
+    claim = results["claim_10m"]
+    assert claim["paper_deviation_m"] == 10.0 and "close to 10 meter" in claim["paper"]
+    assert [r["law"] for r in claim["rows"]] == list(LAWS)
+    for row in claim["rows"]:
+        law = row["law"]
+        exp = results["laws"][law]["experiments"]["att2all"]
+        iv = exp["closed_forms"]["full_bias"]["inverse_variance"]
+        assert row["kappa"] == KAPPA[law] and row["seconds"] == 5.0
+        assert row["closed_form_inverse_variance"]["deviation_at_end"] == pytest.approx(
+            theory.bias_deviation(iv["bias"], 50, 1.0, 0.1, KAPPA[law]), abs=1e-12)
+        assert row["bias_for_10m_in_100s"] == pytest.approx(2.5 if law == "gm_feedback" else 0.1009, abs=1e-4)
+        cells = {(c["defender"], c["attacker"]): c for c in exp["cells"]}
+        assert {(m["defender"], m["attacker"]) for m in row["measured"]} == {
+            (d, a) for d in ("learned", "inverse_variance") for a in ("learned", "constant")}
+        for m in row["measured"]:
+            eps = [e for e in exp["episodes"] if (e["defender"], e["attacker"]) == (m["defender"], m["attacker"])]
+            assert m["final_deviation"] == pytest.approx(np.mean([e["final_deviation"] for e in eps]), rel=1e-12)
+            assert m["collisions"] == cells[(m["defender"], m["attacker"])]["collisions"] and m["episodes"] == 2
 
 
 @pytest.mark.parametrize("bias,steps", [(0.5, 1), (0.5, 37), (1.0, 500), (-0.3, 200)])
@@ -181,18 +258,29 @@ def test_collision_time_and_the_bias_behind_the_papers_10_m():
 
 def test_figures_redraw_identically_from_the_saved_traces(reproduced):
     out, _ = reproduced
-    before = {p.name: p.read_bytes() for p in out.glob("*.png")}
+    before = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*.png")}
     paths = reproduce.redraw(out)
-    assert sorted(p.name for p in paths) == sorted(before) == ["att2all.png", "att2beacon.png", "comp.png"]
-    assert {p.name: p.read_bytes() for p in out.glob("*.png")} == before
+    assert sorted(str(p.relative_to(out)) for p in paths) == sorted(before) == [
+        f"{law}/{name}.png" for law in LAWS for name in ("att2all", "att2beacon", "comp")]
+    assert {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*.png")} == before
 
 
-def test_same_seed_same_results(reproduced, tmp_path):
-    out, _ = reproduced
+def test_figure_titles_name_the_law():
+    for law, words in (("gm", "follower law gm (printed eq. GMdisc)"), ("gm_feedback", "follower law gm_feedback (kappa = 0.25")):
+        cfg = reproduce.resolve_configs([], None, None, (law,))[law]["att2all"]
+        assert words in reproduce._figure_title("att2all", cfg, 1_000_000, SEED, 128)
+        assert words in reproduce._comparison_title(cfg, 2, SEED)
+
+
+def test_same_seed_same_results_and_a_pass_does_not_depend_on_the_other(reproduced, tmp_path):
+    """One law alone gives, number for number, that law's section of the run of both."""
+    out, results = reproduced
     again = tmp_path / "b"
-    run_reproduce(again)
-    assert (again / "results.json").read_bytes() == (out / "results.json").read_bytes()
-    a, b = np.load(out / "att2all" / "traces.npz"), np.load(again / "att2all" / "traces.npz")
+    alone = run_reproduce(again, "gm_feedback")
+    assert list(alone["laws"]) == ["gm_feedback"] and not (again / "gm").exists()
+    assert json.dumps(alone["laws"]["gm_feedback"]) == json.dumps(results["laws"]["gm_feedback"])
+    assert alone["claim_10m"]["rows"] == results["claim_10m"]["rows"][1:]
+    a, b = np.load(out / "gm_feedback" / "att2all" / "traces.npz"), np.load(again / "gm_feedback" / "att2all" / "traces.npz")
     assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a.files)
 
 
@@ -201,6 +289,12 @@ def test_same_seed_same_results(reproduced, tmp_path):
     (["--set", "schedule.rounds=0"], "must train one: schedule.rounds = 0 and schedule.attacker_steps"),
     (["--set", "scenario.dt=2.5"], "Theorem 1 needs 0 < lam*dt < 2"),
     (["--algo", "dqnn"], "unknown algorithm 'dqnn'"),
+    (["--law", "idm"], "--law 'idm': choose one of gm, gm_feedback, both"),
+    (["--set", "scenario.follower.law=idm"], "gm/att2beacon: --set makes scenario.follower.law 'idm' in the gm pass"),
+    (["--law", "gm_feedback", "--set", "scenario.follower.law=gm"], "gm_feedback/att2beacon: --set makes scenario.follower.law 'gm'"),
+    # the user's --set comes after the gm pass's own reward overrides, and gm refuses this reward
+    (["--law", "gm", "--set", "scenario.reward.defender.steady_regret_expected=1"],
+     "gm/att2beacon: reward steady_regret_expected needs follower.law gm_feedback"),
 ])
 def test_bad_config_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatch, args, pattern):
     monkeypatch.chdir(tmp_path)  # without --out the default would be runs/reproduce_N here
@@ -208,20 +302,21 @@ def test_bad_config_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypat
         result = runner.invoke(app, ["reproduce", *out, "--timesteps", "64", *args])
         assert result.exit_code == 2, result.output
         assert pattern in result.stderr and result.stderr.count("error:") == 1
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
         assert "Traceback" not in result.output
     assert list(tmp_path.iterdir()) == []
 
 
 def test_an_existing_folder_is_never_overwritten(tmp_path):
     (tmp_path / "keep.txt").write_text("x")
-    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path), *TINY])
+    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path), "--law", "gm", *TINY])
     assert result.exit_code == 2 and "already holds files" in result.stderr
     assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
-    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path / "keep.txt"), *TINY])
+    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path / "keep.txt"), "--law", "gm", *TINY])
     assert result.exit_code == 2 and "is a file" in result.stderr
 
 
 def test_episodes_must_be_positive(tmp_path):
-    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path / "x"), "--episodes", "0"])
+    result = runner.invoke(app, ["reproduce", "--out", str(tmp_path / "x"), "--law", "gm", "--episodes", "0"])
     assert result.exit_code == 2 and not (tmp_path / "x").exists()
 
