@@ -671,7 +671,8 @@ def _law_label(cfg: TrainConfig) -> str:
 def _figure_title(name: str, cfg: TrainConfig, episode_seed: int, seed: int, steps: int) -> str:
     surface = "+".join(cfg.scenario.attack.surface)
     return (
-        f"{name} ({EXPERIMENTS[name]}, attack surface {surface}), {_law_label(cfg)}: learned defender vs learned attacker\n"
+        f"{name} ({EXPERIMENTS[name]}, attack surface {surface}): learned defender vs learned attacker\n"
+        f"{_law_label(cfg)}\n"
         f"episode seed {episode_seed}; training seed {seed}, {steps} env steps"
     )
 
@@ -679,7 +680,8 @@ def _figure_title(name: str, cfg: TrainConfig, episode_seed: int, seed: int, ste
 def _comparison_title(cfg: TrainConfig, episodes: int, seed: int) -> str:
     first = cfg.evaluation.seed
     return (
-        f"{_law_label(cfg)}: spacing deviation over time: mean (line) and min..max (band) over {episodes} episode(s), "
+        f"{_law_label(cfg)}\n"
+        f"spacing deviation over time: mean (line) and min..max (band) over {episodes} episode(s), "
         f"seeds {first}..{first + episodes - 1}; training seed {seed}"
     )
 
