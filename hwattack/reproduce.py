@@ -48,13 +48,13 @@ WINDOW = 10.0  # [s] "first" and "last" windows of an episode (the paper's claim
 LAWS = ("gm", "gm_feedback")
 #: ``--set`` items each law's pass applies before the user's own (so a user's --set still wins, in both
 #: passes). Recorded in results.json and in each run folder's run.json. The gm pass pins the defender's
-#: training reward to the expected oracle gap: ``steady_regret_expected`` (the held-bias regret under
+#: training reward to the expected oracle gap: ``steady_deviation_expected`` (the held-bias deviation under
 #: the spacing feedback) is defined only under gm_feedback, and the env refuses it under gm.
 LAW_OVERRIDES: dict[str, list[str]] = {
     "gm": [
         "scenario.follower.law=gm",
         "scenario.reward.defender.oracle_gap_expected=1.0",
-        "scenario.reward.defender.steady_regret_expected=0.0",
+        "scenario.reward.defender.steady_deviation_expected=0.0",
     ],
     "gm_feedback": ["scenario.follower.law=gm_feedback"],
 }
@@ -128,14 +128,18 @@ def resolve_configs(overrides: list[str], algo: str | None, timesteps: int | Non
         configs[law] = {}
         for name, scenario in EXPERIMENTS.items():
             try:
+                # checked before the config resolves: under another law the pass's own overrides may
+                # not validate, and that error would hide this one
+                for item in overrides:
+                    key, _, value = item.partition("=")
+                    if key.strip() == "scenario.follower.law" and value.strip().strip("'\"") != law:
+                        raise ConfigError(
+                            f"--set makes scenario.follower.law {value.strip()!r} in the {law} pass; "
+                            f"reproduce picks the law with --law ({', '.join(LAWS)}, both)"
+                        )
                 cfg = resolve_train_config(scenario, None, pass_overrides(law, overrides), extra)
                 if timesteps is not None:
                     cfg = scale_schedule(cfg, timesteps)
-                if cfg.scenario.follower.law != law:  # the user's --set came after the pass's own
-                    raise ConfigError(
-                        f"--set makes scenario.follower.law {cfg.scenario.follower.law!r} in the {law} pass; "
-                        f"reproduce picks the law with --law ({', '.join(LAWS)}, both)"
-                    )
                 s = cfg.schedule
                 if s.rounds < 1 or s.attacker_steps < 1:
                     raise ConfigError(

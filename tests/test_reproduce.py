@@ -108,8 +108,8 @@ def test_each_run_bundle_records_the_overrides_that_make_its_config(reproduced):
     for law, section in results["laws"].items():
         assert section["law_overrides"] == reproduce.LAW_OVERRIDES[law]
         reward = TrainConfig.model_validate(load_yaml(out / law / "att2all" / "config.yaml")).scenario.reward.defender
-        if law == "gm":  # steady_regret_expected is defined only under gm_feedback
-            assert (reward.oracle_gap_expected, reward.steady_regret_expected) == (1.0, 0.0)
+        if law == "gm":  # steady_deviation_expected is defined only under gm_feedback
+            assert (reward.oracle_gap_expected, reward.steady_deviation_expected) == (1.0, 0.0)
 
 
 def test_numbers_are_finite_and_each_cell_is_the_mean_of_its_episodes(reproduced):
@@ -293,8 +293,8 @@ def test_same_seed_same_results_and_a_pass_does_not_depend_on_the_other(reproduc
     (["--set", "scenario.follower.law=idm"], "gm/att2beacon: --set makes scenario.follower.law 'idm' in the gm pass"),
     (["--law", "gm_feedback", "--set", "scenario.follower.law=gm"], "gm_feedback/att2beacon: --set makes scenario.follower.law 'gm'"),
     # the user's --set comes after the gm pass's own reward overrides, and gm refuses this reward
-    (["--law", "gm", "--set", "scenario.reward.defender.steady_regret_expected=1"],
-     "gm/att2beacon: reward steady_regret_expected needs follower.law gm_feedback"),
+    (["--law", "gm", "--set", "scenario.reward.defender.steady_deviation_expected=1"],
+     "gm/att2beacon: scenario: reward.defender.steady_deviation_expected needs follower.law gm_feedback"),
 ])
 def test_bad_config_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatch, args, pattern):
     monkeypatch.chdir(tmp_path)  # without --out the default would be runs/reproduce_N here
