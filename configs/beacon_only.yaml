@@ -1,5 +1,5 @@
-# The paper's first experiment (Fig. "att2beacon"): the attacker reaches the beacon only. The same
-# game and defender as `follow`; only the threat model and the attacks differ.
+# The paper's first experiment (Fig. "att2beacon"): the attacker reaches the beacon only.
+# The same game and defender as `follow`; only the threat model and the attacks differ.
 base: follow
 scenario:
   attack:

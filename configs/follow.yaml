@@ -1,4 +1,5 @@
-# The default scenario and the base of every other: `hwattack train --scenario follow`.
+# The default game: scripted attacks and a learning attacker on one sensor at a time; the base of all.
+# `hwattack train --scenario follow`.
 # The game itself (the paper's Section V with T = 0.1 s, the follower law gm_feedback, the defender's
 # observation and reward) is the set of defaults in hwattack/config.py; `--dry-run` prints all of it.
 # Precedence: configs/algos/<algo>.yaml < this file < a scenario that names it as `base` < --config

@@ -56,6 +56,20 @@ class _Boundary(typer.core.TyperGroup):
         raise typer.Exit(code=1) from None
 
 
+def _flags_without_type(option_class=getattr(typer.core, "TyperOption", None)) -> None:
+    """typer's rich help prints a type for every option, ``<bool>`` even for a flag that takes no
+    value; a flag shows none, as in click's own help. (No setting of typer turns it off.)"""
+    show = getattr(option_class, "display_type_rich", None)
+    if show is None:
+        return
+
+    def display_type_rich(self, ctx):
+        return None if getattr(self, "is_flag", False) and self.metavar is None else show(self, ctx)
+
+    option_class.display_type_rich = display_type_rich
+
+
+_flags_without_type()
 app = typer.Typer(cls=_Boundary, add_completion=False, no_args_is_help=True,
                   help="Attacks on AV car following, and defenders that stay safe.")
 # Logs and pipes get a wide table instead of rich's 80-column default.
@@ -65,8 +79,19 @@ out = Console(width=None if sys.stdout.isatty() else 120)
 PICKLE_WARNING = "SB3 model files are pickles: load only files you trust."
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        out.print(f"hwattack {version('hwattack')}", highlight=False)
+        raise typer.Exit()
+
+
 @app.callback()
-def _single_torch_thread() -> None:
+def _single_torch_thread(
+    _version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                  help="Print the version and exit."),
+) -> None:
     """Every command runs torch on one thread: on these 2-core machines a second thread makes
     small-batch inference and SB3 training several times slower."""
     import torch
@@ -127,7 +152,7 @@ def train(
     timesteps: Optional[int] = typer.Option(None, "--timesteps", "-n", min=1, help="Total env steps; the schedule is scaled to it."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Seed; drawn and printed when not given."),
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
-    algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm (default recurrent_ppo)."),
+    algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm: recurrent_ppo (default), ppo, a2c, sac, td3, tqc, ddpg, paper_dqn."),
     no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run folder with its own config."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the resolved config and exit without training."),
@@ -234,7 +259,9 @@ def train(
     except KeyboardInterrupt as e:  # a second signal: no graceful stop, the checkpoint still holds
         _mark_stopped(run, cfg, stage, "interrupted", signal=getattr(e, "signal_name", "SIGINT"))
         raise
-    out.print(evaluation.to_rich_table(rows, title=caption))
+    short = evaluation.summary(rows)
+    out.print(evaluation.to_summary_rich_table(short, title=caption) if short else evaluation.to_rich_table(rows, title=caption))
+    console.print(f"the full table (every baseline, regret, final deviation): {run / 'evaluation.md'}")
     console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
 
 
@@ -396,7 +423,7 @@ def evaluate(
     scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario, when no run folder is given."),
     defender: list[str] = typer.Option([], "--defender", help="Baseline spec (repeatable) or one model .zip."),
     attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec (repeatable) or one model .zip."),
-    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker."),
+    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker: recurrent_ppo, ppo, a2c, sac, td3, tqc, ddpg, paper_dqn."),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="Episodes per cell."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="First evaluation seed."),
     set_: list[str] = typer.Option([], "--set", help="Override a dotted key (repeatable)."),
@@ -473,11 +500,13 @@ def _load_or_fail(algo: str, path: Path):
 
 @app.command()
 def scenarios() -> None:
-    """List the scenarios (YAML files in configs/)."""
-    from hwattack.config import scenario_names
+    """List the scenarios (YAML files in configs/), each with what it is."""
+    from hwattack.config import scenario_description, scenario_names
 
-    for name in scenario_names():
-        out.print(name)
+    names = scenario_names()
+    width = max(map(len, names))
+    for name in names:
+        out.print(f"{name:<{width}}  {scenario_description(name)}", highlight=False, markup=False)
 
 
 from hwattack import cli_compare, cli_record, cli_reproduce  # noqa: E402  (record / view, compare, reproduce)

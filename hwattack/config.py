@@ -713,6 +713,12 @@ def scenario_names() -> list[str]:
     )
 
 
+def scenario_description(name: str) -> str:
+    """The first line of a scenario's YAML, when it is a comment (what `hwattack scenarios` lists)."""
+    first = (config_files() / f"{name}.yaml").read_text().partition("\n")[0]
+    return first.lstrip("#").strip() if first.startswith("#") else ""
+
+
 def scenario_yaml(name: str, _chain: tuple[str, ...] = ()) -> dict:
     """A scenario's YAML with its ``base:`` chain resolved: the base scenario's keys, then this one's
     over them (deep merge; lists are replaced whole)."""

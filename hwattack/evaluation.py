@@ -239,5 +239,45 @@ def to_rich_table(rows: list[CellSummary], title: str = ""):
     return table
 
 
+SUMMARY_LEGEND = (
+    "mean |spacing - o(v)| in m per attack; learned: the trained defender; best baseline: the "
+    "baseline (the oracle aside) with the smallest one under that attack; oracle: inverse-variance "
+    "weights on the sensors not attacked; collided: the learned defender's episodes that ended in a collision"
+)
+
+
+def summary(rows: list[CellSummary], learned: str = "learned") -> list[dict] | None:
+    """One row per attack: the learned defender, the best baseline and the oracle (``None`` when the
+    rows have no ``learned`` defender): the terminal's short form of the full table."""
+    out = []
+    for attacker in dict.fromkeys(r.attacker for r in rows):
+        cell = {r.defender: r for r in rows if r.attacker == attacker}
+        if learned not in cell:
+            return None
+        baselines = [r for d, r in cell.items() if d not in (learned, "oracle")]
+        best = min(baselines, key=lambda r: r.mean_abs_deviation) if baselines else None
+        mine = cell[learned]
+        out.append({
+            "attack": attacker,
+            "learned (m)": mine.mean_abs_deviation,
+            "best baseline": best.defender if best else "-",
+            "baseline (m)": best.mean_abs_deviation if best else "-",
+            "oracle (m)": cell["oracle"].mean_abs_deviation if "oracle" in cell else "-",
+            "collided": f"{round(mine.collision_rate * mine.episodes)}/{mine.episodes}",
+        })
+    return out
+
+
+def to_summary_rich_table(rows: list[dict], title: str = ""):
+    from rich.table import Table
+
+    table = Table(title=title or None, caption=SUMMARY_LEGEND, caption_justify="left")
+    for key in rows[0]:
+        table.add_column(key, justify="left" if key in ("attack", "best baseline") else "right")
+    for r in rows:
+        table.add_row(*(_fmt(v) for v in r.values()))
+    return table
+
+
 def as_dicts(rows) -> list[dict]:
     return [asdict(r) for r in rows]

@@ -242,3 +242,15 @@ def test_run_script_ends_a_bad_config_with_one_line_and_exit_2(capsys):
             run_script(main)
         assert stop.value.code == 2
         assert needle in capsys.readouterr().err
+
+
+def test_help_lists_the_algorithms_shows_no_type_for_flags_and_the_version_prints():
+    from hwattack.config import ALGOS
+
+    result = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    assert all(a in result.output for a in ALGOS) and "<bool>" not in result.output
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.output.startswith("hwattack ")
+    listed = runner.invoke(app, ["scenarios"]).output.splitlines()
+    assert any(line.startswith("beacon_only") and "beacon" in line[len("beacon_only"):] for line in listed)

@@ -11,8 +11,13 @@ from hwattack.config import (
 )
 
 
-def test_packaged_scenarios_are_found():
-    assert {"follow", "beacon_only", "all_sensors"} <= set(scenario_names())
+def test_packaged_scenarios_are_found_each_with_a_one_line_description():
+    from hwattack.config import scenario_description
+
+    assert {"follow", "beacon_only", "all_sensors", "switching"} <= set(scenario_names())
+    for name in scenario_names():
+        text = scenario_description(name)
+        assert 20 < len(text) <= 100 and "\n" not in text, (name, text)
 
 
 @pytest.mark.parametrize("name", ["follow", "beacon_only", "all_sensors"])

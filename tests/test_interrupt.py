@@ -36,7 +36,8 @@ def reference_run(tmp_path_factory):
     return out / "follow_1"
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+# SIGINT takes the same path as SIGTERM (one handler, interrupt.signals_raise) and costs 30 s: slow
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM])
 def test_signal_saves_the_last_round_and_resume_matches_an_uninterrupted_run(tmp_path, sig, reference_run):
     out = tmp_path / "interrupted"
     proc = subprocess.Popen(train_cmd(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -251,3 +251,19 @@ def test_signed_attackers_are_the_ones_that_read_the_scenario_sign():
             moves[sign] = [env.step(np.zeros(4))[4]["attack"] for _ in range(300)]
         flips = all(np.allclose(p, -m) for p, m in zip(moves[1], moves[-1]))
         assert flips == cls.signed or not np.any(moves[1]), kind
+
+
+def test_summary_keeps_per_attack_the_learned_defender_the_best_baseline_and_the_oracle():
+    from hwattack.evaluation import CellSummary, summary
+
+    def cell(defender, attacker, dev, rate=0.0):
+        return CellSummary(defender, attacker, 4, dev, dev, dev**2, rate)
+
+    rows = [cell("learned", "none", 0.2), cell("median", "none", 0.3), cell("kalman", "none", 0.25),
+            cell("oracle", "none", 0.1), cell("learned", "constant", 2.0, 0.5), cell("median", "constant", 1.5),
+            cell("oracle", "constant", 0.05)]
+    short = summary(rows)
+    assert [r["attack"] for r in short] == ["none", "constant"]
+    assert (short[0]["best baseline"], short[0]["baseline (m)"], short[0]["oracle (m)"]) == ("kalman", 0.25, 0.1)
+    assert short[1]["best baseline"] == "median" and short[1]["collided"] == "2/4"
+    assert summary([cell("median", "none", 0.3)]) is None  # no learned defender: the full table stays
