@@ -428,11 +428,28 @@ def evaluate(
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="First evaluation seed."),
     set_: list[str] = typer.Option([], "--set", help="Override a dotted key (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print the table as JSON."),
+    replay: bool = typer.Option(False, "--replay", help="Play a run folder's episodes again instead of printing its saved table."),
 ) -> None:
-    """Print the evaluation table of a run folder, or of named defenders and attackers."""
+    """Print the evaluation table of a run folder (the saved one unless --replay or other players,
+    episodes or settings are asked for), or of named defenders and attackers."""
     from hwattack import evaluation, runs
     from hwattack.players import validate_spec
 
+    saved = run_dir / "metrics.json" if run_dir is not None else None
+    if saved is not None and saved.is_file() and not (replay or defender or attacker or episodes or seed is not None or set_):
+        cfg = _load_run_config(run_dir)
+        metrics = runs.read_json(saved)
+        if "evaluation" in metrics:
+            try:
+                rows = [evaluation.CellSummary(**r) for r in metrics["evaluation"]]
+            except (TypeError, AttributeError):
+                fail(f"{saved}: its evaluation table is damaged; --replay plays the episodes again")
+            if as_json:
+                sys.stdout.write(json.dumps(evaluation.as_dicts(rows), indent=2) + "\n")
+            else:
+                out.print(evaluation.to_rich_table(rows, title=_caption(cfg, metrics.get("total_steps"))))
+                console.print(f"the table saved in {saved}; --replay plays the episodes again")
+            return
     trained = None
     try:
         if run_dir is not None:

@@ -96,13 +96,15 @@ def test_evaluation_table_covers_every_defender_and_attack(trained_run):
     assert [p["phase"] for p in metrics["phases"]] == ["warm-up", "round 1 attacker", "round 1 defender"]
 
 
-def test_evaluate_reprints_the_same_numbers(trained_run):
+def test_evaluate_prints_the_saved_table_and_a_replay_gives_the_same_numbers(trained_run):
     run, _ = trained_run
+    saved = json.loads((run / "metrics.json").read_text())["evaluation"]
     result = run_cli("evaluate", str(run), "--json")
     assert result.exit_code == 0, result.output
-    printed = json.loads(result.stdout)
-    saved = json.loads((run / "metrics.json").read_text())["evaluation"]
-    assert printed == saved
+    assert json.loads(result.stdout) == saved
+    result = run_cli("evaluate", str(run), "--json", "--replay")  # the episodes played again
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == saved
 
 
 def test_same_seed_same_metrics(tmp_path):
