@@ -156,6 +156,7 @@ def train(
     no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run folder with its own config."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the resolved config and exit without training."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Also print each player's hyperparameters."),
 ) -> None:
     """Train a defender against a scheduled learning attacker, then evaluate it against every baseline.
 
@@ -198,13 +199,18 @@ def train(
         cfg.seed = seed
         run = _new_run(out_dir, scenario, cfg, seed)
         console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]  (warning: {PICKLE_WARNING})")
+    from hwattack.training import rollout_size, schedule_env_steps
+
     for role in ("defender", "attacker"):
         a = getattr(cfg, role)
-        console.print(f"{role}: {a.algo}, n_envs={a.n_envs}, {a.hyperparams}", highlight=False)
+        details = f", {a.hyperparams}" if verbose else f", rollouts of {rollout_size(a)} env steps"
+        console.print(f"{role}: {a.algo}, n_envs={a.n_envs}{details}", highlight=False)
     s = cfg.schedule
+    taken = schedule_env_steps(cfg)
     console.print(
         f"schedule: warm-up {s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender "
-        f"{s.defender_steps} steps; total {s.total_steps}",
+        f"{s.defender_steps} steps; {taken} env steps in whole rollouts"
+        + (f" (asked: {s.total_steps})" if taken != s.total_steps else ""),
         highlight=False,
     )
 

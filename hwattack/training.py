@@ -403,6 +403,25 @@ class TrainResult:
     validation: dict | None = None  # BestDefenderCallback.state_dict() and the step kept
 
 
+def rollout_size(agent) -> int:
+    """Env steps of one ``learn`` chunk for an agent config: n_steps * n_envs on-policy, n_envs off."""
+    n_steps = agent.hyperparams.get("n_steps")
+    return int(n_steps) * agent.n_envs if n_steps else agent.n_envs
+
+
+def schedule_env_steps(cfg: TrainConfig) -> int:
+    """The env steps the schedule really takes, each phase rounded up to whole rollouts (as
+    :func:`effective_steps` does for a built model)."""
+    s = cfg.schedule
+
+    def whole(steps: int, agent) -> int:
+        chunk = rollout_size(agent)
+        return math.ceil(steps / chunk) * chunk if steps > 0 else 0
+
+    return whole(s.warmup_steps, cfg.defender) + s.rounds * (
+        whole(s.attacker_steps, cfg.attacker) + whole(s.defender_steps, cfg.defender))
+
+
 def effective_steps(model, steps: int) -> int:
     """Env steps that ``model.learn(steps)`` really takes: on-policy algorithms collect whole
     rollouts of n_steps * n_envs, off-policy ones whole vec-env steps."""

@@ -256,3 +256,17 @@ def test_help_lists_the_algorithms_shows_no_type_for_flags_and_the_version_print
     assert result.exit_code == 0 and result.output.startswith("hwattack ")
     listed = runner.invoke(app, ["scenarios"]).output.splitlines()
     assert any(line.startswith("beacon_only") and "beacon" in line[len("beacon_only"):] for line in listed)
+
+
+def test_the_schedule_line_gives_the_env_steps_the_run_takes(trained_run):
+    import re
+
+    from hwattack.config import TrainConfig, load_yaml
+    from hwattack.training import schedule_env_steps
+
+    run, proc = trained_run
+    taken = json.loads((run / "metrics.json").read_text())["total_steps"]
+    assert schedule_env_steps(TrainConfig.model_validate(load_yaml(run / "config.yaml"))) == taken
+    said = re.search(r"(\d+) env steps in whole rollouts \(asked: (\d+)\)", proc.stderr)
+    assert said and int(said.group(1)) == taken and int(said.group(2)) < taken  # 256 asked: whole rollouts are more
+    assert "hyperparams" not in proc.stderr and "'learning_rate'" not in proc.stderr  # only with --verbose
