@@ -450,10 +450,8 @@ def evaluate(
                 rows = [evaluation.CellSummary(**r) for r in metrics["evaluation"]]
             except (TypeError, AttributeError):
                 fail(f"{saved}: its evaluation table is damaged; --replay plays the episodes again")
-            if as_json:
-                sys.stdout.write(json.dumps(evaluation.as_dicts(rows), indent=2) + "\n")
-            else:
-                out.print(evaluation.to_rich_table(rows, title=_caption(cfg, metrics.get("total_steps"))))
+            _print_rows(rows, as_json, _caption(cfg, metrics.get("total_steps")))
+            if not as_json:
                 console.print(f"the table saved in {saved}; --replay plays the episodes again")
             return
     trained = None
@@ -495,10 +493,16 @@ def evaluate(
         models["defender"] = _load_or_fail(cfg.defender.algo, run_dir / "defender.zip")
         models["attacker"] = _load_or_fail(cfg.attacker.algo, run_dir / "attacker.zip")
     rows, _, _ = _evaluate(cfg, models.get("defender"), models.get("attacker"), named["defender"], named["attacker"])
+    _print_rows(rows, as_json, _caption(cfg, trained))
+
+
+def _print_rows(rows, as_json: bool, caption: str) -> None:
+    from hwattack import evaluation
+
     if as_json:
         sys.stdout.write(json.dumps(evaluation.as_dicts(rows), indent=2) + "\n")
     else:
-        out.print(evaluation.to_rich_table(rows, title=_caption(cfg, trained)))
+        out.print(evaluation.to_rich_table(rows, title=caption))
 
 
 def _override(cfg: TrainConfig, items: list[str]) -> TrainConfig:

@@ -403,6 +403,11 @@ class TrainResult:
     validation: dict | None = None  # BestDefenderCallback.state_dict() and the step kept
 
 
+def whole_rollouts(steps: int, chunk: int) -> int:
+    """``steps`` rounded up to whole chunks of ``chunk`` env steps (0 stays 0)."""
+    return math.ceil(steps / chunk) * chunk if steps > 0 else 0
+
+
 def rollout_size(agent) -> int:
     """Env steps of one ``learn`` chunk for an agent config: n_steps * n_envs on-policy, n_envs off."""
     n_steps = agent.hyperparams.get("n_steps")
@@ -412,23 +417,15 @@ def rollout_size(agent) -> int:
 def schedule_env_steps(cfg: TrainConfig) -> int:
     """The env steps the schedule really takes, each phase rounded up to whole rollouts (as
     :func:`effective_steps` does for a built model)."""
-    s = cfg.schedule
-
-    def whole(steps: int, agent) -> int:
-        chunk = rollout_size(agent)
-        return math.ceil(steps / chunk) * chunk if steps > 0 else 0
-
-    return whole(s.warmup_steps, cfg.defender) + s.rounds * (
-        whole(s.attacker_steps, cfg.attacker) + whole(s.defender_steps, cfg.defender))
+    s, d, a = cfg.schedule, rollout_size(cfg.defender), rollout_size(cfg.attacker)
+    return whole_rollouts(s.warmup_steps, d) + s.rounds * (
+        whole_rollouts(s.attacker_steps, a) + whole_rollouts(s.defender_steps, d))
 
 
 def effective_steps(model, steps: int) -> int:
     """Env steps that ``model.learn(steps)`` really takes: on-policy algorithms collect whole
     rollouts of n_steps * n_envs, off-policy ones whole vec-env steps."""
-    if steps <= 0:
-        return 0
-    chunk = model.n_steps * model.n_envs if hasattr(model, "n_steps") else model.n_envs
-    return math.ceil(steps / chunk) * chunk
+    return whole_rollouts(steps, model.n_steps * model.n_envs if hasattr(model, "n_steps") else model.n_envs)
 
 
 CHECKPOINT = "checkpoint"
