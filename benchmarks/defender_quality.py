@@ -34,6 +34,8 @@ import platform
 import time
 from pathlib import Path
 
+from hwattack import seeds
+
 BASELINES = ["oracle", "inverse_variance", "static:camera", "median", "kalman_gated"]
 FEEDBACK_BASELINES = ["inverse_variance_feedback", "oracle_feedback"]
 SCAN_FRACTIONS = (1.0, 0.5, 0.2, 0.1, 0.05)
@@ -57,7 +59,7 @@ def main() -> None:
     parser.add_argument("--report", action="store_true", help="print the saved results of the runs side by side")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per cell (default 20)")
     parser.add_argument("--scan-episodes", type=int, default=10, help="episodes per scripted attack of the (d) scan")
-    parser.add_argument("--eval-seed", type=int, default=2_000_000)
+    parser.add_argument("--eval-seed", type=int, default=seeds.DEFENDER_QUALITY)
     parser.add_argument("--br-steps", type=int, default=120_000, help="env steps of each best response (default 120k)")
     parser.add_argument("--br-seeds", type=int, default=2, help="best responses per threat model (default 2)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -78,24 +80,24 @@ def main() -> None:
 
 
 def measure(run: Path, args) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
     from rich.progress import Progress
 
-    from hwattack.cli import _load_run_config, _override
-    from hwattack.config import THREAT_MODELS
+    from hwattack.compute import use_one_thread
+    from hwattack.config import THREAT_MODELS, override_config
+    from hwattack.runs import RunFolder
+
+    use_one_thread()
     from hwattack.evaluation import evaluate, evaluate_batched, summarize
-    from hwattack.players import FixedBiasAttack, ModelPlayer, make_player
+    from hwattack.players import FixedBiasAttack, ModelPlayer, model_factory, spec_factories, spec_factory
     from hwattack.training import best_response_config, load_model, train_best_response
 
     started = time.perf_counter()
-    cfg = _override(_load_run_config(run), args.set)
+    cfg = override_config(RunFolder.open(run).config(), args.set)
     model = load_model(cfg.defender.algo, run / "defender.zip")
     learned = ModelPlayer(model, "defender", name="learned")
     # with the opt-in spacing feedback the learned defender plays it: the mechanism alone plays beside it
     specs = BASELINES + (FEEDBACK_BASELINES if cfg.scenario.spacing_feedback.gain > 0 else [])
-    baselines = {spec: (lambda spec=spec: make_player(spec, "defender")) for spec in specs}
+    baselines = spec_factories(specs, "defender")
     cells: dict[str, dict] = {}
     progress = Progress()
 
@@ -114,7 +116,7 @@ def measure(run: Path, args) -> dict:
         progress.advance(task)
 
     def spec(text: str):
-        return lambda: make_player(text, "attacker")
+        return spec_factory(text, "attacker")
 
     def bias(fraction: float, *sensors: str):
         return lambda: FixedBiasAttack(fraction, sensors)
@@ -149,10 +151,10 @@ def measure(run: Path, args) -> dict:
             br_cfg = best_response_config(cfg, threat)
             for k in range(args.br_seeds):
                 seed = args.eval_seed + 100 * k + (0 if threat == "beacon" else 50)
-                br = train_best_response(br_cfg, lambda: ModelPlayer(model, "defender", name="learned"),
+                br = train_best_response(br_cfg, model_factory(model, "defender"),
                                          args.br_steps, seed, seed + 1)
                 progress.advance(task)
-                attacker = lambda br=br: ModelPlayer(br, "attacker", name="best response")  # noqa: E731
+                attacker = model_factory(br, "attacker", "best response")
                 play(f"{threat} best response {k}", attacker, br_cfg.scenario,
                      {d: baselines[d] for d in ("oracle", "inverse_variance")})
         br_seconds = time.perf_counter() - br_seconds
@@ -195,28 +197,27 @@ def _in_threat(name: str, threat: str) -> bool:
 
 
 def report(results: list[dict]) -> None:
+    from hwattack.tables import Column, Table, text
+
     seeds = [str(r["training_seed"]) for r in results]
     first = results[0]
     print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({first['scan_episodes']} per scan "
           f"attack); best responses: {first['br_seeds']} x {first['br_steps']} steps of {first['attacker_algo']} per "
           f"threat model; {first['machine']}; {', '.join(str(r['seconds']) + ' s' for r in results)}\n")
-    print("| target | " + " | ".join(f"seed {s}" for s in seeds) + " | bound |")
-    print("|---|" + "---:|" * (len(seeds) + 1))
+    rows = []
     for key, (what, bound) in TARGETS.items():
-        values = [r["targets"][key] for r in results]
-        shown = [f"{v:.0%}" if key == "collisions" else f"{v:.2f}" for v in values]
-        marks = ["" if v <= bound + 1e-12 else " (not met)" for v in values]
-        print(f"| ({key}) {what} | " + " | ".join(s + m for s, m in zip(shown, marks)) + f" | <= {bound:g} |")
+        row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
+        for s, r in zip(seeds, results):
+            v = r["targets"][key]
+            row[s] = (f"{v:.0%}" if key == "collisions" else f"{v:.2f}") + ("" if v <= bound + 1e-12 else " (not met)")
+        rows.append(row)
+    print(Table([text("target"), *(Column(s, f"seed {s}") for s in seeds), Column("bound")], rows).markdown())
     for r in results:
-        print(f"\nseed {r['training_seed']}: mean |deviation| in m (collision rate)")
         names = ["learned", *[d for d in (*BASELINES, *FEEDBACK_BASELINES) if d in r["cells"]["none"]]]
-        print("| attack | " + " | ".join(names) + " |")
-        print("|---|" + "---:|" * len(names))
-        for attack, row in r["cells"].items():
-            if " scan: " in attack:
-                continue
-            print(f"| {attack} | " + " | ".join(
-                f"{row[d]['mean_abs_deviation']:.3g} ({row[d]['collision_rate']:.0%})" if d in row else "" for d in names) + " |")
+        cells = [{"attack": attack, **{d: f"{row[d]['mean_abs_deviation']:.3g} ({row[d]['collision_rate']:.0%})" for d in names if d in row}}
+                 for attack, row in r["cells"].items() if " scan: " not in attack]
+        print(Table([text("attack"), *(Column(d) for d in names)], cells,
+                    title=f"seed {r['training_seed']}: mean |deviation| in m (collision rate)").markdown())
         for threat, which in r["strongest"].items():
             br, sc = (r["cells"][which[k]]["learned"] for k in ("best_response", "scripted"))
             print(f"{threat} threat: strongest scripted {which['scripted']!r} (regret {sc['mean_regret']:.3g} m^2, "
@@ -225,6 +226,6 @@ def report(results: list[dict]) -> None:
 
 
 if __name__ == "__main__":
-    from hwattack.cli import run_script
+    from hwattack.cli.common import run_script
 
     run_script(main)

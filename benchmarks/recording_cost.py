@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hwattack import evaluation, recording
+from hwattack import evaluation, recording, seeds
 from hwattack.config import ScenarioConfig
 from hwattack.players import make_player
 
@@ -87,7 +87,7 @@ def cpu_name() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=1_000_000)
+    parser.add_argument("--seed", type=int, default=seeds.EVALUATION)
     args = parser.parse_args()
     scenario = ScenarioConfig(duration=100.0)
 

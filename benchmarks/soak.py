@@ -34,11 +34,11 @@ def main() -> None:
     args = parser.parse_args()
 
     from hwattack.envs.follow import FollowEnv
-    from hwattack.players import make_player
+    from hwattack.players import make_player, spec_factories
 
     env = FollowEnv()
     specs = ["constant:beacon", "switching", "ramp:beacon", "random", "constant", "none"]
-    env.set_opponents([lambda s=s: make_player(s, "attacker") for s in specs])
+    env.set_opponents(list(spec_factories(specs, "attacker").values()))
     defender = make_player("inverse_variance", "defender")
     if args.trace_heap:
         tracemalloc.start()

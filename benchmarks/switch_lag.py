@@ -16,41 +16,42 @@ from pathlib import Path
 
 import numpy as np
 
+from hwattack import seeds
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a run folder of `hwattack train`")
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=2_000_000)
+    parser.add_argument("--seed", type=int, default=seeds.DEFENDER_QUALITY)
     parser.add_argument("--attack", default="switching", choices=["switching", "hopping"])
     parser.add_argument("--threshold", type=float, default=0.05, help="weight below which the sensor counts as dropped")
     args = parser.parse_args()
 
-    import torch
-
-    torch.set_num_threads(1)
-    from hwattack.cli import _load_run_config
-    from hwattack.envs.follow import FollowEnv
+    from hwattack.compute import use_one_thread
+    from hwattack.evaluation import TraceObserver, evaluate
     from hwattack.game import SENSORS
-    from hwattack.players import ModelPlayer, make_player
+    from hwattack.players import model_factory, spec_factory
+    from hwattack.runs import RunFolder
     from hwattack.training import load_model
 
-    cfg = _load_run_config(args.run)
+    use_one_thread()
+
+    cfg = RunFolder.open(args.run).config()
     model = load_model(cfg.defender.algo, args.run / "defender.zip")
-    env = FollowEnv({**cfg.scenario.model_dump(), "player": "defender"})
-    env.set_opponents([lambda: make_player(args.attack, "attacker")])
-    lags: dict[str, list[tuple[int, float]]] = {s: [] for s in SENSORS}
+    traces = {}
+
+    def observe(defender: str, attacker: str, seed: int) -> TraceObserver:
+        return traces.setdefault(seed, TraceObserver())
+
     print(f"defender {args.run}, attack {args.attack}, {args.episodes} episodes from seed {args.seed}, threshold {args.threshold}")
+    evaluate(cfg.scenario, {"learned": model_factory(model, "defender")}, {args.attack: spec_factory(args.attack, "attacker")},
+             args.episodes, args.seed, observe=observe)
+    lags: dict[str, list[tuple[int, float]]] = {s: [] for s in SENSORS}
     for episode in range(args.episodes):
-        env.reset(seed=args.seed + episode)
-        defender = ModelPlayer(model, "defender")
-        defender.reset(env)
-        weights, attacks, deviations, done = [], [], [], False
-        while not done:
-            _, _, terminated, truncated, info = env.step(defender.act(env))
-            weights.append(info["weights"]), attacks.append(info["attack"]), deviations.append(info["deviation"])
-            done = terminated or truncated
-        weights, attacked, deviations = np.array(weights), np.array(attacks) != 0, np.array(deviations)
+        series = traces[args.seed + episode].arrays()
+        weights, attacks, deviations = series["weights"][1:], series["attack"][1:], series["deviation"][1:]
+        attacked = attacks != 0
         for k in range(len(attacked)):
             for sensor in np.flatnonzero(attacked[k] & (~attacked[k - 1] if k else True)):
                 dropped = np.flatnonzero(weights[k:, sensor] < args.threshold)

@@ -34,13 +34,13 @@ def main() -> None:
                         help="one policy call per env for embedded learned opponents (the code before GameVecEnv batched them)")
     args = parser.parse_args()
 
-    from hwattack.cli import _scale_schedule
+    from hwattack.training import scale_schedule
     from hwattack.config import resolve_train_config
     from hwattack.training import GameVecEnv, train
 
     GameVecEnv.batch_opponents = not args.no_batch_opponents
 
-    cfg = _scale_schedule(resolve_train_config(args.scenario, extra={"recording": {"enabled": False}}), args.timesteps)
+    cfg = scale_schedule(resolve_train_config(args.scenario, extra={"recording": {"enabled": False}}), args.timesteps)
     profiler = cProfile.Profile() if args.profile else None
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()

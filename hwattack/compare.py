@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import platform
 import re
-import shutil
 import signal
 import sys
 import time
@@ -26,8 +25,10 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from hwattack import seeds
 from hwattack.config import ALGOS, ConfigError, TrainConfig, resolve_train_config, scenario_names
 from hwattack.runs import read_json
+from hwattack.tables import Column, Table, percent, text
 
 #: Short names of the paper's attack settings -> scenario YAMLs in configs/.
 SETTINGS = {"beacon": "beacon_only", "all": "all_sensors", "switching": "switching"}
@@ -171,7 +172,6 @@ def plan(
     return jobs
 
 
-BEST_RESPONSE_SEED = 0xB5  # the best response's seed: training.phase_seed(seed, this)
 
 
 def _train_command(job: Job, cfg: TrainConfig) -> list[str]:
@@ -186,51 +186,44 @@ def _train_command(job: Job, cfg: TrainConfig) -> list[str]:
 def run_job(job: Job) -> dict:
     """Train (learned defenders), evaluate against the scripted attacks, train a fresh best
     response against the frozen defender and evaluate against it. Returns every raw number."""
-    import torch
-
     from hwattack import evaluation, runs
-    from hwattack.players import ModelPlayer, make_player
+    from hwattack.compute import use_one_thread
+    from hwattack.players import model_factory, spec_factories, spec_factory
     from hwattack.training import phase_seed, train, train_best_response
 
-    torch.set_num_threads(1)
+    use_one_thread()
     started = time.perf_counter()
     cfg = job_config(job)
     out: dict = {"job": job.spec(), "name": job.name}
 
     train_seconds = 0.0
     if job.trained:
-        run = job.run_dir
-        if run.exists():  # a job interrupted before it finished: start it again from nothing
-            shutil.rmtree(run)
-        run.mkdir(parents=True)
-        runs.write_bundle(run, cfg.model_dump(mode="json"), job.seed, argv=_train_command(job, cfg))
-        result = train(cfg, run, job.seed, log=lambda message: None)
-        runs.atomic_save_model(result.defender, run / "defender.zip")
-        runs.atomic_save_model(result.attacker, run / "attacker.zip")
+        # a job interrupted before it finished starts again from nothing
+        run = runs.RunFolder.create_at(job.run_dir, cfg.model_dump(mode="json"), job.seed,
+                                       argv=_train_command(job, cfg), replace=True)
+        run.set_status("running")
+        result = train(cfg, run.path, job.seed, log=lambda message: None)
+        run.save_models(result.defender, result.attacker)
         train_seconds = time.perf_counter() - started
-        model = result.defender
-
-        def defender():
-            return ModelPlayer(model, "defender", name=job.defender)
+        run.write_training(result, job.seed, train_seconds)
+        run.set_status("finished")
+        defender = model_factory(result.defender, "defender", job.defender)
 
         curve = [point for p in result.phases if p["role"] == "defender" for point in p["curve"]]
         out |= {"train_steps": sum(p["steps"] for p in result.phases), "curve": curve, "run_dir": str(run)}
     else:
-
-        def defender():
-            return make_player(job.defender, "defender")
-
+        defender = spec_factory(job.defender, "defender")
         out |= {"train_steps": 0, "curve": [], "run_dir": None}
 
-    scripted = {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in cfg.evaluation.attacks}
+    scripted = spec_factories(cfg.evaluation.attacks, "attacker")
     episodes = evaluation.evaluate(cfg.scenario, {job.defender: defender}, scripted, job.episodes, job.eval_seed)
 
     # Exploitability: a fresh attacker (the scenario's attacker algorithm and hyperparameters)
     # learns against this frozen defender only.
     br_start = time.perf_counter()
-    best_response = train_best_response(cfg, defender, job.br_timesteps, phase_seed(job.seed, BEST_RESPONSE_SEED))
+    best_response = train_best_response(cfg, defender, job.br_timesteps, phase_seed(job.seed, seeds.BEST_RESPONSE_PHASE))
     br_seconds = time.perf_counter() - br_start
-    brs = {"best_response": lambda: ModelPlayer(best_response, "attacker", name="best_response")}
+    brs = {"best_response": model_factory(best_response, "attacker", "best_response")}
     episodes += evaluation.evaluate(cfg.scenario, {job.defender: defender}, brs, job.episodes, job.eval_seed)
 
     out |= {
@@ -465,27 +458,40 @@ def _pm(mean: float, std: float) -> str:
     return f"{mean:{digits}} ± {std:{digits}}"
 
 
-def to_markdown(rows: list[Row], caption: str) -> str:
-    head = ["attack setting", "defender", "seeds", *(title for _, title in METRICS)]
-    lines = [caption, "", "| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * len(METRICS)]
+def row_table(rows: list[Row], caption: str = "") -> Table:
+    """mean +- std over seeds per (setting, defender); the CSV keeps the raw means and stds."""
+    columns = [text("setting", "attack setting"), text("defender"), Column("seeds"),
+               *(Column(k, title, show=_mean_percent if k == "collisions" else _pm_text) for k, title in METRICS)]
+    records = []
     for r in rows:
-        name = r.defender.replace("_", "-") if r.trained else f"{r.defender} (baseline)"
-        cells = [_pm(*r.mean_std(k)) if k != "collisions" else f"{r.mean_std(k)[0]:.0%}" for k, _ in METRICS]
-        lines.append(f"| {r.setting} | {name} | {r.seeds} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        record = {"setting": r.setting, "defender": r.defender.replace("_", "-") if r.trained else f"{r.defender} (baseline)",
+                  "raw_defender": r.defender, "trained": r.trained, "seeds": r.seeds, "episodes": r.episodes}
+        for k, _ in METRICS:
+            record[k] = r.mean_std(k)
+        records.append(record)
+
+    def raw(record: dict) -> dict:
+        return {"setting": record["setting"], "defender": record["raw_defender"], "trained": record["trained"],
+                "seeds": record["seeds"], "episodes": record["episodes"],
+                **{f"{k}_{s}": f"{x:.6g}" for k, _ in METRICS for s, x in zip(("mean", "std"), record[k])}}
+
+    return Table(columns, records, title=caption, csv_values=raw)
+
+
+def _pm_text(mean_std: tuple[float, float]) -> str:
+    return _pm(*mean_std)
+
+
+def _mean_percent(mean_std: tuple[float, float]) -> str:
+    return percent(mean_std[0])
+
+
+def to_markdown(rows: list[Row], caption: str) -> str:
+    return row_table(rows, caption).markdown()
 
 
 def to_csv(rows: list[Row]) -> str:
-    import csv
-    import io
-
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(["setting", "defender", "trained", "seeds", "episodes", *(f"{k}_{s}" for k, _ in METRICS for s in ("mean", "std"))])
-    for r in rows:
-        writer.writerow([r.setting, r.defender, r.trained, r.seeds, r.episodes,
-                         *(f"{x:.6g}" for k, _ in METRICS for x in r.mean_std(k))])
-    return buf.getvalue()
+    return row_table(rows).csv()
 
 
 def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[dict]) -> str:

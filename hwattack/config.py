@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from hwattack import seeds
 from hwattack.game import SENSORS
 
 
@@ -376,7 +377,7 @@ class ScheduleConfig(_Strict):
 
 class EvaluationConfig(_Strict):
     episodes: int = Field(5, ge=1, le=MAX_EPISODES)
-    seed: int = Field(1_000_000, ge=0, le=MAX_SEED - MAX_EPISODES)  # evaluation seeds are seed, seed+1, ...; apart from training
+    seed: int = Field(seeds.EVALUATION, ge=0, le=MAX_SEED - MAX_EPISODES)  # evaluation seeds are seed, seed+1, ...; apart from training
     attacks: list[AttackerSpec] = Field(
         default_factory=lambda: ["none", "constant:beacon", "switching", "ramp:beacon", "random", "constant"]
     )
@@ -395,7 +396,7 @@ class ValidationConfig(_Strict):
 
     every: int = Field(30_000, ge=0, le=MAX_STEPS)  # defender env steps between validations (and at each phase end)
     episodes: int = Field(2, ge=1, le=MAX_EPISODES)
-    seed: int = Field(900_000, ge=0, le=MAX_SEED - MAX_EPISODES)
+    seed: int = Field(seeds.VALIDATION, ge=0, le=MAX_SEED - MAX_EPISODES)
     # whole-surface attacks by default, valid on any surface; follow.yaml targets the beacon
     attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
     # false: validate (and keep) only defenders of the rounds, which have met a learned attacker;
@@ -443,7 +444,6 @@ class TrainConfig(_Strict):
 
     @model_validator(mode="after")
     def _targets_on_the_surface(self):
-        from hwattack.players import validate_spec
 
         if self.attacker.action_grid == 1:
             raise ValueError("attacker.action_grid: the attack grid needs >= 2 levels per sensor")
@@ -701,6 +701,16 @@ def apply_overrides(data: dict, items: list[str]) -> dict:
         data = deep_merge(data, parse_override(item))
     check_size(data, "--set")
     return data
+
+
+def override_config(cfg: TrainConfig, items: list[str]) -> TrainConfig:
+    """``cfg`` with ``--set key=value`` items merged over it and validated again."""
+    if not items:
+        return cfg
+    try:
+        return TrainConfig.model_validate(apply_overrides(cfg.model_dump(mode="json"), items))
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e)) from None
 
 
 def config_files():

@@ -6,8 +6,6 @@ are kept apart from the training seeds. Metrics are computed from the env's own 
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import asdict, dataclass
 from typing import Callable, Iterable, Protocol
 
@@ -16,7 +14,9 @@ import torch
 
 from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FollowEnv
+from hwattack.game import N_SENSORS
 from hwattack.players import ModelPlayer, Player
+from hwattack.tables import Column, Table, text
 
 
 @dataclass
@@ -47,11 +47,73 @@ def make_eval_env(scenario: ScenarioConfig) -> FollowEnv:
 
 
 class EpisodeObserver(Protocol):
-    """Sees every reset and step of an evaluation episode (e.g. a recorder)."""
+    """Sees every reset and step of an evaluation episode (a recorder, a trace, a lag counter)."""
 
     def on_reset(self, info: dict) -> None: ...
 
     def on_step(self, info: dict, done: bool) -> None: ...
+
+
+#: ``observe(defender name, attacker name, seed)``: the observer of that episode, or None.
+ObserverFactory = Callable[[str, str, int], "EpisodeObserver | None"]
+
+
+class TraceObserver:
+    """Keeps the per-step series of one episode (an :class:`~hwattack.evaluation.EpisodeObserver`).
+
+    Row 0 is the reset (state only); rows 1..N are the steps: the readings, injection and weights
+    of step n and the deviation they led to.
+    """
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def on_reset(self, info: dict) -> None:
+        self.rows = [self._row(info, move=False)]
+
+    def on_step(self, info: dict, done: bool) -> None:
+        self.rows.append(self._row(info, move=True))
+
+    @staticmethod
+    def _row(info: dict, move: bool) -> dict:
+        nan4 = np.full(N_SENSORS, np.nan)
+        return {
+            "deviation": float(info["deviation"]),
+            "regret": float(info["regret"]),
+            "regret_paper": float(info["regret_paper"]),
+            "weights": np.asarray(info["weights"], dtype=float) if move else nan4,
+            "attack": np.asarray(info["attack"], dtype=float) if move else nan4,
+            # v_hat(n) - v_{i-1}(n): what the GM model integrates into the spacing
+            "estimation_error": float(info["estimated_speed"] - info["leader_speed"]) if move else np.nan,
+            "crashed": bool(info["crashed"]),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            key: np.array([r[key] for r in self.rows], dtype=float)
+            for key in ("deviation", "regret", "regret_paper", "weights", "attack", "estimation_error", "crashed")
+        }
+
+
+class _Tally:
+    """An episode's numbers, summed from the env's ``info`` at every step."""
+
+    def __init__(self, defender: str, attacker: str, seed: int, observer: EpisodeObserver | None, info: dict):
+        self.defender, self.attacker, self.seed, self.observer = defender, attacker, seed, observer
+        self.abs_deviation = self.regret = 0.0
+        if observer is not None:
+            observer.on_reset(info)
+
+    def step(self, info: dict, done: bool) -> None:
+        self.abs_deviation += abs(info["deviation"])
+        self.regret += info["regret"]
+        if self.observer is not None:
+            self.observer.on_step(info, done)
+
+    def result(self, env: FollowEnv, info: dict) -> EpisodeResult:
+        n = env.step_count
+        return EpisodeResult(self.defender, self.attacker, self.seed, n, self.abs_deviation / n,
+                             abs(info["deviation"]), self.regret / n, bool(info["crashed"]))
 
 
 def run_episode(
@@ -61,31 +123,64 @@ def run_episode(
     seed: int,
     observer: EpisodeObserver | None = None,
 ) -> EpisodeResult:
+    """One seeded episode of ``defender`` against a fresh ``attacker()`` in ``env``."""
     env.set_opponents([attacker])
     _, info = env.reset(seed=seed)
-    if observer is not None:
-        observer.on_reset(info)
+    tally = _Tally(defender.name, env.opponent.name, seed, observer, info)
     defender.reset(env)
-    abs_dev_sum = regret_sum = 0.0
     done = False
     while not done:
         _, _, terminated, truncated, info = env.step(defender.act(env))
-        abs_dev_sum += abs(info["deviation"])
-        regret_sum += info["regret"]
         done = terminated or truncated
-        if observer is not None:
-            observer.on_step(info, done)
-    n = env.step_count
-    return EpisodeResult(
-        defender=defender.name,
-        attacker=env.opponent.name,
-        seed=seed,
-        steps=n,
-        mean_abs_deviation=abs_dev_sum / n,
-        final_abs_deviation=abs(info["deviation"]),
-        mean_regret=regret_sum / n,
-        collided=bool(info["crashed"]),
-    )
+        tally.step(info, done)
+    return tally.result(env, info)
+
+
+def run_lockstep(
+    scenario: ScenarioConfig,
+    defender: ModelPlayer,
+    jobs: list[tuple[str, Callable[[], Player], int]],
+    observe: ObserverFactory | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[EpisodeResult]:
+    """A learned defender's episodes ``jobs`` = [(attacker name, attacker factory, seed)], all played
+    in lockstep with one batched policy forward per step: the same episodes as :func:`run_episode`
+    one by one (a test checks it) at a fraction of the cost. Finished episodes stop stepping."""
+    if not jobs:
+        return []
+    envs = [make_eval_env(scenario) for _ in jobs]
+    tallies = []
+    steps = None
+    for env, (name, attacker, episode_seed) in zip(envs, jobs):
+        env.set_opponents([attacker])
+        _, info = env.reset(seed=episode_seed)
+        tallies.append(_Tally(defender.name, name, episode_seed, observe(defender.name, name, episode_seed) if observe else None, info))
+        defender.reset(env)  # the model's history length; the batch keeps the LSTM state below
+        steps = defender.steps
+    results: list[EpisodeResult | None] = [None] * len(jobs)
+    alive = np.ones(len(jobs), dtype=bool)
+    state, start = None, torch.ones(len(jobs))
+    obs = np.stack([env.observe("defender", steps) for env in envs])
+    try:
+        while alive.any():
+            actions, state = defender.forward(obs, state, start)
+            start = torch.zeros(len(jobs))
+            for i in np.flatnonzero(alive):
+                env = envs[i]
+                _, _, terminated, truncated, info = env.step(defender.game_move(env, actions[i]))
+                done = terminated or truncated
+                tallies[i].step(info, done)
+                if done:
+                    alive[i] = False
+                    results[i] = tallies[i].result(env, info)
+                    if progress is not None:
+                        progress(1)
+                else:
+                    obs[i] = env.observe("defender", steps)
+    finally:
+        for env in envs:
+            env.close()
+    return results
 
 
 def evaluate_batched(
@@ -95,41 +190,9 @@ def evaluate_batched(
     episodes: int,
     seed: int,
 ) -> list[EpisodeResult]:
-    """A learned defender against each attacker on ``episodes`` seeded episodes, all of them played in
-    lockstep with one batched policy forward per step: the same episodes as :func:`evaluate` (one env
-    per episode, seeds seed, seed+1, ...; a test checks it), at a fraction of its cost. Finished
-    episodes stop stepping."""
-    jobs = [(name, seed + i) for name in attackers for i in range(episodes)]
-    envs = [make_eval_env(scenario) for _ in jobs]
-    steps = None
-    for env, (name, episode_seed) in zip(envs, jobs):
-        env.set_opponents([attackers[name]])
-        env.reset(seed=episode_seed)
-        defender.reset(env)  # the model's history length; the batch keeps the LSTM state below
-        steps = defender.steps
-    abs_dev, regret = np.zeros(len(jobs)), np.zeros(len(jobs))
-    results: list[EpisodeResult | None] = [None] * len(jobs)
-    alive = np.ones(len(jobs), dtype=bool)
-    state, start = None, torch.ones(len(jobs))
-    obs = np.stack([env.observe("defender", steps) for env in envs])
-    while alive.any():
-        actions, state = defender.forward(obs, state, start)
-        start = torch.zeros(len(jobs))
-        for i in np.flatnonzero(alive):
-            env = envs[i]
-            _, _, terminated, truncated, info = env.step(defender.game_move(env, actions[i]))
-            abs_dev[i] += abs(info["deviation"])
-            regret[i] += info["regret"]
-            if terminated or truncated:
-                alive[i] = False
-                n = env.step_count
-                results[i] = EpisodeResult(defender.name, jobs[i][0], jobs[i][1], n, abs_dev[i] / n,
-                                           abs(info["deviation"]), regret[i] / n, bool(info["crashed"]))
-            else:
-                obs[i] = env.observe("defender", steps)
-    for env in envs:
-        env.close()
-    return results
+    """A learned defender against each attacker on ``episodes`` seeded episodes (seeds seed, seed+1,
+    ...), in lockstep (:func:`run_lockstep`)."""
+    return run_lockstep(scenario, defender, [(name, a, seed + i) for name, a in attackers.items() for i in range(episodes)])
 
 
 def mean_abs_deviation_batched(
@@ -152,22 +215,37 @@ def evaluate(
     episodes: int,
     seed: int,
     progress: Callable[[int], None] | None = None,
+    observe: ObserverFactory | None = None,
+    batched: bool = True,
 ) -> list[EpisodeResult]:
-    """Play every defender against every attacker on ``episodes`` seeded episodes."""
+    """Every defender against every attacker on ``episodes`` seeded episodes (seeds seed, seed+1,
+    ...), in the order attacker, defender, episode. The one episode engine of every command and
+    benchmark: a learned defender plays its episodes in lockstep (``batched``), a baseline one by
+    one; ``observe`` gives each episode an observer."""
+    results: dict[tuple[str, str, int], EpisodeResult] = {}
     env = make_eval_env(scenario)
-    results = []
-    for attacker_name, attacker in attackers.items():
+    try:
         for defender_name, defender_factory in defenders.items():
-            for i in range(episodes):
-                defender = defender_factory()
-                defender.name = defender_name
-                res = run_episode(env, defender, attacker, seed + i)
-                res.attacker = attacker_name
-                results.append(res)
-                if progress is not None:
-                    progress(1)
-    env.close()
-    return results
+            learned = defender_factory()
+            if batched and isinstance(learned, ModelPlayer):
+                learned.name = defender_name
+                jobs = [(a, attackers[a], seed + i) for a in attackers for i in range(episodes)]
+                for (a, _, s), res in zip(jobs, run_lockstep(scenario, learned, jobs, observe, progress)):
+                    results[a, defender_name, s] = res
+                continue
+            for attacker_name, attacker in attackers.items():
+                for i in range(episodes):
+                    defender = defender_factory()
+                    defender.name = defender_name
+                    observer = observe(defender_name, attacker_name, seed + i) if observe else None
+                    res = run_episode(env, defender, attacker, seed + i, observer)
+                    res.attacker = attacker_name
+                    results[attacker_name, defender_name, seed + i] = res
+                    if progress is not None:
+                        progress(1)
+    finally:
+        env.close()
+    return [results[a, d, seed + i] for a in attackers for d in defenders for i in range(episodes)]
 
 
 def summarize(results: Iterable[EpisodeResult]) -> list[CellSummary]:
@@ -191,52 +269,31 @@ def summarize(results: Iterable[EpisodeResult]) -> list[CellSummary]:
 
 
 COLUMNS = (
-    ("attacker", "attacker"),
-    ("defender", "defender"),
-    ("episodes", "episodes"),
-    ("mean_abs_deviation", "mean abs dev (m)"),
-    ("final_abs_deviation", "final abs dev (m)"),
-    ("mean_regret", "mean regret (m^2)"),
-    ("collision_rate", "collisions"),
+    text("attacker"),
+    text("defender"),
+    Column("episodes"),
+    Column("mean_abs_deviation", "mean abs dev (m)"),
+    Column("final_abs_deviation", "final abs dev (m)"),
+    Column("mean_regret", "mean regret (m^2)"),
+    Column("collision_rate", "collisions"),
 )
 
 
-def _fmt(value) -> str:
-    if isinstance(value, float):
-        return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}"
-    return str(value)
+def table(rows: list[CellSummary], caption: str = "") -> Table:
+    """The full evaluation table: one row per (attacker, defender) cell."""
+    return Table(list(COLUMNS), as_dicts(rows), title=caption, group_by=("attacker",))
 
 
 def to_markdown(rows: list[CellSummary], caption: str = "") -> str:
-    header = "| " + " | ".join(title for _, title in COLUMNS) + " |"
-    rule = "|" + "|".join("---" if k in ("attacker", "defender") else "---:" for k, _ in COLUMNS) + "|"
-    body = ["| " + " | ".join(_fmt(getattr(r, k)) for k, _ in COLUMNS) + " |" for r in rows]
-    text = "\n".join([header, rule, *body]) + "\n"
-    return (caption + "\n\n" + text) if caption else text
+    return table(rows, caption).markdown()
 
 
 def to_csv(rows: list[CellSummary]) -> str:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=[k for k, _ in COLUMNS])
-    writer.writeheader()
-    for r in rows:
-        writer.writerow({k: getattr(r, k) for k, _ in COLUMNS})
-    return buf.getvalue()
+    return table(rows).csv()
 
 
 def to_rich_table(rows: list[CellSummary], title: str = ""):
-    from rich.table import Table
-
-    table = Table(title=title or None, show_lines=False)
-    for key, name in COLUMNS:
-        table.add_column(name, justify="left" if key in ("attacker", "defender") else "right")
-    previous = None
-    for r in rows:
-        if previous is not None and r.attacker != previous:
-            table.add_section()
-        previous = r.attacker
-        table.add_row(*(_fmt(getattr(r, k)) for k, _ in COLUMNS))
-    return table
+    return table(rows, title).rich()
 
 
 SUMMARY_LEGEND = (
@@ -269,14 +326,8 @@ def summary(rows: list[CellSummary], learned: str = "learned") -> list[dict] | N
 
 
 def to_summary_rich_table(rows: list[dict], title: str = ""):
-    from rich.table import Table
-
-    table = Table(title=title or None, caption=SUMMARY_LEGEND, caption_justify="left")
-    for key in rows[0]:
-        table.add_column(key, justify="left" if key in ("attack", "best baseline") else "right")
-    for r in rows:
-        table.add_row(*(_fmt(v) for v in r.values()))
-    return table
+    columns = [text(k) if k in ("attack", "best baseline") else Column(k) for k in rows[0]]
+    return Table(columns, rows, title=title, legend=SUMMARY_LEGEND).rich()
 
 
 def as_dicts(rows) -> list[dict]:

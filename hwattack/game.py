@@ -9,6 +9,7 @@ Security and Safety in Autonomous Vehicle Systems" (2018).
 from __future__ import annotations
 
 import itertools
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,6 +19,16 @@ N_SENSORS = len(SENSORS)
 
 #: Measurement Jacobian: every sensor measures the leader's speed directly (H = [1, 1, 1, 1]^T).
 H = np.ones(N_SENSORS)
+
+
+class Defence(NamedTuple):
+    """The defender's move: weights on the simplex, or an estimate of its own (a filter's)."""
+
+    weights: np.ndarray  # on the simplex
+    estimate: float | None = None  # None: the env fuses w^T z (eq. (estimation2))
+    # The weights the privileged rewards score, when they are not the fused ones: a policy's own
+    # weights before the opt-in spacing feedback (FollowEnv.spacing_feedback). None: ``weights``.
+    scored: np.ndarray | None = None
 
 
 def clip(x, low, high):

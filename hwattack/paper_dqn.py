@@ -28,9 +28,9 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.dqn.policies import DQNPolicy
 
 from hwattack import game
-from hwattack.players import Defence
+from hwattack.game import Defence
+from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 
-FEATURES_PER_STEP = game.N_SENSORS + 1  # own action (4) + deviation, as in FollowEnv's history
 DEFAULT_GRID = {"defender": 4, "attacker": 3}  # 35 weight vectors; 81 injection vectors
 
 
@@ -87,30 +87,34 @@ class DiscreteGameActions(gym.ActionWrapper):
 class HistoryLSTM(BaseFeaturesExtractor):
     """LSTM over the observed history window; the last hidden state is the summary (Fig. "DRL").
 
-    The observation is [history (steps x 5), optional readings (4), optional averaged readings (4)],
-    as FollowEnv builds it; 0, 4, 8 and 12 extra entries leave distinct remainders modulo 5.
+    The observation is decoded by its :class:`~hwattack.observation.ObservationLayout` (the env's,
+    which :func:`hwattack.training.build_model` passes in); the readings blocks after the history
+    pass through beside the summary.
 
     :param observation_space: the flat Box observation
     :param lstm_hidden_size: LSTM units
+    :param layout: the observation's layout; None: a history and nothing else
     """
 
-    def __init__(self, observation_space: spaces.Box, lstm_hidden_size: int = 32):
+    def __init__(self, observation_space: spaces.Box, lstm_hidden_size: int = 32, layout: ObservationLayout | None = None):
         size = int(np.prod(observation_space.shape))
-        extra = next((n for n in (0, game.N_SENSORS, 2 * game.N_SENSORS, 3 * game.N_SENSORS)
-                      if (size - n) % FEATURES_PER_STEP == 0), -1)
-        steps = (size - extra) // FEATURES_PER_STEP
-        if extra < 0 or steps < 1:
-            raise ValueError(f"an observation of {size} entries is not a history of ({FEATURES_PER_STEP},) steps")
-        super().__init__(observation_space, features_dim=lstm_hidden_size + extra)
-        self.steps, self.extra = steps, extra
+        if layout is None:
+            if size % FEATURES_PER_STEP or size < FEATURES_PER_STEP:
+                raise ValueError(f"an observation of {size} entries is not a history of ({FEATURES_PER_STEP},) steps; "
+                                 "pass the env's observation layout (FollowEnv.observation_layout)")
+            layout = ObservationLayout(size // FEATURES_PER_STEP)
+        elif layout.size != size:
+            raise ValueError(f"an observation of {size} entries does not match its layout {layout} of {layout.size}")
+        super().__init__(observation_space, features_dim=lstm_hidden_size + layout.readings_size)
+        self.layout = layout
+        self.steps, self.extra = layout.steps, layout.readings_size
         self.lstm = torch.nn.LSTM(FEATURES_PER_STEP, lstm_hidden_size, batch_first=True)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        history = observations[:, : self.steps * FEATURES_PER_STEP].reshape(-1, self.steps, FEATURES_PER_STEP)
-        _, (hidden, _) = self.lstm(history)
+        _, (hidden, _) = self.lstm(self.layout.history(observations))
         summary = hidden[-1]
         if self.extra:
-            summary = torch.cat([summary, observations[:, self.steps * FEATURES_PER_STEP :]], dim=1)
+            summary = torch.cat([summary, self.layout.rest(observations)], dim=1)
         return summary
 
 

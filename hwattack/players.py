@@ -11,24 +11,17 @@ attack surface, e.g. ``constant:beacon``.
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, Callable, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, Callable, ClassVar
 
 import numpy as np
 import torch
 
-from hwattack.game import N_SENSORS, SENSORS, bound_injection, inverse_variance_weights, median_reading, oracle_weights, sensor_mask
+from hwattack.game import N_SENSORS, SENSORS, Defence, bound_injection, inverse_variance_weights, median_reading, oracle_weights, sensor_mask
 
 if TYPE_CHECKING:
     from hwattack.envs.follow import FollowEnv
-
-
-class Defence(NamedTuple):
-    weights: np.ndarray  # on the simplex
-    estimate: float | None = None  # None: the env fuses w^T z (eq. (estimation2))
-    # The weights the privileged rewards score, when they are not the fused ones: a policy's own
-    # weights before the opt-in spacing feedback (FollowEnv.spacing_feedback). None: ``weights``.
-    scored: np.ndarray | None = None
 
 
 class Player(ABC):
@@ -516,3 +509,23 @@ def make_player(spec: str, role: str) -> Player:
     if kind == "static":
         return StaticSensor(spec, target[0])
     return DEFENDERS[kind](spec)
+
+
+# ------------------------------------------------------------------ player factories
+# Envs, pools and evaluation cells hold factories, not players: each episode gets a fresh player.
+# functools.partial, unlike a lambda, pickles (compare's worker processes and Ray get them).
+
+
+def spec_factory(spec: str, role: str) -> Callable[[], Player]:
+    """A factory of the scripted player ``spec`` of ``role``."""
+    return functools.partial(make_player, spec, role)
+
+
+def spec_factories(specs, role: str) -> dict[str, Callable[[], Player]]:
+    """``{spec: factory}`` for every spec, in order."""
+    return {spec: spec_factory(spec, role) for spec in specs}
+
+
+def model_factory(model, role: str, name: str = "learned", surface=None, max_attacked: int | None = None) -> Callable[[], Player]:
+    """A factory of ``model`` playing ``role`` as ``name`` (an attacker held to its threat model)."""
+    return functools.partial(ModelPlayer, model, role, name=name, surface=surface, max_attacked=max_attacked)

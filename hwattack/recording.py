@@ -25,7 +25,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -40,7 +39,7 @@ from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FOLLOWER_COLOR, LEADER_COLOR
 from hwattack.evaluation import EpisodeResult
 from hwattack.players import Player
-from hwattack.runs import atomic_savefig, default_file_mode
+from hwattack.runs import atomic_savefig, atomic_target
 
 SENSORS = game.SENSORS
 #: One colour per sensor, the same in the viewer and in the PNG summary.
@@ -66,6 +65,9 @@ ROAD_COLORS = {
     "believed_leader": BELIEVED_COLOR,
 }
 ROAD_LABELS = {"follower": "follower", "leader": "leader", "target": "target", "believed_leader": "believed leader"}
+# [m] across the lane: the ghosts (the target and the believed leader) sit off the cars' line, one
+# each side, so that their boxes and labels never overprint the real cars' when they overlap
+ROAD_OFFSETS = {"follower": 0.0, "leader": 0.0, "target": -2.4, "believed_leader": 2.4}
 SERIES_STYLES: dict[str, tuple[str, tuple[int, ...]]] = {
     "spacing/actual": ("spacing", LEADER_COLOR),
     "spacing/optimal": ("optimal spacing", OPTIMAL_COLOR),
@@ -182,42 +184,36 @@ def record_episodes(
     # env.render() return the picture. It draws from no random generator of the env.
     env.render_mode = "rgb_array"
 
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(tmp_name)
     started = time.perf_counter()
     results: list[EpisodeResult] = []
     traces: list[EpisodeTrace] = []
     stream = None
     try:
-        stream = rr.RecordingStream(application_id, recording_id=rec_id)
-        stream.save(tmp, default_blueprint=default_blueprint(episodes, scenario))
-        stream.set_log_time_enabled(False)
-        stream.set_log_tick_enabled(False)
-        title = f"{defender_name} vs {attacker_name}, seed {seed}" + (f", {round_label}" if round_label else "")
-        stream.send_recording_name(title)
-        stream.log("about", rr.TextDocument(_about_text(scenario, frame_every), media_type="text/markdown"), static=True)
-        for i in range(episodes):
-            player = defender()
-            recorder = _EpisodeRecorder(stream, env, i, seed + i, frame_every, round_label, player.name)
-            result = evaluation.run_episode(env, player, attacker, seed + i, observer=recorder)
-            recorder.finish(result)
-            results.append(result)
-            traces.append(recorder.trace())
-        try:
-            stream.flush()
-            stream.disconnect()  # closes the file sink and writes the footer
-        except RuntimeError as e:  # rerun's file-writer thread died: it says why only in its log
-            raise _sink_error(e, tmp, path) from None
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            if stream is not None:
-                stream.disconnect()
-        finally:
-            tmp.unlink(missing_ok=True)
-        raise
+        with atomic_target(path) as tmp:
+            try:
+                stream = rr.RecordingStream(application_id, recording_id=rec_id)
+                stream.save(tmp, default_blueprint=default_blueprint(episodes, scenario))
+                stream.set_log_time_enabled(False)
+                stream.set_log_tick_enabled(False)
+                title = f"{defender_name} vs {attacker_name}, seed {seed}" + (f", {round_label}" if round_label else "")
+                stream.send_recording_name(title)
+                stream.log("about", rr.TextDocument(_about_text(scenario, frame_every), media_type="text/markdown"), static=True)
+                for i in range(episodes):
+                    player = defender()
+                    recorder = _EpisodeRecorder(stream, env, i, seed + i, frame_every, round_label, player.name)
+                    result = evaluation.run_episode(env, player, attacker, seed + i, observer=recorder)
+                    recorder.finish(result)
+                    results.append(result)
+                    traces.append(recorder.trace())
+                try:
+                    stream.flush()
+                    stream.disconnect()  # closes the file sink and writes the footer
+                    stream = None
+                except RuntimeError as e:  # rerun's file-writer thread died: it says why only in its log
+                    raise _sink_error(e, tmp, path) from None
+            finally:
+                if stream is not None:
+                    stream.disconnect()
     finally:
         env.close()
     return RecordingSummary(
@@ -407,7 +403,7 @@ class _EpisodeRecorder:
             "believed_leader": tr.believed_spacing,
         }
         for entity, x in rear.items():
-            centers = np.stack([x + CAR_LENGTH / 2, np.zeros_like(x)], axis=1)
+            centers = np.stack([x + CAR_LENGTH / 2, np.full_like(x, ROAD_OFFSETS[entity])], axis=1)
             color = np.array(ROAD_COLORS[entity] + (255,) * (4 - len(ROAD_COLORS[entity])), dtype=np.uint8)
             colors = np.tile(color, (len(x), 1))
             if entity in ("follower", "leader"):
@@ -485,30 +481,31 @@ def default_blueprint(episodes: int, scenario: ScenarioConfig):
     optimal = scenario.spacing.standstill + scenario.spacing.headway * scenario.leader.mean_speed
     bounds = rrb.VisualBounds2D(x_range=(-CAR_LENGTH - 8.0, 1.6 * optimal + 12.0), y_range=(-10.0, 10.0))
 
+    def plot(origin: str, name: str, legend: bool = True, **kwargs):
+        # a title that names the one series needs no legend; the others keep theirs in a corner
+        shown = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=legend)
+        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=shown, **kwargs)
+
     def tab(i: int):
         p = f"episode_{i}"
+        unit = rrb.ScalarAxis(range=(0.0, 1.0))
         return rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin=f"{p}/frame", name="highway-env"),
                 rrb.Spatial2DView(origin=f"{p}/road", name="road [m], follower frame", visual_bounds=bounds),
-                rrb.TextLogView(origin="events", name="events"),
-                row_shares=[2, 2, 2],
+                rrb.Tabs(rrb.TextLogView(origin="events", name="events"), rrb.TextDocumentView(origin="about", name="about")),
+                row_shares=[2, 2, 1],
             ),
-            rrb.Grid(
-                rrb.TimeSeriesView(origin=f"{p}/plots/spacing", name="spacing [m]"),
-                rrb.TimeSeriesView(origin=f"{p}/plots/speed", name="speeds [m/s]"),
-                rrb.TimeSeriesView(origin=f"{p}/plots/deviation", name="deviation [m]"),
-                rrb.TimeSeriesView(origin=f"{p}/plots/regret", name="regret [m^2]"),
-                rrb.TimeSeriesView(
-                    origin=f"{p}/plots/readings",
-                    contents=["$origin/**", f"{p}/plots/speed/leader"],
-                    name="readings [m/s] (and the true leader speed)",
-                ),
-                rrb.TimeSeriesView(origin=f"{p}/plots/attack", name="injection [m/s]"),
-                rrb.TimeSeriesView(origin=f"{p}/plots/weights", name="weights (fused)", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
-                rrb.TimeSeriesView(origin=f"{p}/plots/policy_weights", name="the defender's own weights (before the spacing feedback)",
-                                   axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
-                rrb.TextDocumentView(origin="about", name="about"),
+            rrb.Grid(  # eight plots in 2 x 4: at 1600 x 1000 each is about 480 x 240 px
+                plot(f"{p}/plots/spacing", "spacing [m]"),
+                plot(f"{p}/plots/speed", "speeds [m/s]"),
+                plot(f"{p}/plots/deviation", "deviation [m]", legend=False),
+                plot(f"{p}/plots/regret", "regret [m^2]", legend=False),
+                plot(f"{p}/plots/readings", "readings [m/s] (and the true leader speed)",
+                     contents=["$origin/**", f"{p}/plots/speed/leader"]),
+                plot(f"{p}/plots/attack", "injection [m/s]"),
+                plot(f"{p}/plots/weights", "weights (fused)", axis_y=unit),
+                plot(f"{p}/plots/policy_weights", "the defender's own weights (before the spacing feedback)", axis_y=unit),
                 grid_columns=2,
             ),
             column_shares=[2, 3],

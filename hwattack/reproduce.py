@@ -226,49 +226,12 @@ def closed_forms(cfg: TrainConfig) -> dict:
 # episodes
 
 
-class TraceObserver:
-    """Keeps the per-step series of one episode (an :class:`~hwattack.evaluation.EpisodeObserver`).
-
-    Row 0 is the reset (state only); rows 1..N are the steps: the readings, injection and weights
-    of step n and the deviation they led to.
-    """
-
-    def __init__(self) -> None:
-        self.rows: list[dict] = []
-
-    def on_reset(self, info: dict) -> None:
-        self.rows = [self._row(info, move=False)]
-
-    def on_step(self, info: dict, done: bool) -> None:
-        self.rows.append(self._row(info, move=True))
-
-    @staticmethod
-    def _row(info: dict, move: bool) -> dict:
-        nan4 = np.full(game.N_SENSORS, np.nan)
-        return {
-            "deviation": float(info["deviation"]),
-            "regret": float(info["regret"]),
-            "regret_paper": float(info["regret_paper"]),
-            "weights": np.asarray(info["weights"], dtype=float) if move else nan4,
-            "attack": np.asarray(info["attack"], dtype=float) if move else nan4,
-            # v_hat(n) - v_{i-1}(n): what the GM model integrates into the spacing
-            "estimation_error": float(info["estimated_speed"] - info["leader_speed"]) if move else np.nan,
-            "crashed": bool(info["crashed"]),
-        }
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {
-            key: np.array([r[key] for r in self.rows], dtype=float)
-            for key in ("deviation", "regret", "regret_paper", "weights", "attack", "estimation_error", "crashed")
-        }
-
-
 @dataclass
 class Episode:
     defender: str
     attacker: str
     seed: int
-    series: dict[str, np.ndarray]  # TraceObserver.arrays()
+    series: dict[str, np.ndarray]  # evaluation.TraceObserver.arrays()
     numbers: dict
 
 
@@ -325,21 +288,21 @@ def play(
     episodes: int,
     advance: Callable[[int], None] = lambda n: None,
 ) -> list[Episode]:
-    """Every defender against every attacker on ``episodes`` episodes, seeds evaluation.seed + i."""
-    env = evaluation.make_eval_env(cfg.scenario)
+    """Every defender against every attacker on ``episodes`` episodes, seeds evaluation.seed + i,
+    each with its per-step series (the evaluation engine with a TraceObserver per episode)."""
+    traces: dict[tuple[str, str, int], evaluation.TraceObserver] = {}
+
+    def observe(defender: str, attacker: str, seed: int) -> evaluation.TraceObserver:
+        traces[defender, attacker, seed] = evaluation.TraceObserver()
+        return traces[defender, attacker, seed]
+
+    # one by one: the recorder plays the first learned episode again the same way, to the last digit
+    results = evaluation.evaluate(cfg.scenario, defenders, attackers, episodes, cfg.evaluation.seed, advance,
+                                  observe, batched=False)
     out = []
-    try:
-        for attacker_name, attacker in attackers.items():
-            for defender_name, defender in defenders.items():
-                for i in range(episodes):
-                    seed = cfg.evaluation.seed + i
-                    observer = TraceObserver()
-                    evaluation.run_episode(env, defender(), attacker, seed, observer=observer)
-                    series = observer.arrays()
-                    out.append(Episode(defender_name, attacker_name, seed, series, episode_numbers(series, cfg)))
-                    advance(1)
-    finally:
-        env.close()
+    for r in results:
+        series = traces[r.defender, r.attacker, r.seed].arrays()
+        out.append(Episode(r.defender, r.attacker, r.seed, series, episode_numbers(series, cfg)))
     return out
 
 
@@ -504,30 +467,19 @@ def train_experiment(label: str, cfg: TrainConfig, run: Path, seed: int, hooks: 
     into run.json as its ``reproduce`` entry (the pass's law and overrides)."""
     from hwattack.training import train
 
-    run.mkdir(parents=True)
     cfg = cfg.model_copy(update={"seed": seed})
-    runs.write_bundle(run, cfg.model_dump(mode="json"), seed)
-    if record is not None:  # runs.write_bundle has no slot of its own for it
-        bundle = json.loads((run / "run.json").read_text())
-        runs.atomic_write_json(run / "run.json", {**bundle, "reproduce": record})
-    runs.write_status(run, "running")
+    folder = runs.RunFolder.create_at(run, cfg.model_dump(mode="json"), seed,
+                                      **({"reproduce": record} if record is not None else {}))
+    folder.set_status("running")
     description = f"{label}: training"
     advance = hooks.task(description, max(1, cfg.schedule.total_steps))
     started = time.perf_counter()
     result = train(cfg, run, seed, advance=advance, log=hooks.log,
                    set_total=lambda n: hooks.retotal(description, max(1, n)), stop=hooks.stop)
     seconds = time.perf_counter() - started
-    runs.atomic_save_model(result.defender, run / "defender.zip")
-    runs.atomic_save_model(result.attacker, run / "attacker.zip")
-    metrics = {
-        "seed": seed,
-        "total_steps": sum(p["steps"] for p in result.phases),
-        "attacker_trained_steps": result.attacker_steps,
-        "phases": result.phases,
-    }
-    runs.atomic_write_json(run / "metrics.json", metrics)
-    runs.atomic_write_json(run / "timings.json", {"train_seconds": round(seconds, 2), "phases": result.timings})
-    runs.write_status(run, "finished")
+    folder.save_models(result.defender, result.attacker)
+    metrics = folder.write_training(result, seed, seconds)
+    folder.set_status("finished")
     return result, metrics, seconds
 
 
@@ -569,7 +521,7 @@ def run_law(law: str, args: Args, configs: dict[str, TrainConfig], hooks: Hooks)
     """One pass: the three experiments under follower law ``law``, into ``args.out/law/``; returns
     its section of results.json and its timings."""
     from hwattack import recording
-    from hwattack.players import ModelPlayer, make_player
+    from hwattack.players import model_factory, spec_factories
     from hwattack.training import learned_player
 
     out = Path(args.out) / law
@@ -596,10 +548,10 @@ def run_law(law: str, args: Args, configs: dict[str, TrainConfig], hooks: Hooks)
         result, metrics, train_seconds = train_experiment(label, cfg, out / name, args.seed, hooks, record)
 
         defender_model, attacker_model = result.defender, result.attacker
-        defenders = {"learned": lambda m=defender_model: ModelPlayer(m, "defender", name="learned")}
-        defenders.update({d: (lambda d=d: make_player(d, "defender")) for d in DEFENDERS if d != "learned"})
+        defenders = {"learned": model_factory(defender_model, "defender")}
+        defenders |= spec_factories([d for d in DEFENDERS if d != "learned"], "defender")
         attackers = {"learned": learned_player(cfg, attacker_model, "attacker")}
-        attackers.update({a: (lambda a=a: make_player(a, "attacker")) for a in ATTACKERS if a != "learned"})
+        attackers |= spec_factories([a for a in ATTACKERS if a != "learned"], "attacker")
         started = time.perf_counter()
         advance = hooks.task(f"{label}: episodes", len(defenders) * len(attackers) * args.episodes)
         episodes = play(cfg, defenders, attackers, args.episodes, advance)

@@ -43,25 +43,32 @@ def naming(path: str | Path):
         raise
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+@contextmanager
+def atomic_target(path: str | Path, suffix: str = ".tmp"):
+    """The one atomic writer: yields a temporary path next to ``path`` for the caller (or a library:
+    SB3's save, rerun's file sink) to write; on success it gets the usual file mode and is renamed
+    over ``path``, on any error it is removed, so ``path`` is never half-written."""
     path = Path(path)
     with naming(path):
-        return _atomic_write_bytes(path, data)
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+        os.close(fd)
+        tmp = Path(name)
+        try:
+            yield tmp
+            os.chmod(tmp, default_file_mode())  # mkstemp makes 0600 files; give the usual mode
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    with atomic_target(path) as tmp:
+        with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, default_file_mode())  # mkstemp makes 0600 files; give the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
@@ -81,17 +88,10 @@ def _json_default(o):
 
 
 def atomic_save_model(model, path: str | Path) -> Path:
-    """``model.save`` to a temporary zip, then rename over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.zip")
-    try:
-        with naming(path):
-            model.save(tmp)
-            os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    """``model.save`` to a temporary zip, then renamed over ``path``."""
+    with atomic_target(path, suffix=".zip") as tmp:  # SB3 adds .zip to a name without it
+        model.save(tmp)
+    return Path(path)
 
 
 def versions() -> dict[str, str]:
@@ -135,8 +135,9 @@ def atomic_savefig(fig, path: str | Path, **savefig_kwargs) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = None) -> None:
-    """The reproducibility bundle: resolved config, the exact command, seed and versions."""
+def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = None, **run_info) -> None:
+    """The reproducibility bundle: resolved config, the exact command, seed and versions
+    (``run_info``: more entries of run.json, e.g. the pass of ``hwattack reproduce``)."""
     command = command_line(argv)
     atomic_write_text(run / "config.yaml", yaml.safe_dump(config, sort_keys=False))
     atomic_write_text(run / "command.txt", command + "\n")
@@ -148,6 +149,7 @@ def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = No
             "cwd": os.getcwd(),
             "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "versions": versions(),
+            **run_info,
         },
     )
 
@@ -188,3 +190,116 @@ def read_json(path: str | Path) -> dict:
     if not isinstance(data, dict):
         raise ConfigError(f"{path} holds a JSON {type(data).__name__}, not an object: the file is damaged")
     return data
+
+
+class RunFolder:
+    """A run folder: its reproducibility bundle, a status marker, the two models and the results,
+    every file written atomically. ``hwattack train``, ``reproduce`` and ``compare`` write one;
+    ``evaluate``, ``record`` and the benchmarks read it."""
+
+    CONFIG = "config.yaml"
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    def __truediv__(self, name: str) -> Path:
+        return self.path / name
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    @classmethod
+    def create(cls, root: str | Path, name: str, config: dict, seed: int, argv: list[str] | None = None,
+               **run_info) -> RunFolder:
+        """A new numbered folder ``root/name_N`` with its bundle; an error leaves no half-made folder."""
+        return cls.with_bundle(new_run_dir(root, name), config, seed, argv, **run_info)
+
+    @classmethod
+    def create_at(cls, path: str | Path, config: dict, seed: int, argv: list[str] | None = None,
+                  replace: bool = False, **run_info) -> RunFolder:
+        """The run folder ``path`` (its parents made); ``replace`` starts an unfinished one again."""
+        import shutil
+
+        path = Path(path)
+        if replace and path.exists():
+            shutil.rmtree(path)
+        path.mkdir(parents=True)
+        return cls.with_bundle(path, config, seed, argv, **run_info)
+
+    @classmethod
+    def with_bundle(cls, path: Path, config: dict, seed: int, argv: list[str] | None = None, **run_info) -> RunFolder:
+        """The bundle written into the new, empty folder ``path``; on an error the folder goes."""
+        import shutil
+
+        try:
+            write_bundle(path, config, seed, argv, **run_info)
+        except BaseException:
+            shutil.rmtree(path, ignore_errors=True)
+            raise
+        return cls(path)
+
+    @classmethod
+    def open(cls, path: str | Path) -> RunFolder:
+        """An existing run folder; anything else is a one-line ConfigError."""
+        from hwattack.config import ConfigError
+
+        path = Path(path)
+        if not path.is_dir():
+            raise ConfigError(f"run folder {str(path)!r} does not exist")
+        if not (path / cls.CONFIG).is_file():
+            raise ConfigError(f"{str(path)!r} is not a run folder: it has no {cls.CONFIG}")
+        return cls(path)
+
+    def config(self):
+        """The run's resolved TrainConfig, validated again."""
+        from pydantic import ValidationError
+
+        from hwattack.config import ConfigError, TrainConfig, format_validation_error, load_yaml
+
+        path = self / self.CONFIG
+        try:
+            return TrainConfig.model_validate(load_yaml(path))
+        except ValidationError as e:
+            raise ConfigError(f"{path}: {format_validation_error(e)}") from None
+
+    def status(self) -> dict:
+        return read_status(self.path)
+
+    def set_status(self, state: str, **details) -> None:
+        write_status(self.path, state, **details)
+
+    def metrics(self) -> dict:
+        return read_json(self / "metrics.json")
+
+    def has_metrics(self) -> bool:
+        return (self / "metrics.json").is_file()
+
+    def save_models(self, defender, attacker) -> None:
+        atomic_save_model(defender, self / "defender.zip")
+        atomic_save_model(attacker, self / "attacker.zip")
+
+    def write_training(self, result, seed: int, train_seconds: float, metrics: dict | None = None,
+                       timings: dict | None = None) -> dict:
+        """metrics.json (deterministic for a seed: the phases and whatever ``metrics`` adds) and
+        timings.json (the wall clock) of a finished training; returns the metrics."""
+        written = {
+            "seed": seed,
+            "total_steps": sum(p["steps"] for p in result.phases),
+            "attacker_trained_steps": result.attacker_steps,
+            "phases": result.phases,
+            **(metrics or {}),
+        }
+        atomic_write_json(self / "metrics.json", written)
+        atomic_write_json(self / "timings.json",
+                          {"train_seconds": round(train_seconds, 2), **(timings or {}), "phases": result.timings})
+        return written
+
+    def write_table(self, rows, caption: str) -> None:
+        """The evaluation table as evaluation.md and evaluation.csv."""
+        from hwattack import evaluation
+
+        atomic_write_text(self / "evaluation.md", evaluation.to_markdown(rows, caption=caption))
+        atomic_write_text(self / "evaluation.csv", evaluation.to_csv(rows))

@@ -26,10 +26,10 @@ from typing import Callable
 
 import gymnasium as gym
 import numpy as np
-import torch
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
@@ -38,7 +38,9 @@ from pydantic import ValidationError
 from hwattack.config import (ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, TrainConfig, deep_merge,
                              format_validation_error, one_line, quote)
 from hwattack.envs.follow import FollowEnv
-from hwattack.players import ModelPlayer, Player, make_player
+from hwattack.players import ModelPlayer, Player, model_factory, spec_factories, spec_factory
+from hwattack import seeds
+from hwattack.compute import DEVICE, use_one_thread
 from hwattack.interrupt import StopFlag
 from hwattack.runs import atomic_save_model, atomic_write_bytes, naming, read_json
 
@@ -83,25 +85,11 @@ MAX_WIDTH = 8192
 STRICTLY_POSITIVE = ("learning_rate", "max_grad_norm", "clip_range")
 
 
-class LinearSchedule:
-    """rl-baselines3-zoo's ``lin_<value>``: the value times SB3's progress_remaining (1 -> 0).
-
-    Each ``learn`` call of a phase ends at 0; with ``reset_num_timesteps=False`` a later phase
-    starts where the run's step count puts it (e.g. 0.4 after 60k of 100k steps).
-    """
-
-    def __init__(self, initial: float):
-        self.initial = initial
-
-    def __call__(self, progress_remaining: float) -> float:
-        return progress_remaining * self.initial
-
-    def __repr__(self) -> str:
-        return f"lin_{self.initial:g}"
-
-
 def parse_schedule(key: str, value, role: str):
-    """A number, or ``lin_<number>`` for a linear decay to 0 (learning_rate only)."""
+    """A number, or ``lin_<number>`` for a linear decay to 0 (learning_rate only), as rl-baselines3-zoo
+    reads it: the value times SB3's progress_remaining (1 -> 0). Each ``learn`` call of a phase
+    ends at 0; with ``reset_num_timesteps=False`` a later phase starts where the run's step count
+    puts it (e.g. 0.4 after 60k of 100k steps)."""
     if not (isinstance(value, str) and key == "learning_rate"):
         return value
     text = value.removeprefix("lin_")
@@ -111,14 +99,14 @@ def parse_schedule(key: str, value, role: str):
         initial = math.nan
     if not (math.isfinite(initial) and initial > 0):
         raise ConfigError(f"{role}.hyperparams.learning_rate = {value!r}; give a number > 0 or lin_<number > 0>, e.g. lin_1e-3")
-    return LinearSchedule(initial)
+    return LinearSchedule(initial, 0.0, 1.0)
 
 
 def check_hyperparams(algo: str, hyperparams: dict, role: str, n_envs: int = 1) -> None:
     """Unknown constructor arguments and out-of-range values are config errors, found before any
     run folder exists."""
     schedule = parse_schedule("learning_rate", hyperparams.get("learning_rate"), role)
-    if isinstance(schedule, LinearSchedule) and schedule.initial > 1:
+    if isinstance(schedule, LinearSchedule) and schedule.start > 1:
         raise ConfigError(f"{role}.hyperparams.learning_rate = {hyperparams['learning_rate']!r}; lin_<x> needs x in (0, 1]")
     for key, (low, high) in HYPERPARAM_RANGES.items():
         value = hyperparams.get(key)
@@ -188,8 +176,11 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
     if "learning_rate" in hp:
         hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
+    if policy == "LstmHistoryPolicy":  # the paper's LSTM decodes the observation by the env's own layout
+        kwargs = hp.setdefault("policy_kwargs", {}).setdefault("features_extractor_kwargs", {})
+        kwargs["layout"] = env.env_method("observation_layout")[0]
     try:
-        model = cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device="cpu", verbose=0, **hp)
+        model = cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device=DEVICE, verbose=0, **hp)
     except Exception as e:  # an unknown policy_kwargs entry, a RuntimeError of torch, a MemoryError
         raise ConfigError(f"{algo} hyperparameters {quote(hp)}: {type(e).__name__}: {one_line(e, 300)}") from None
     if tensorboard_log is None:
@@ -204,7 +195,7 @@ def load_model(algo: str, path: str | Path):
     if not path.is_file():
         raise ConfigError(f"model file {str(path)!r} does not exist")
     try:
-        return algo_class(algo).load(path, device="cpu")
+        return algo_class(algo).load(path, device=DEVICE)
     except Exception as e:  # a truncated or foreign zip: say which file and why
         raise ConfigError(f"cannot load {algo} model from {str(path)!r}: {type(e).__name__}: {e}") from None
 
@@ -308,12 +299,12 @@ def set_pool(vec_env: DummyVecEnv, pool: list[Callable[[], Player]], probabiliti
 
 
 def scripted(specs: list[str], role: str = "attacker") -> list[Callable[[], Player]]:
-    return [lambda spec=spec: make_player(spec, role) for spec in specs]
+    return list(spec_factories(specs, role).values())
 
 
 def frozen_player(model, role: str, name: str, surface: list[str] | None = None,
                   max_attacked: int | None = None) -> Callable[[], Player]:
-    return lambda: ModelPlayer(model, role, name=name, surface=surface, max_attacked=max_attacked)
+    return model_factory(model, role, name, surface, max_attacked)
 
 
 def learned_player(cfg: TrainConfig, model, role: str, name: str = "learned") -> Callable[[], Player]:
@@ -368,18 +359,32 @@ def schedule_plan(cfg: TrainConfig) -> list[PlannedPhase]:
 
 
 def scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
-    """The schedule with every phase scaled so that the total is about ``timesteps`` env steps."""
+    """The schedule scaled to ``timesteps`` env steps, give or take one defender rollout, in whole
+    rollouts (so that what is asked is what trains): the rounds' phases keep their share, rounded
+    to whole rollouts, and the warm-up takes the rest. Every phase keeps at least one rollout, so
+    a ``timesteps`` below one rollout per phase trains that minimum (the schedule line says so)."""
     s = cfg.schedule
     total = s.total_steps
     if total == 0:
         raise ConfigError("--timesteps: the schedule has no steps to scale (all step counts are 0)")
+    d, a = rollout_size(cfg.defender), rollout_size(cfg.attacker)
     f = timesteps / total
-    update = {k: int(round(getattr(s, k) * f)) for k in ("warmup_steps", "defender_steps", "attacker_steps")}
-    emptied = [k for k, v in update.items() if v == 0 and getattr(s, k) > 0 and (k == "warmup_steps" or s.rounds)]
-    if emptied:
-        need = math.ceil(total / min(getattr(s, k) for k in emptied) / 2)
-        raise ConfigError(f"--timesteps {timesteps}: scaled to it, {', '.join(f'schedule.{k}' for k in emptied)} "
-                          f"get 0 steps (schedule.rounds = {s.rounds}); give --timesteps >= {need} or fewer rounds")
+
+    def rollouts(steps: int, chunk: int) -> int:
+        return max(1, round(steps * f / chunk)) if steps > 0 else 0
+
+    per_round = {"defender_steps": rollouts(s.defender_steps, d) * d, "attacker_steps": rollouts(s.attacker_steps, a) * a}
+    if s.rounds == 0:
+        per_round = {"defender_steps": s.defender_steps, "attacker_steps": s.attacker_steps}
+    rest = timesteps - s.rounds * sum(per_round.values())
+    if s.warmup_steps > 0:
+        warmup = max(1, round(rest / d)) * d
+    else:  # no warm-up to take the rest: the defender's phases take it
+        warmup = 0
+        if s.rounds and s.defender_steps > 0:
+            share = per_round["defender_steps"] + rest / s.rounds
+            per_round["defender_steps"] = max(1, round(share / d)) * d
+    update = {"warmup_steps": warmup, **per_round}
     try:
         return TrainConfig.model_validate({**cfg.model_dump(), "schedule": {**s.model_dump(), **update}})
     except ValidationError as e:
@@ -554,7 +559,7 @@ class Checkpoint:
             algo = getattr(cfg, role).algo
             path = unit / f"{role}.zip"
             try:
-                models[role] = algo_class(algo).load(path, env=env, device="cpu")
+                models[role] = algo_class(algo).load(path, env=env, device=DEVICE)
             except Exception as e:
                 raise ConfigError(f"cannot resume: {path} does not load ({type(e).__name__}: {one_line(e, 200)})") from None
             replay = unit / f"{role}_replay.pkl"
@@ -600,7 +605,7 @@ def train(
     ``stop`` is polled at every env step: when it is set the phase in progress is dropped and
     :class:`~hwattack.interrupt.Interrupted` is raised; the checkpoint holds the last completed phase.
     """
-    torch.set_num_threads(1)  # 2 cores, no GPU: more threads make SB3 slower here
+    use_one_thread()
     stop = stop or StopFlag()
     sched = cfg.schedule
     tb = str(run / "tb")
@@ -609,7 +614,7 @@ def train(
     checkpoint = Checkpoint(run)
 
     defender_env = make_role_env(cfg, "defender", cfg.defender.n_envs, seed)
-    attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, seed + 10_000)
+    attacker_env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, seed + seeds.ATTACKER_ENVS)
     if resume:
         state, defender, attacker = checkpoint.load(cfg, defender_env, attacker_env)
         completed, phases, timings = state["completed"], state["phases"], state["timings"]
@@ -617,11 +622,11 @@ def train(
         log(f"resuming after {completed} completed phase(s)")
     else:
         defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
-        attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + 1, tb)
+        attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + seeds.ATTACKER_MODEL, tb)
         completed, phases, timings, snapshot_paths = 0, [], [], []
         state = {}
         checkpoint.save(0, defender, attacker, phases, timings, snapshot_paths)
-    attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device="cpu") for p in snapshot_paths]
+    attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device=DEVICE) for p in snapshot_paths]
 
     best_path = checkpoint.best_path
     selector = None
@@ -673,7 +678,7 @@ def train(
             path,
             cfg.scenario,
             defender=frozen_player(defender, "defender", "learned"),
-            attacker=lambda: make_player(rec.attack, "attacker"),
+            attacker=spec_factory(rec.attack, "attacker"),
             episodes=rec.episodes,
             seed=cfg.evaluation.seed,
             frame_every=rec.frame_every,
@@ -711,7 +716,7 @@ def train(
         validation = selector.state_dict() | {"kept_step": selector.best_step, "final_step": int(defender.num_timesteps)}
         log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f} m; "
             f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f} m)")
-        defender = algo_class(cfg.defender.algo).load(best_path, device="cpu")
+        defender = algo_class(cfg.defender.algo).load(best_path, device=DEVICE)
     return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation)
 
 
@@ -748,7 +753,7 @@ def validation_score(cfg: TrainConfig, model) -> float:
     from hwattack.evaluation import mean_abs_deviation_batched
 
     v = cfg.validation
-    attackers = {spec: (lambda spec=spec: make_player(spec, "attacker")) for spec in v.attacks}
+    attackers = spec_factories(v.attacks, "attacker")
     scores = mean_abs_deviation_batched(cfg.scenario, ModelPlayer(model, "defender"), attackers, v.episodes, v.seed)
     return float(np.mean(list(scores.values())))
 
@@ -770,4 +775,4 @@ def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probabili
 def _freeze(model, algo: str, path: Path):
     """An independent, frozen copy of ``model`` (saved to ``path`` as a snapshot artefact)."""
     atomic_save_model(model, path)
-    return algo_class(algo).load(path, device="cpu")
+    return algo_class(algo).load(path, device=DEVICE)

@@ -112,9 +112,12 @@ def test_batched_validation_plays_the_same_episodes_as_evaluate(algo):
     model.learn(64)  # weights away from their initialisation
     attackers = {s: (lambda s=s: make_player(s, "attacker")) for s in ("none", "switching", "constant")}
     batched = mean_abs_deviation_batched(scenario, ModelPlayer(model, "defender"), attackers, 3, 500)
-    rows = summarize(evaluate(scenario, {"learned": lambda: ModelPlayer(model, "defender")}, attackers, 3, 500))
+    rows = summarize(evaluate(scenario, {"learned": lambda: ModelPlayer(model, "defender")}, attackers, 3, 500, batched=False))
+    in_lockstep = summarize(evaluate(scenario, {"learned": lambda: ModelPlayer(model, "defender")}, attackers, 3, 500))
     cells = {r.attacker: r for r in summarize(evaluate_batched(scenario, ModelPlayer(model, "defender"), attackers, 3, 500))}
-    for r in rows:
+    assert [(r.defender, r.attacker) for r in in_lockstep] == [(r.defender, r.attacker) for r in rows]
+    for r, lockstep in zip(rows, in_lockstep):
+        assert lockstep.mean_abs_deviation == pytest.approx(r.mean_abs_deviation, rel=1e-6)
         assert batched[r.attacker] == pytest.approx(r.mean_abs_deviation, rel=1e-6)
         for key in ("mean_abs_deviation", "final_abs_deviation", "mean_regret", "collision_rate"):
             assert getattr(cells[r.attacker], key) == pytest.approx(getattr(r, key), rel=1e-6, abs=1e-12)

@@ -233,7 +233,7 @@ def test_every_algorithm_resolves_builds_and_dumps_its_config(algo, tmp_path):
 
 
 def test_run_script_ends_a_bad_config_with_one_line_and_exit_2(capsys):
-    from hwattack.cli import fail, run_script
+    from hwattack.cli.common import fail, run_script
     from hwattack.config import ConfigError
 
     def bad_set():
@@ -267,6 +267,29 @@ def test_the_schedule_line_gives_the_env_steps_the_run_takes(trained_run):
     run, proc = trained_run
     taken = json.loads((run / "metrics.json").read_text())["total_steps"]
     assert schedule_env_steps(TrainConfig.model_validate(load_yaml(run / "config.yaml"))) == taken
-    said = re.search(r"(\d+) env steps in whole rollouts \(asked: (\d+)\)", proc.stderr)
-    assert said and int(said.group(1)) == taken and int(said.group(2)) < taken  # 256 asked: whole rollouts are more
+    said = re.search(r"(\d+) env steps in whole rollouts( \(asked: (\d+)\))?", proc.stderr)
+    assert said and int(said.group(1)) == taken
+    assert abs(taken - 256) <= 2 * 16, "--timesteps 256 trains 256 steps, give or take one rollout (2 envs x 16)"
+    assert (said.group(2) is None) == (taken == 256)  # the line says what was asked when it differs
     assert "hyperparams" not in proc.stderr and "'learning_rate'" not in proc.stderr  # only with --verbose
+
+
+@pytest.mark.parametrize("asked", [10_000, 50_000, 123_456, 300_000])
+def test_timesteps_train_what_is_asked_give_or_take_one_rollout(asked):
+    from hwattack.config import resolve_train_config
+    from hwattack.training import rollout_size, scale_schedule, schedule_env_steps
+
+    cfg = scale_schedule(resolve_train_config("follow"), asked)
+    assert abs(schedule_env_steps(cfg) - asked) <= rollout_size(cfg.defender)
+    assert schedule_env_steps(cfg) == cfg.schedule.total_steps  # whole rollouts already: nothing is rounded up later
+    s = cfg.schedule
+    assert min(s.warmup_steps, s.attacker_steps, s.defender_steps) > 0  # no phase emptied
+
+
+def test_timesteps_below_one_rollout_per_phase_train_that_minimum():
+    result = run_cli("train", "--timesteps", "4096", "--dry-run")
+    assert result.exit_code == 0
+    from hwattack.config import resolve_train_config
+    from hwattack.training import scale_schedule, schedule_env_steps
+
+    assert schedule_env_steps(scale_schedule(resolve_train_config("follow"), 4096)) == 2048 + 2 * (1024 + 2048)

@@ -87,7 +87,7 @@ for line in sys.stdin:
 WRITE, COMMIT, PRUNE = "hwattack.training:Checkpoint._write", "hwattack.training:Checkpoint._commit", "hwattack.training:Checkpoint._prune"
 STEP = "hwattack.callbacks.progress:ScheduleProgressCallback._on_step"
 EVALUATE = "hwattack.evaluation:evaluate"
-RESULTS = "hwattack.cli:_write_tables"
+RESULTS = "hwattack.cli.train:write_results"
 
 
 @dataclass

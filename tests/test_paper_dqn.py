@@ -1,6 +1,7 @@
 """The paper's learner: action grids, the discrete wrapper, the LSTM history extractor, and a
 DQN model trained, saved, loaded and embedded as a player with its own history length."""
 
+import itertools
 import math
 
 import numpy as np
@@ -12,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 from hwattack import game
 from hwattack.config import ConfigError, resolve_train_config
 from hwattack.envs.follow import FollowEnv
+from hwattack.observation import READINGS_BLOCKS, ObservationLayout
 from hwattack.paper_dqn import DiscreteGameActions, HistoryLSTM, PaperDQN, action_table
 from hwattack.players import Defence, ModelPlayer, make_player
 from hwattack.training import build_model, load_model, make_role_env
@@ -65,7 +67,7 @@ def test_wrapper_plays_grid_points_in_the_game():
 def test_history_lstm_reads_the_window_in_time_order():
     steps = 66
     box = spaces.Box(-10, 10, shape=(steps * 5 + 4,), dtype=np.float32)
-    extractor = HistoryLSTM(box, lstm_hidden_size=8)
+    extractor = HistoryLSTM(box, lstm_hidden_size=8, layout=ObservationLayout(steps, ("residuals",)))
     assert extractor.features_dim == 8 + 4
     obs = torch.randn(3, steps * 5 + 4)
     features = extractor(obs)
@@ -76,8 +78,33 @@ def test_history_lstm_reads_the_window_in_time_order():
     assert torch.allclose(features[:, :8], h[-1])
     with pytest.raises(ValueError, match="not a history"):
         HistoryLSTM(spaces.Box(-1, 1, shape=(7,)))
-    for extra in (0, 4, 8, 12):  # none; readings; and one or two averages of them
-        assert HistoryLSTM(spaces.Box(-10, 10, shape=(steps * 5 + extra,)), lstm_hidden_size=8).steps == steps
+    with pytest.raises(ValueError, match="does not match its layout"):
+        HistoryLSTM(box, layout=ObservationLayout(steps))
+    for blocks in ((), ("residuals",), ("residuals", "average"), READINGS_BLOCKS):
+        layout = ObservationLayout(steps, blocks)
+        extractor = HistoryLSTM(spaces.Box(-10, 10, shape=(layout.size,)), lstm_hidden_size=8, layout=layout)
+        assert (extractor.steps, extractor.features_dim) == (steps, 8 + 4 * len(blocks))
+
+
+def test_every_valid_observation_config_builds_and_runs_the_papers_lstm():
+    # the layout, not a guess from the size, decides where the history ends
+    built = 0
+    for readings, fast, slow in itertools.product(("none", "residual_to_median", "residual_to_fused"), (0.0, 5.0), (0.0, 50.0)):
+        try:
+            cfg = resolve_train_config("follow", overrides=[
+                "defender.algo=paper_dqn", "defender.n_envs=1", f"scenario.observation.readings={readings}",
+                f"scenario.observation.readings_smoothing={fast}", f"scenario.observation.readings_smoothing_slow={slow}"])
+        except ConfigError:  # a slow average without the fast one
+            continue
+        built += 1
+        env = make_role_env(cfg, "defender", 1, 0)
+        model = build_model("paper_dqn", cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
+        layout = env.env_method("observation_layout")[0]
+        assert model.policy.q_net.features_extractor.layout == layout
+        assert env.observation_space.shape == (layout.size,)
+        model.predict(env.reset(), deterministic=True)
+        env.close()
+    assert built >= 9
 
 
 def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():

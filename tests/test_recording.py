@@ -13,7 +13,8 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from hwattack import cli_record, evaluation, game, recording
+from hwattack import evaluation, game, recording
+from hwattack.cli import record as cli_record
 from hwattack.config import ScenarioConfig
 from hwattack.game import SENSORS
 from hwattack.players import make_player

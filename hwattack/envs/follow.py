@@ -29,16 +29,15 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from hwattack import game, theory
+from hwattack.observation import FEATURES_PER_STEP, MAX_HISTORY, ObservationLayout
 from hwattack.config import ConfigError, ScenarioConfig, deep_merge, validate_scenario
-from hwattack.players import Defence, Player, make_player
+from hwattack.players import Defence, Player, spec_factory
 
 OBS_CLIP = 10.0
 ROLES = ("defender", "attacker")
 LEADER_COLOR = (220, 120, 40)  # orange
 FOLLOWER_COLOR = (50, 200, 0)  # highway-env's ego green
 CRASH_COLOR = (255, 100, 100)  # highway-env's red
-FEATURES_PER_STEP = game.N_SENSORS + 1  # own last action (4) + last deviation
-MAX_HISTORY = 1000  # steps, as ObservationConfig.history allows
 
 
 class GameObservation(ObservationType):
@@ -135,7 +134,7 @@ class FollowEnv(AbstractEnv):
 
     def _spec_factory(self, spec: str) -> Callable[[], Player]:
         role = "attacker" if self.params.player == "defender" else "defender"
-        return lambda: make_player(spec, role)
+        return spec_factory(spec, role)
 
     def set_opponents(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
         """Replace the opponent pool; one factory is drawn (with ``probabilities``) at every reset."""
@@ -150,27 +149,30 @@ class FollowEnv(AbstractEnv):
         self.observation_space = self.observation_type.space()
         self.action_space = spaces.Box(-1.0, 1.0, shape=(game.N_SENSORS,), dtype=np.float32)
 
-    def observation_size(self, role: str, steps: int | None = None) -> int:
-        return (steps or self.params.observation.history) * FEATURES_PER_STEP + self._readings_size(role)
-
-    def _readings_size(self, role: str) -> int:
-        """Entries after the history: the defender's current residuals, then their average."""
+    def observation_layout(self, role: str | None = None, steps: int | None = None) -> ObservationLayout:
+        """Where each part of ``role``'s observation sits (by default the role the gym action plays)."""
+        role = role or self.params.player
         obs = self.params.observation
-        if role != "defender" or obs.readings == "none":
-            return 0
-        return game.N_SENSORS * (1 + (obs.readings_smoothing > 0) + (obs.readings_smoothing_slow > 0))
+        blocks: tuple[str, ...] = ()
+        if role == "defender" and obs.readings != "none":
+            blocks = ("residuals",) + ("average",) * (obs.readings_smoothing > 0) + ("slow_average",) * (obs.readings_smoothing_slow > 0)
+        return ObservationLayout(steps or obs.history, blocks)
+
+    def observation_size(self, role: str, steps: int | None = None) -> int:
+        return self.observation_layout(role, steps).size
 
     def history_steps(self, role: str, observation_size: int) -> int:
         """The history length of a policy whose observation of ``role`` has ``observation_size``
         entries (an embedded model may observe more steps than the learner)."""
-        extra = self._readings_size(role)
-        steps, rest = divmod(observation_size - extra, FEATURES_PER_STEP)
-        if rest or not 1 <= steps <= MAX_HISTORY:
+        layout = self.observation_layout(role)
+        steps = layout.steps_for(observation_size)
+        if steps is None:
+            extra = layout.readings_size
             raise ValueError(
                 f"a {role} model with {observation_size} observation entries does not fit this scenario: "
-                f"it observes 5 per history step (up to {MAX_HISTORY})"
+                f"it observes {FEATURES_PER_STEP} per history step (up to {MAX_HISTORY})"
                 + (f" plus {extra} readings" if extra else "")
-                + f"; this scenario's {role} observes {self.observation_size(role)}"
+                + f"; this scenario's {role} observes {layout.size}"
             )
         if steps > self.history_buffer:  # called at reset: the older rows are zeros anyway
             grow = steps - self.history_buffer

@@ -1,7 +1,6 @@
 """``hwattack record`` and ``hwattack view``: Rerun recordings of seeded episodes, and a viewer for them.
 
-:func:`register` adds both commands to the main typer app (``hwattack.cli``). The helpers of
-``hwattack.cli`` are imported inside the commands, so this module can be imported from either side.
+:func:`register` adds both commands to the main typer app (``hwattack.cli``).
 """
 
 from __future__ import annotations
@@ -33,16 +32,18 @@ def record(
     label: Optional[str] = typer.Option(None, "--label", help="A label for the events, e.g. `round 2` (default: the run folder's name)."),
 ) -> None:
     """Record seeded episodes into one .rrd file for the Rerun viewer (no display needed)."""
-    from hwattack import cli, recording
-    from hwattack.config import ConfigError, resolve_train_config
-    from hwattack.players import make_player, validate_spec
+    from hwattack import recording
+    from hwattack.cli import common as cli
+    from hwattack.config import ConfigError, override_config, resolve_train_config
+    from hwattack.runs import RunFolder
+    from hwattack.players import spec_factory, validate_spec
     from hwattack.training import learned_player
 
     if run_dir is not None:
         if scenario is not None:
             cli.fail("--scenario is for recordings without a run folder; a run folder brings its own scenario")
         try:
-            cfg = cli._override(cli._load_run_config(run_dir), set_)
+            cfg = override_config(RunFolder.open(run_dir).config(), set_)
         except ConfigError as e:
             cli.fail(str(e))
     else:
@@ -63,14 +64,14 @@ def record(
         if spec == LEARNED:
             algo = getattr(cfg, role).algo
             cli.console.print(f"loading {run_dir / f'{role}.zip'} ({cli.PICKLE_WARNING})", highlight=False, soft_wrap=True)
-            model = cli._load_or_fail(algo, run_dir / f"{role}.zip")
+            model = cli.load_model(algo, run_dir / f"{role}.zip")
             factories[role] = learned_player(cfg, model, role, LEARNED)
         else:
             try:
                 validate_spec(spec, role)
             except ValueError as e:
                 cli.fail(str(e))
-            factories[role] = lambda spec=spec, role=role: make_player(spec, role)
+            factories[role] = spec_factory(spec, role)
 
     if seed is None:
         seed = cfg.evaluation.seed
@@ -125,7 +126,8 @@ def view(
     grpc_port: int = typer.Option(9876, "--grpc-port", min=1, max=65535, help="gRPC port the web viewer reads from (with --web)."),
 ) -> None:
     """Open a recording: a native viewer where there is a display, or `--web` on a headless machine."""
-    from hwattack import cli, recording
+    from hwattack import recording
+    from hwattack.cli import common as cli
     from hwattack.interrupt import call_child
 
     try:

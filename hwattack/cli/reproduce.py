@@ -1,7 +1,6 @@
 """``hwattack reproduce``: the paper's three experiments end to end (:mod:`hwattack.reproduce`).
 
-:func:`register` adds the command to the main typer app (``hwattack.cli``). The helpers of
-``hwattack.cli`` are imported inside the command, so this module can be imported from either side.
+:func:`register` adds the command to the main typer app (``hwattack.cli``).
 """
 
 from __future__ import annotations
@@ -35,7 +34,8 @@ def reproduce(
     LAW/att2all.rrd; and for all passes results.json (every number, deterministic for a seed, with
     the paper's "close to 10 m" beside each law) and timings.json.
     """
-    from hwattack import cli, runs
+    from hwattack import runs
+    from hwattack.cli import common as cli
     from hwattack import reproduce as rp
     from hwattack.config import ConfigError
     from hwattack.interrupt import Interrupted, StopFlag
@@ -71,7 +71,7 @@ def reproduce(
     started = time.perf_counter()
     with StopFlag() as stop:
         try:
-            with cli._progress() as bar:
+            with cli.progress() as bar:
                 tasks: dict[str, int] = {}
 
                 def task(description: str, total: int):
@@ -112,44 +112,34 @@ def reproduce(
 
 
 def _table(rows: list[dict], results: dict, law: str):
-    from rich.table import Table
+    from hwattack.tables import Column, Table, text
 
     seeds = results["episode_seeds"]
-    table = Table(title=f"follower law {law}: {results['episodes']} episode(s) per cell, seeds {seeds[0]}..{seeds[1]}; "
-                        f"training seed {results['seed']}")
-    columns = [("experiment", "experiment"), ("attacker", "attacker"), ("defender", "defender"),
-               ("mean_abs_deviation", "mean |dev| m"), ("final_deviation", "final dev m"),
-               ("mean_regret", "regret m^2"), ("beacon_weight_first_10s", "w_beacon 0-10 s"),
-               ("beacon_weight_last_10s", "w_beacon last 10 s"), ("mean_bias", "bias m/s"),
-               ("collisions", "coll.")]
-    for key, title in columns:
-        table.add_column(title, justify="left" if key in ("experiment", "attacker", "defender") else "right")
-    previous = None
-    for r in rows:
-        if previous is not None and (r["experiment"], r["attacker"]) != previous:
-            table.add_section()
-        previous = (r["experiment"], r["attacker"])
-        table.add_row(*(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k, _ in columns))
-    return table
+    columns = [text("experiment"), text("attacker"), text("defender"),
+               Column("mean_abs_deviation", "mean |dev| m"), Column("final_deviation", "final dev m"),
+               Column("mean_regret", "regret m^2"), Column("beacon_weight_first_10s", "w_beacon 0-10 s"),
+               Column("beacon_weight_last_10s", "w_beacon last 10 s"), Column("mean_bias", "bias m/s"),
+               Column("collisions", "coll.")]
+    title = (f"follower law {law}: {results['episodes']} episode(s) per cell, seeds {seeds[0]}..{seeds[1]}; "
+             f"training seed {results['seed']}")
+    return Table(columns, rows, title=title, group_by=("experiment", "attacker")).rich()
 
 
 def _claim_table(claim: dict):
     """The paper's "close to 10 m" under the all-sensor attack beside each law: final deviation [m]."""
-    from rich.table import Table
+    from hwattack.tables import Column, Table, text
 
-    table = Table(title=f"att2all: the paper's deviation \"close to {claim['paper_deviation_m']:g} m\" after 100 s, per law (final deviation m, collisions)")
-    table.add_column("law")
-    table.add_column("s", justify="right")
-    table.add_column("closed form w_iv^T tau", justify="right")
-    first = claim["rows"][0]["measured"]
-    for m in first:
-        table.add_column(f"{m['defender']} vs {m['attacker']}", justify="right")
+    measured_names = [f"{m['defender']} vs {m['attacker']}" for m in claim["rows"][0]["measured"]]
+    columns = [text("law"), Column("s"), Column("closed", "closed form w_iv^T tau"), *(Column(n) for n in measured_names)]
+    rows = []
     for r in claim["rows"]:
         cf = r["closed_form_inverse_variance"]
         closed = f"{cf['deviation_at_end']:.3g}" + (f" (coll. {cf['collision_time']:g} s)" if cf["collision_time"] is not None else "")
-        measured = [f"{m['final_deviation']:.3g} ({m['collisions']}/{m['episodes']})" for m in r["measured"]]
-        table.add_row(r["law"], f"{r['seconds']:g}", closed, *measured)
-    return table
+        measured = {n: f"{m['final_deviation']:.3g} ({m['collisions']}/{m['episodes']})" for n, m in zip(measured_names, r["measured"])}
+        rows.append({"law": r["law"], "s": f"{r['seconds']:g}", "closed": closed, **measured})
+    title = (f"att2all: the paper's deviation \"close to {claim['paper_deviation_m']:g} m\" after 100 s, per law "
+             "(final deviation m, collisions)")
+    return Table(columns, rows, title=title).rich()
 
 
 def register(app: typer.Typer) -> None:

@@ -13,6 +13,8 @@ from typing import Optional
 
 import typer
 
+from hwattack import seeds
+
 DEFAULT_ALGOS = "recurrent-ppo,ppo,a2c,sac,td3,tqc,paper-dqn"
 
 
@@ -31,7 +33,7 @@ def compare(
     timesteps: int = typer.Option(50_000, "--timesteps", "-n", min=1, help="Training env steps per run (the schedule is scaled to it)."),
     br_timesteps: int = typer.Option(20_000, "--br-timesteps", min=1, help="Env steps of each fresh best-response attacker."),
     episodes: int = typer.Option(10, "--episodes", min=1, help="Evaluation episodes per attack and defender."),
-    eval_seed: int = typer.Option(3_000_000, "--eval-seed", min=0, help="First evaluation episode seed (apart from training seeds)."),
+    eval_seed: int = typer.Option(seeds.COMPARE, "--eval-seed", min=0, help="First evaluation episode seed (apart from training seeds)."),
     set_: list[str] = typer.Option([], "--set", help="Override for every run, or `ALGO:key=value` for one algorithm's runs (repeatable)."),
     backend: str = typer.Option("local", "--backend", help="local (a process pool) or ray (tasks on a running cluster)."),
     address: Optional[str] = typer.Option(None, "--address", help="With --backend ray: the cluster, e.g. 127.0.0.1:6379."),
@@ -43,7 +45,7 @@ def compare(
     scripted attacks and a fresh best response per defender (the strongest attack decides)."""
     from hwattack import compare as cmp
     from hwattack import runs
-    from hwattack.cli import PICKLE_WARNING, _progress, console, fail, out
+    from hwattack.cli.common import PICKLE_WARNING, console, fail, out, progress
     from hwattack.config import ConfigError
     from hwattack.interrupt import exit_code
 
@@ -97,7 +99,7 @@ def compare(
     )
 
     started = time.perf_counter()
-    with _progress() as bar:
+    with progress() as bar:
         task = bar.add_task("compare", total=len(jobs), completed=len(finished))
 
         def done(job, result) -> None:
