@@ -293,3 +293,11 @@ def test_timesteps_below_one_rollout_per_phase_train_that_minimum():
     from hwattack.training import scale_schedule, schedule_env_steps
 
     assert schedule_env_steps(scale_schedule(resolve_train_config("follow"), 4096)) == 2048 + 2 * (1024 + 2048)
+
+
+def test_eval_episodes_sets_the_evaluation_of_a_small_run():
+    import yaml
+
+    result = run_cli("train", "--eval-episodes", "2", "--dry-run")
+    assert result.exit_code == 0 and yaml.safe_load(result.stdout)["evaluation"]["episodes"] == 2
+    assert run_cli("train", "--eval-episodes", "0", "--dry-run").exit_code == 2

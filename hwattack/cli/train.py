@@ -17,6 +17,7 @@ def train(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML merged over the scenario's."),
     set_: list[str] = typer.Option([], "--set", help="Override a dotted key, e.g. schedule.rounds=3 (repeatable)."),
     timesteps: Optional[int] = typer.Option(None, "--timesteps", "-n", min=1, help="Total env steps, give or take one rollout; the schedule is scaled to it."),
+    eval_episodes: Optional[int] = typer.Option(None, "--eval-episodes", min=1, help="Evaluation episodes per cell (default: evaluation.episodes, 5)."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Seed; drawn and printed when not given."),
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
     algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm: recurrent_ppo (default), ppo, a2c, sac, td3, tqc, ddpg, paper_dqn."),
@@ -37,7 +38,8 @@ def train(
 
     if resume is not None:
         given = [name for name, v in (("--config", config), ("--set", set_), ("--timesteps", timesteps),
-                                      ("--seed", seed), ("--algo", algo), ("--no-record", no_record)) if v]
+                                      ("--eval-episodes", eval_episodes), ("--seed", seed), ("--algo", algo),
+                                      ("--no-record", no_record)) if v]
         if given:
             fail(f"--resume continues a run with its own config.yaml and seed; drop {', '.join(given)}")
         folder = runs.RunFolder.open(resume)
@@ -52,6 +54,8 @@ def train(
         extra: dict = {"defender": {"algo": algo}} if algo else {}
         if no_record:
             extra["recording"] = {"enabled": False}
+        if eval_episodes is not None:
+            extra["evaluation"] = {"episodes": eval_episodes}
         cfg = resolve_train_config(scenario, config, set_, extra)
         if timesteps is not None:
             cfg = scale_schedule(cfg, timesteps)

@@ -1,0 +1,3 @@
+from hwattack.cli import app
+
+app(prog_name="hwattack")
