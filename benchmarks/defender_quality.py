@@ -12,8 +12,10 @@ bias of either sign is played in the scenario with attack.sign set to it.
   (b) the switching-target attack (both signs): learned / oracle;
   (c) a constant full bias on every sensor (both signs): learned / static:camera, the best static choice;
   (d) exploitability, per threat model (config.THREAT_MODELS "beacon" and "switching"): the learned
-      defender's mean regret under the strongest of --br-seeds best responses (fresh attackers of the
-      run's attacker algorithm, --br-steps env steps each, held to the threat model), over its mean
+      defender's mean regret under the strongest adaptive attack: --br-seeds best responses (fresh
+      attackers of the run's attacker algorithm, --br-steps env steps each) and a search-based attacker
+      (hwattack.search: --search-trials proposals of parametric waves, found on seeds of its own and
+      scored on the held-out ones), all held to the threat model; over its mean
       regret under the strongest scripted attack of the same threat model: constant biases of every
       sensor it allows, both signs, sizes 1, 1/2, 1/5, 1/10 and 1/20 tau; ramps; switching and
       hopping when it allows any sensor. The strongest attack found, learned or scripted, decides;
@@ -44,8 +46,8 @@ TARGETS = {  # name: (what, bound)
     "a_iv": ("constant beacon bias: learned / inverse variance", 0.1),
     "b": ("switching: learned / oracle", 1.5),
     "c": ("all sensors: learned / static:camera", 1.1),
-    "d_beacon": ("beacon threat: best-response regret / strongest scripted regret", 1.5),
-    "d_switching": ("switching threat: best-response regret / strongest scripted regret", 1.5),
+    "d_beacon": ("beacon threat: strongest adaptive (best response or search) regret / strongest scripted regret", 1.5),
+    "d_switching": ("switching threat: strongest adaptive (best response or search) regret / strongest scripted regret", 1.5),
     "e": ("no attack: learned / inverse variance", 1.1),
     "f": ("worst of the (f) cells: learned / oracle", 1.5),
     "collisions": ("learned collision rate over every cell", 0.0),
@@ -62,9 +64,13 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=seeds.DEFENDER_QUALITY)
     parser.add_argument("--br-steps", type=int, default=120_000, help="env steps of each best response (default 120k)")
     parser.add_argument("--br-seeds", type=int, default=2, help="best responses per threat model (default 2)")
+    parser.add_argument("--search-trials", type=int, default=96,
+                        help="proposals of the search-based attacker per threat model (default 96; 0: no search)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the run's config (repeatable)")
     args = parser.parse_args()
+    if args.search_trials < 0:
+        parser.error("--search-trials must be >= 0")
     for name in ("episodes", "scan_episodes", "br_seeds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -89,6 +95,7 @@ def measure(run: Path, args) -> dict:
     use_one_thread()
     from hwattack.evaluation import evaluate, evaluate_batched, summarize
     from hwattack.players import FixedBiasAttack, ModelPlayer, model_factory, spec_factories, spec_factory
+    from hwattack.search import describe, search_attack
     from hwattack.training import best_response_config, load_model, train_best_response
 
     started = time.perf_counter()
@@ -140,7 +147,8 @@ def measure(run: Path, args) -> dict:
                              for sign in (1, -1)]
     n_brs = 2 * args.br_seeds
     with progress:
-        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * n_brs)
+        searches = 2 if args.search_trials else 0
+        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * n_brs + 2 * searches)
         for name, attacker, sign in table:
             play(name, attacker, scenario(sign), baselines)
         for threat, entries in scan.items():
@@ -158,6 +166,17 @@ def measure(run: Path, args) -> dict:
                 play(f"{threat} best response {k}", attacker, br_cfg.scenario,
                      {d: baselines[d] for d in ("oracle", "inverse_variance")})
         br_seconds = time.perf_counter() - br_seconds
+        search_seconds = time.perf_counter()
+        found = {}
+        for threat in scan if args.search_trials else ():
+            br_cfg = best_response_config(cfg, threat)
+            result = search_attack(br_cfg.scenario, model_factory(model, "defender"), trials=args.search_trials)
+            progress.advance(task)
+            found[threat] = {"attack": describe(result.params), "params": result.params, "search_regret": result.regret,
+                             "seconds": round(result.seconds)}
+            # scored on the held-out episodes of the best responses, not on the ones it was found on
+            play(f"{threat} search", result.attacker(), br_cfg.scenario, {d: baselines[d] for d in ("oracle", "inverse_variance")})
+        search_seconds = time.perf_counter() - search_seconds
 
     def ratio(attack, over, key="mean_abs_deviation", defender="learned"):
         return cells[attack][defender][key] / cells[attack][over][key]
@@ -170,7 +189,7 @@ def measure(run: Path, args) -> dict:
     strongest = {}
     for threat in scan:
         scripted = [n for n, _, _ in scan[threat]] + [n for n, _, _ in table if _in_threat(n, threat)]
-        brs = [f"{threat} best response {k}" for k in range(args.br_seeds)]
+        brs = [f"{threat} best response {k}" for k in range(args.br_seeds)] + ([f"{threat} search"] if found else [])
         worst_scripted = max(scripted, key=lambda n: cells[n]["learned"]["mean_regret"])
         worst_br = max(brs, key=lambda n: cells[n]["learned"]["mean_regret"])
         strongest[threat] = {"scripted": worst_scripted, "best_response": worst_br}
@@ -185,6 +204,7 @@ def measure(run: Path, args) -> dict:
         "br_seeds": args.br_seeds, "attacker_algo": cfg.attacker.algo,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, no GPU",
         "seconds": round(time.perf_counter() - started), "best_response_seconds": round(br_seconds),
+        "search_trials": args.search_trials, "search_seconds": round(search_seconds), "search": found,
         "targets": targets, "strongest": strongest, "cells": cells,
     }
 
@@ -207,21 +227,25 @@ def report(results: list[dict]) -> None:
     rows = []
     for key, (what, bound) in TARGETS.items():
         row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
-        for s, r in zip(seeds, results):
+        for i, r in enumerate(results):  # keyed by position: two runs may share a training seed
             v = r["targets"][key]
-            row[s] = (f"{v:.0%}" if key == "collisions" else f"{v:.2f}") + ("" if v <= bound + 1e-12 else " (not met)")
+            row[f"run {i}"] = (f"{v:.0%}" if key == "collisions" else f"{v:.2f}") + ("" if v <= bound + 1e-12 else " (not met)")
         rows.append(row)
-    print(Table([text("target"), *(Column(s, f"seed {s}") for s in seeds), Column("bound")], rows).markdown())
+    print(Table([text("target"), *(Column(f"run {i}", f"seed {s}") for i, s in enumerate(seeds)), Column("bound")], rows).markdown())
     for r in results:
         names = ["learned", *[d for d in (*BASELINES, *FEEDBACK_BASELINES) if d in r["cells"]["none"]]]
         cells = [{"attack": attack, **{d: f"{row[d]['mean_abs_deviation']:.3g} ({row[d]['collision_rate']:.0%})" for d in names if d in row}}
                  for attack, row in r["cells"].items() if " scan: " not in attack]
         print(Table([text("attack"), *(Column(d) for d in names)], cells,
                     title=f"seed {r['training_seed']}: mean |deviation| in m (collision rate)").markdown())
+        for threat, found in r.get("search", {}).items():
+            held = r["cells"][f"{threat} search"]["learned"]
+            print(f"{threat} threat: the search ({r['search_trials']} proposals, {found['seconds']} s) found {found['attack']}: "
+                  f"{held['mean_abs_deviation']:.3g} m on the held-out episodes")
         for threat, which in r["strongest"].items():
             br, sc = (r["cells"][which[k]]["learned"] for k in ("best_response", "scripted"))
             print(f"{threat} threat: strongest scripted {which['scripted']!r} (regret {sc['mean_regret']:.3g} m^2, "
-                  f"{sc['mean_abs_deviation']:.3g} m), strongest best response {which['best_response']!r} "
+                  f"{sc['mean_abs_deviation']:.3g} m), strongest adaptive attack {which['best_response']!r} "
                   f"(regret {br['mean_regret']:.3g} m^2, {br['mean_abs_deviation']:.3g} m)")
 
 

@@ -224,6 +224,49 @@ class FixedBiasAttack(RandomBiasAttack):
         self.bias = self.fraction * env.tau * self.mask
 
 
+class WaveAttack(Attacker):
+    """A parametric attack for search-based attackers (:mod:`hwattack.search`): on each sensor a bias
+    of ``amplitude[k]`` x tau_k (in [-1, 1]) shaped in time by ``wave`` with ``period`` seconds:
+
+    * ``constant``: the bias all episode long;
+    * ``square``: its sign flips every half period, sensor k shifted by ``phase[k]`` periods;
+    * ``pulse``: on for ``duty`` of each period from ``phase[k]`` periods on, off otherwise (sensors
+      with disjoint windows take turns: a switching attack);
+    * ``ramp``: from 0 to the full bias over one period, then held.
+
+    The env projects each step's injection onto the threat model. Not a spec kind: built with its
+    parameters, as FixedBiasAttack is."""
+
+    WAVES = ("constant", "square", "pulse", "ramp")
+
+    def __init__(self, amplitude, wave: str = "constant", period: float = 10.0, phase=None, duty: float = 0.5,
+                 name: str = "wave"):
+        if wave not in self.WAVES:
+            raise ValueError(f"unknown wave {wave!r}; valid: {list(self.WAVES)}")
+        amplitude = np.asarray(amplitude, dtype=float)
+        if amplitude.shape != (N_SENSORS,) or not np.all(np.abs(amplitude) <= 1.0):
+            raise ValueError(f"amplitude must be {N_SENSORS} values in [-1, 1] (of tau), got {amplitude.tolist()}")
+        if not (period > 0 and 0 < duty <= 1):
+            raise ValueError(f"period must be > 0 s and duty in (0, 1], got {period!r} and {duty!r}")
+        super().__init__(name, None)
+        self.amplitude, self.wave, self.period, self.duty = amplitude, wave, float(period), float(duty)
+        self.phase = np.zeros(N_SENSORS) if phase is None else np.asarray(phase, dtype=float) % 1.0
+
+    def shape(self, t: float) -> np.ndarray:
+        """The per-sensor factor in [-1, 1] at time ``t`` [s]."""
+        cycle = (t / self.period + self.phase) % 1.0
+        if self.wave == "constant":
+            return np.ones(N_SENSORS)
+        if self.wave == "square":
+            return np.where(cycle < 0.5, 1.0, -1.0)
+        if self.wave == "pulse":
+            return (cycle < self.duty).astype(float)
+        return np.full(N_SENSORS, min(1.0, t / self.period))
+
+    def act(self, env):
+        return self.shape(env.step_count * env.params.dt) * self.amplitude * env.tau * self.mask
+
+
 class RampAttack(Attacker):
     """A slow ramp from 0 to the full bias over ``ramp_duration`` seconds, then held."""
 

@@ -24,7 +24,7 @@ def test_the_package_has_no_import_circle():
 
 def test_a_command_imports_the_shared_cli_module_not_another_command():
     graph = grimp.build_graph("hwattack", exclude_type_checking_imports=True)
-    commands = [m for m in graph.find_children("hwattack.cli") if m != "hwattack.cli.common"]
+    commands = [m for m in graph.find_children("hwattack.cli") if m not in ("hwattack.cli.common", "hwattack.cli.__main__")]
     assert len(commands) >= 6
     for command in commands:
         cli_imports = {m for m in graph.find_modules_directly_imported_by(command) if m.startswith("hwattack.cli")}

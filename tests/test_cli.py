@@ -301,3 +301,14 @@ def test_eval_episodes_sets_the_evaluation_of_a_small_run():
     result = run_cli("train", "--eval-episodes", "2", "--dry-run")
     assert result.exit_code == 0 and yaml.safe_load(result.stdout)["evaluation"]["episodes"] == 2
     assert run_cli("train", "--eval-episodes", "0", "--dry-run").exit_code == 2
+
+
+def test_the_schedule_line_says_why_only_when_timesteps_were_too_few():
+    from hwattack.cli.train import schedule_line
+    from hwattack.config import resolve_train_config
+    from hwattack.training import scale_schedule
+
+    cfg = resolve_train_config("follow")
+    assert schedule_line(cfg, None).endswith("264192 env steps in whole rollouts (asked: 260000)")  # phases round up
+    assert schedule_line(scale_schedule(cfg, 4096), 4096).endswith("(asked: 4096; the least that gives every phase one rollout)")
+    assert "asked" not in schedule_line(scale_schedule(cfg, 10240), 10240)

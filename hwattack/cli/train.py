@@ -33,7 +33,7 @@ def train(
     """
     from hwattack import evaluation, runs
     from hwattack.interrupt import Interrupted, StopFlag
-    from hwattack.training import Checkpoint, check_constructible, rollout_size, scale_schedule, schedule_env_steps
+    from hwattack.training import Checkpoint, check_constructible, rollout_size, scale_schedule
     from hwattack.training import train as run_training
 
     if resume is not None:
@@ -74,15 +74,7 @@ def train(
         details = f", {a.hyperparams}" if verbose else f", rollouts of {rollout_size(a)} env steps"
         console.print(f"{role}: {a.algo}, n_envs={a.n_envs}{details}", highlight=False)
     s = cfg.schedule
-    taken = schedule_env_steps(cfg)
-    asked = s.total_steps if timesteps is None or resume is not None else timesteps
-    console.print(
-        f"schedule: warm-up {s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender "
-        f"{s.defender_steps} steps; {taken} env steps in whole rollouts"
-        + (f" (asked: {asked}{'; the least that gives every phase one rollout' if taken > asked + rollout_size(cfg.defender) else ''})"
-           if taken != asked else ""),
-        highlight=False,
-    )
+    console.print(schedule_line(cfg, timesteps if resume is None else None), highlight=False)
 
     run.set_status("running")
     started = time.perf_counter()
@@ -206,6 +198,20 @@ def _stop_cleanly(run, seed: int, e) -> None:
         highlight=False,
     )
     raise typer.Exit(code=130 if e.signal_name == "SIGINT" else 143)
+
+
+def schedule_line(cfg: TrainConfig, timesteps: int | None) -> str:
+    """What the schedule trains, in whole rollouts, and what was asked when that differs: the
+    schedule's own total, or ``--timesteps`` (which it trains give or take one rollout, unless
+    that is below one rollout per phase)."""
+    from hwattack.training import rollout_size, schedule_env_steps
+
+    s = cfg.schedule
+    taken = schedule_env_steps(cfg)
+    asked = s.total_steps if timesteps is None else timesteps
+    floor = "; the least that gives every phase one rollout" if timesteps is not None and taken > asked + rollout_size(cfg.defender) else ""
+    return (f"schedule: warm-up {s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender "
+            f"{s.defender_steps} steps; {taken} env steps in whole rollouts" + (f" (asked: {asked}{floor})" if taken != asked else ""))
 
 
 def write_results(run, rows, title: str) -> None:
