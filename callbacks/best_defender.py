@@ -17,14 +17,16 @@ class BestDefenderCallback(BaseCallback):
     :param save: model -> None, writes the new best model
     :param every: env steps between validations
     :param state: ``state_dict()`` of an earlier instance, to continue a resumed run
+    :param report: (env steps, score) -> None after every validation, e.g. a tuning trial's pruner
     """
 
     def __init__(self, score: Callable[[object], float], save: Callable[[object], None], every: int,
-                 state: dict | None = None, verbose: int = 0):
+                 state: dict | None = None, verbose: int = 0, report: Callable[[int, float], None] | None = None):
         super().__init__(verbose)
         self.score = score
         self.save = save
         self.every = every
+        self.report = report
         state = state or {}
         self.best_score: float | None = state.get("best_score")
         self.best_step: int | None = state.get("best_step")
@@ -43,6 +45,8 @@ class BestDefenderCallback(BaseCallback):
         if self.best_score is None or value < self.best_score:
             self.best_score, self.best_step = value, int(self.num_timesteps)
             self.save(self.model)
+        if self.report is not None:
+            self.report(int(self.num_timesteps), value)
 
     def _on_training_start(self) -> None:
         if self._last is None:  # joined after the warm-up: the first validation comes ``every`` steps in

@@ -599,8 +599,10 @@ def train(
     set_total: Callable[[int], None] = lambda n: None,
     stop: StopFlag | None = None,
     resume: bool = False,
+    on_validation: Callable[[int, float], None] | None = None,
 ) -> TrainResult:
-    """Run the schedule in ``run``; with ``resume``, continue from its checkpoint.
+    """Run the schedule in ``run``; with ``resume``, continue from its checkpoint. ``on_validation``
+    hears every validation score (a tuning trial prunes on it by raising).
 
     ``stop`` is polled at every env step: when it is set the phase in progress is dropped and
     :class:`~hwattack.interrupt.Interrupted` is raised; the checkpoint holds the last completed phase.
@@ -638,6 +640,7 @@ def train(
             # on resume, the best score of the last completed phase (a better model saved in the
             # interrupted phase stays on disk and is only replaced by a better one)
             state=state.get("validation"),
+            report=on_validation,
         )
 
     plan = schedule_plan(cfg)

@@ -45,6 +45,22 @@ def test_it_validates_every_n_steps_and_at_phase_ends_and_saves_only_improvement
     assert resumed.best_score == 1.0 and saved[-1] == 330  # worse than the kept best: not saved
 
 
+def test_every_validation_is_reported_and_a_raising_report_stops_the_phase():
+    heard = []
+    cb = BestDefenderCallback(score=lambda m: 2.0, save=lambda m: None, every=100, report=lambda s, v: heard.append((s, v)))
+    drive(cb, [(100, False), (200, False)])
+    assert heard == [(100, 2.0), (200, 2.0)]
+
+    class Pruned(Exception):
+        pass
+
+    def prune(step, value):
+        raise Pruned(step)
+
+    with pytest.raises(Pruned):  # a tuning trial's pruner ends the learn() call this way
+        drive(BestDefenderCallback(score=lambda m: 9.0, save=lambda m: None, every=100, report=prune), [(100, False)])
+
+
 def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkeypatch):
     import torch
 

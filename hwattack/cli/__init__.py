@@ -9,7 +9,7 @@ import typer
 import typer.core
 import typer.exceptions
 
-from hwattack.cli import common, compare, evaluate, record, reproduce, scenarios, train
+from hwattack.cli import common, compare, evaluate, record, reproduce, scenarios, train, tune
 from hwattack.cli.common import console, fail, os_error, out, print_error
 from hwattack.compute import use_one_thread
 from hwattack.config import ConfigError, one_line
@@ -83,7 +83,7 @@ def _single_torch_thread(
     use_one_thread()
 
 
-for command in (train, evaluate, record, compare, reproduce, scenarios):
+for command in (train, evaluate, record, compare, reproduce, tune, scenarios):
     command.register(app)
 
 __all__ = ["app", "common", "main"]

@@ -1,0 +1,68 @@
+"""``hwattack tune``: Optuna's search of the defender's hyperparameters for one algorithm."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from hwattack.cli.common import console, fail, out
+from hwattack.config import ALGOS
+
+ALGO_CHOICES = ", ".join(ALGOS)
+
+
+def tune(
+    algo: str = typer.Option(..., "--algo", help=f"Defender algorithm: {ALGO_CHOICES}."),
+    scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario: a YAML in configs/."),
+    trials: int = typer.Option(16, "--trials", help="Trials to run now (a joined study keeps its earlier ones)."),
+    timesteps: int = typer.Option(50_000, "--timesteps", "-n", min=1, help="Env steps per trial (the schedule scaled to it)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a dotted key of the scenario (repeatable)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**31 - 1, help="Seed of the sampler; trial k trains with seed + k."),
+    out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered study folder."),
+    storage: Optional[Path] = typer.Option(None, "--storage", help="A study journal to join or continue (its folder holds the trials)."),
+    write: bool = typer.Option(False, "--write", help="Write the best hyperparameters into configs/algos/<algo>.yaml."),
+) -> None:
+    """Tune the defender's hyperparameters of one algorithm (TPE, median pruning on the validation score).
+
+    The study lives in a journal file in its folder: run the same command with --storage FILE to
+    continue it after an interruption, or from a second process to join it.
+    """
+    from hwattack import runs, tuning
+    from hwattack.config import config_files, resolve_train_config
+    from hwattack.tables import Column, Table, text
+
+    algo = algo.replace("-", "_")
+    if algo not in ALGOS:
+        fail(f"--algo {algo!r}: unknown algorithm; valid: {ALGO_CHOICES}")
+    if trials < 1:
+        fail(f"--trials {trials}: give at least 1")
+    cfg = resolve_train_config(scenario, None, set_, {"defender": {"algo": algo}, "recording": {"enabled": False}})
+    if storage is not None:
+        if not storage.is_file():
+            fail(f"--storage {str(storage)!r} does not exist; leave it out to start a new study")
+        tuning.check_journal(storage)
+        folder = storage.parent
+    else:
+        folder = runs.RunFolder.create(out_dir, f"tune_{algo}", cfg.model_dump(mode="json"), seed).path
+        storage = folder / tuning.STUDY_FILE
+    console.print(f"study [bold]{storage}[/] ({algo}, {trials} trial(s) of {timesteps} env steps)", highlight=False)
+    study = tuning.tune(cfg, algo, trials, timesteps, folder, seed, log=lambda m: console.print(m, highlight=False, markup=False),
+                        study_path=storage)
+    done = sorted((t for t in study.trials if t.value is not None), key=lambda t: t.value)
+    if not done:
+        fail("no trial completed (all were pruned or failed); nothing to report")
+    rows = [{"trial": t.number, "validation": t.value, "params": ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                                                                          for k, v in t.params.items())} for t in done[:10]]
+    out.print(Table([Column("trial"), Column("validation", "validation |dev| (m)"), text("params")], rows,
+                    title=f"{algo} on {scenario}: the best of {len(done)} completed trials").rich())
+    if write:
+        with resources.as_file(config_files() / "algos" / f"{algo}.yaml") as path:
+            tuning.write_best(Path(path), tuning.best_params(study), tuning.best_comment(study, timesteps))
+        console.print(f"wrote the best trial's hyperparameters into {path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(tune)

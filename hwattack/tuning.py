@@ -1,0 +1,190 @@
+"""Hyperparameter tuning of the defender with Optuna, as rl-baselines3-zoo's ``--optimize`` does: a
+search space per algorithm, TPE proposals, a median pruner on the validation score that training
+reports at every validation, and the study in an Optuna journal file in the run folder, so that
+an interrupted study continues and a second process (or a machine sharing the file) joins it.
+
+Each trial trains the scenario's schedule scaled to ``timesteps`` env steps with the proposed
+defender hyperparameters (the attacker keeps its own) and scores the defender it keeps on the
+validation episodes (mean |deviation| [m], lower is better).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+from hwattack.config import ALGOS, ConfigError, TrainConfig, deep_merge
+
+STUDY_FILE = "study.journal"
+
+
+def _shared(trial, batch_sizes: list[int]) -> dict:
+    """What every algorithm's search has: the learning rate, the discount and the batch size."""
+    return {"learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
+            "gamma": trial.suggest_categorical("gamma", [0.5, 0.9, 0.99]),
+            "batch_size": trial.suggest_categorical("batch_size", batch_sizes)}
+
+
+def _ppo_family(trial, recurrent: bool) -> dict:
+    hp = _shared(trial, [256, 512, 1024]) | {
+        "n_steps": trial.suggest_categorical("n_steps", [64, 128, 256]),
+        "n_epochs": trial.suggest_categorical("n_epochs", [3, 5, 10]),
+        "gae_lambda": trial.suggest_categorical("gae_lambda", [0.9, 0.95, 0.98]),
+        "ent_coef": trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True),
+        "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
+    }
+    if recurrent:
+        hp["policy_kwargs"] = {"lstm_hidden_size": trial.suggest_categorical("lstm_hidden_size", [32, 64, 128])}
+    return hp
+
+
+def _a2c(trial) -> dict:
+    hp = _shared(trial, [1]) | {"n_steps": trial.suggest_categorical("n_steps", [5, 16, 32, 64]),
+                                "ent_coef": trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True)}
+    del hp["batch_size"]  # A2C learns from each whole rollout
+    return hp
+
+
+def _off_policy(trial) -> dict:
+    # the update-to-data ratio is gradient_steps / train_freq: the search covers 1/8 .. 4
+    return _shared(trial, [64, 128, 256]) | {
+        "buffer_size": trial.suggest_categorical("buffer_size", [10_000, 100_000, 200_000]),
+        "tau": trial.suggest_categorical("tau", [0.005, 0.01, 0.02]),
+        "train_freq": trial.suggest_categorical("train_freq", [1, 4, 8]),
+        "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 2, 4]),
+    }
+
+
+def _dqn(trial) -> dict:
+    return _shared(trial, [32, 64, 128]) | {
+        "target_update_interval": trial.suggest_categorical("target_update_interval", [500, 2000, 5000]),
+        "exploration_fraction": trial.suggest_float("exploration_fraction", 0.05, 0.5),
+        "train_freq": trial.suggest_categorical("train_freq", [1, 4, 8]),
+    }
+
+
+#: algorithm -> trial -> defender hyperparameters merged over configs/algos/<algo>.yaml
+SEARCH_SPACES: dict[str, Callable] = {
+    "recurrent_ppo": lambda t: _ppo_family(t, recurrent=True),
+    "ppo": lambda t: _ppo_family(t, recurrent=False),
+    "a2c": _a2c,
+    "sac": _off_policy,
+    "td3": _off_policy,
+    "tqc": _off_policy,
+    "ddpg": _off_policy,
+    "paper_dqn": _dqn,
+}
+assert set(SEARCH_SPACES) == set(ALGOS)
+
+
+def open_study(path: Path, name: str, seed: int):
+    """The study ``name`` in the journal file ``path`` (made if new, joined if it exists); a file
+    that is not an Optuna journal is a ConfigError."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    check_journal(path)
+    try:
+        storage = JournalStorage(JournalFileBackend(str(path)))
+        return optuna.create_study(study_name=name, storage=storage, load_if_exists=True, direction="minimize",
+                                   sampler=optuna.samplers.TPESampler(seed=seed),
+                                   pruner=optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=0))
+    except (ValueError, KeyError, TypeError) as e:  # a damaged journal
+        raise ConfigError(f"--storage {str(path)!r} is not an Optuna study journal ({type(e).__name__}: {e})") from None
+
+
+def check_journal(path: Path) -> None:
+    """A ConfigError unless ``path`` is missing, empty, or starts as an Optuna journal (JSON lines)."""
+    if path.exists() and path.stat().st_size and path.read_bytes()[:1] != b"{":
+        raise ConfigError(f"--storage {str(path)!r} is not an Optuna study journal")
+
+
+def trial_config(cfg: TrainConfig, params: dict) -> TrainConfig:
+    merged = deep_merge(cfg.model_dump(mode="json"), {"defender": {"hyperparams": params}})
+    return TrainConfig.model_validate(merged)
+
+
+def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, seed: int,
+         log: Callable[[str], None] = print, study_path: Path | None = None):
+    """Run ``trials`` more trials of the study in ``study_path`` (default ``out/study.journal``);
+    returns the study. ``cfg`` is the scenario's config with ``algo`` as the defender."""
+    import optuna
+
+    from hwattack.training import check_constructible, scale_schedule, train, validation_score
+
+    if algo not in SEARCH_SPACES:
+        raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+    if trials < 1:
+        raise ConfigError(f"--trials {trials}: give at least 1")
+    out.mkdir(parents=True, exist_ok=True)
+    study = open_study(study_path or out / STUDY_FILE, f"{algo}", seed)
+    base = scale_schedule(cfg, timesteps)
+
+    def objective(trial) -> float:
+        params = SEARCH_SPACES[algo](trial)
+        try:
+            trial_cfg = trial_config(base, params)
+            check_constructible(trial_cfg)
+        except ConfigError as e:  # a proposal the algorithm refuses (e.g. a batch larger than a rollout)
+            raise optuna.TrialPruned(str(e)) from None
+
+        def report(step: int, score: float) -> None:
+            trial.report(score, step)
+            if trial.should_prune():
+                raise optuna.TrialPruned(f"validation {score:.3f} m at step {step}")
+
+        started = time.perf_counter()
+        trial_dir = out / f"trial_{trial.number}"  # numbers never repeat within a study
+        trial_dir.mkdir(parents=True, exist_ok=True)
+        result = train(trial_cfg, trial_dir, seed + trial.number, log=lambda m: None, on_validation=report)
+        score = validation_score(trial_cfg, result.defender)
+        log(f"trial {trial.number}: validation {score:.3f} m in {time.perf_counter() - started:.0f} s, {params}")
+        return score
+
+    study.optimize(objective, n_trials=trials, catch=())
+    return study
+
+
+TUNED = "# tuned: "  # the first line of an algorithm YAML that `hwattack tune --write` wrote
+
+
+def best_params(study) -> dict:
+    """The best trial's defender hyperparameters, nested as the algorithm YAML holds them."""
+    import optuna
+
+    algo = study.study_name
+    return SEARCH_SPACES[algo](optuna.trial.FixedTrial(study.best_trial.params))
+
+
+def best_comment(study, timesteps: int) -> str:
+    done = [t for t in study.trials if t.value is not None and math.isfinite(t.value)]
+    best = study.best_trial
+    return (f"defender by `hwattack tune`: study {study.study_name!r}, {len(done)} completed of {len(study.trials)} "
+            f"trials of {timesteps} env steps, best validation {best.value:.3f} m (trial {best.number})")
+
+
+def write_best(algo_yaml: Path, params: dict, comment: str) -> None:
+    """Merge ``params`` into the defender's hyperparameters of ``algo_yaml``, keeping its comments
+    (ruamel.yaml's round trip; pyyaml would drop them), under a first line that says where they came from."""
+    from io import StringIO
+
+    from ruamel.yaml import YAML
+
+    from hwattack.runs import atomic_write_text
+
+    yaml = YAML()
+    data = yaml.load(algo_yaml.read_text())
+    hp = data["defender"]["hyperparams"]
+    for key, value in params.items():
+        if isinstance(value, dict) and key in hp:
+            hp[key].update(value)
+        else:
+            hp[key] = value
+    buf = StringIO()
+    yaml.dump(data, buf)
+    kept = [line for line in buf.getvalue().splitlines(keepends=True) if not line.startswith(TUNED)]
+    atomic_write_text(algo_yaml, f"{TUNED}{comment}\n" + "".join(kept))

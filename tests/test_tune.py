@@ -1,0 +1,74 @@
+"""hwattack tune: an Optuna study in a journal file that a second call continues, its bad inputs,
+and --write keeping the comments of an algorithm YAML."""
+
+import shutil
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from hwattack.cli import app
+from hwattack.config import config_files
+from test_cli import TINY_COMMON
+
+runner = CliRunner()
+SMALL = [*TINY_COMMON, "--set", "defender.n_envs=2", "--set", "attacker.n_envs=2", "--set", "attacker.hyperparams.n_steps=16",
+         "--set", "attacker.hyperparams.batch_size=32", "--set", "attacker.hyperparams.n_epochs=1"]
+
+
+def _error_line(result) -> str:
+    lines = [ln for ln in result.output.strip().splitlines() if ln.strip()]
+    assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.output
+    return lines[0]
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    assert "unknown algorithm" in _error_line(runner.invoke(app, ["tune", "--algo", "dqn9", "--out", str(tmp_path)]))
+    assert "at least 1" in _error_line(runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "0", "--out", str(tmp_path)]))
+    junk = tmp_path / "junk.journal"
+    junk.write_text("not a study\n")
+    assert "not an Optuna study" in _error_line(runner.invoke(app, ["tune", "--algo", "ppo", "--storage", str(junk)]))
+
+
+def test_a_study_continues_from_its_journal(tmp_path):
+    args = ["tune", "--algo", "ppo", "--trials", "1", "--timesteps", "512", "--out", str(tmp_path), *SMALL]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    (folder,) = tmp_path.iterdir()
+    journal = folder / "study.journal"
+    assert journal.is_file() and (folder / "config.yaml").is_file()  # a run folder with its bundle
+    again = runner.invoke(app, [*args, "--storage", str(journal)])
+    assert again.exit_code == 0, again.output
+    from hwattack.tuning import open_study
+
+    study = open_study(journal, "ppo", 0)
+    assert len(study.trials) == 2 and (folder / "trial_1").is_dir()
+
+
+def test_write_keeps_the_yaml_comments_and_says_where_the_values_came_from(tmp_path):
+    from ruamel.yaml import YAML
+
+    from hwattack.tuning import TUNED, write_best
+
+    target = tmp_path / "recurrent_ppo.yaml"
+    shutil.copy(Path(str(config_files() / "algos" / "recurrent_ppo.yaml")), target)
+    write_best(target, {"learning_rate": 3e-4, "policy_kwargs": {"lstm_hidden_size": 32}}, "study 'x', 16 trials")
+    write_best(target, {"learning_rate": 2e-4}, "study 'y', 16 trials")
+    text = target.read_text()
+    assert text.startswith(f"{TUNED}study 'y'") and text.count(TUNED) == 1
+    assert "# the defender's reward is dense and immediate" in text  # comments survive
+    hp = YAML(typ="safe").load(text)["defender"]["hyperparams"]
+    assert hp["learning_rate"] == 2e-4 and hp["policy_kwargs"]["lstm_hidden_size"] == 32 and hp["policy_kwargs"]["net_arch"] == [64]
+
+
+def test_every_algorithms_search_space_gives_a_valid_config():
+    import optuna
+
+    from hwattack.config import ALGOS, resolve_train_config
+    from hwattack.tuning import SEARCH_SPACES, trial_config
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    assert set(SEARCH_SPACES) == set(ALGOS)
+    for algo, space in SEARCH_SPACES.items():
+        trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+        cfg = trial_config(resolve_train_config("follow", extra={"defender": {"algo": algo}}), space(trial))
+        assert cfg.defender.algo == algo and cfg.defender.hyperparams["learning_rate"] == trial.params["learning_rate"]
