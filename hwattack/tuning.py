@@ -86,7 +86,8 @@ def open_study(path: Path, name: str, seed: int):
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
 
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    # ERROR: a trial stopped by Ctrl-C or SIGTERM is marked failed without a logged traceback
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
     check_journal(path)
     try:
         storage = JournalStorage(JournalFileBackend(str(path)))
