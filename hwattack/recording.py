@@ -496,7 +496,7 @@ def default_blueprint(episodes: int, scenario: ScenarioConfig):
                 rrb.Tabs(rrb.TextLogView(origin="events", name="events"), rrb.TextDocumentView(origin="about", name="about")),
                 row_shares=[2, 2, 1],
             ),
-            rrb.Grid(  # eight plots in 2 x 4: at 1600 x 1000 each is about 480 x 240 px
+            rrb.Grid(  # eight plots in 2 x 4 (the about note moved to the events' tabs to make room)
                 plot(f"{p}/plots/spacing", "spacing [m]"),
                 plot(f"{p}/plots/speed", "speeds [m/s]"),
                 plot(f"{p}/plots/deviation", "deviation [m]", legend=False),

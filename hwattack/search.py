@@ -25,7 +25,7 @@ import numpy as np
 from hwattack import evaluation, seeds
 from hwattack.config import ScenarioConfig
 from hwattack.game import SENSORS
-from hwattack.players import ModelPlayer, Player, WaveAttack
+from hwattack.players import Player, WaveAttack
 
 
 @dataclass
@@ -115,12 +115,8 @@ def _play(scenario: ScenarioConfig, defender: Callable[[], Player], proposals: l
     """(mean regret, mean |deviation|) of the defender under each proposal, on the same episodes."""
     names = [f"proposal {i}" for i in range(len(proposals))]
     attackers = {n: (lambda p=p, n=n: wave_attack(p, n)) for n, p in zip(names, proposals)}
-    probe = defender()
-    if isinstance(probe, ModelPlayer):  # every proposal and episode in one lockstep pass
-        jobs = [(n, attackers[n], seed + e) for n in names for e in range(episodes)]
-        results = evaluation.run_lockstep(scenario, probe, jobs)
-    else:
-        results = evaluation.evaluate(scenario, {probe.name: defender}, attackers, episodes, seed)
+    # the engine plays a learned defender's episodes of every proposal in one lockstep pass
+    results = evaluation.evaluate(scenario, {"defender": defender}, attackers, episodes, seed)
     out = []
     for n in names:
         mine = [r for r in results if r.attacker == n]
