@@ -9,7 +9,7 @@ TORCH_PIN := torch==2.13.0
 TORCH_INDEX ?=
 STAMP := $(VENV)/.installed
 
-.PHONY: install train test test-all clean
+.PHONY: install train test test-all comparison clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,19 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# docs/comparison.md is the compare.md of this one command (its caption gives budgets, machine,
+# versions and wall time); its figures go to docs/img/comparison/.
+COMPARISON_OUT ?= runs/comparison
+COMPARISON := compare --algos recurrent-ppo,ppo,a2c --attacks beacon --seeds 3 --timesteps 30000 \
+	--br-timesteps 10000 --scan recurrent-ppo,ppo --search-trials 16 --episodes 10 \
+	--baselines inverse_variance,kalman_gated,oracle --workers 1 --out $(COMPARISON_OUT)
+
+comparison: $(STAMP)
+	$(BIN)/hwattack $(COMPARISON)
+	mkdir -p docs/img/comparison
+	cp $(COMPARISON_OUT)/*.png docs/img/comparison/
+	sed 's#](\([a-z]*-[A-Za-z0-9_.-]*\.png\))#](img/comparison/\1)#' $(COMPARISON_OUT)/compare.md > docs/comparison.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -12,10 +12,10 @@ bias of either sign is played in the scenario with attack.sign set to it.
   (b) the switching-target attack (both signs): learned / oracle;
   (c) a constant full bias on every sensor (both signs): learned / static:camera, the best static choice;
   (d) exploitability, per threat model (config.THREAT_MODELS "beacon" and "switching"): the learned
-      defender's mean regret under the strongest adaptive attack: --br-seeds best responses (fresh
-      attackers of the run's attacker algorithm, --br-steps env steps each) and a search-based attacker
-      (hwattack.search: --search-trials proposals of parametric waves, found on seeds of its own and
-      scored on the held-out ones), all held to the threat model; over its mean
+      defender's mean regret under the strongest attacker of a best-response scan (hwattack.scan: the
+      --scan learned attackers, --br-steps env steps each, and a search-based attacker of
+      --search-trials proposals of parametric waves, found on seeds of its own), all held to the
+      threat model and scored on the held-out episodes; over its mean
       regret under the strongest scripted attack of the same threat model: constant biases of every
       sensor it allows, both signs, sizes 1, 1/2, 1/5, 1/10 and 1/20 tau; ramps; switching and
       hopping when it allows any sensor. The strongest attack found, learned or scripted, decides;
@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 from hwattack import seeds
+from hwattack.scan import DEFAULT_MEMBERS
 
 BASELINES = ["oracle", "inverse_variance", "static:camera", "median", "kalman_gated"]
 FEEDBACK_BASELINES = ["inverse_variance_feedback", "oracle_feedback"]
@@ -62,8 +63,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20, help="episodes per cell (default 20)")
     parser.add_argument("--scan-episodes", type=int, default=10, help="episodes per scripted attack of the (d) scan")
     parser.add_argument("--eval-seed", type=int, default=seeds.DEFENDER_QUALITY)
-    parser.add_argument("--br-steps", type=int, default=120_000, help="env steps of each best response (default 120k)")
-    parser.add_argument("--br-seeds", type=int, default=2, help="best responses per threat model (default 2)")
+    parser.add_argument("--br-steps", type=int, default=120_000, help="env steps of each learned attacker of the scan (default 120k)")
+    parser.add_argument("--scan", default=",".join(DEFAULT_MEMBERS),
+                        help="learned attackers of the best-response scan: ALGO or ALGO:key=value:..., comma-separated "
+                             f"(default {','.join(DEFAULT_MEMBERS)})")
     parser.add_argument("--search-trials", type=int, default=96,
                         help="proposals of the search-based attacker per threat model (default 96; 0: no search)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -71,9 +74,17 @@ def main() -> None:
     args = parser.parse_args()
     if args.search_trials < 0:
         parser.error("--search-trials must be >= 0")
-    for name in ("episodes", "scan_episodes", "br_seeds"):
+    for name in ("episodes", "scan_episodes", "br_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    from hwattack.config import ConfigError
+    from hwattack.scan import check_size, parse_members
+
+    try:
+        args.members = parse_members(args.scan)
+        check_size(args.members, args.search_trials)
+    except ConfigError as e:
+        parser.error(str(e))
     if args.report:
         report([json.loads((run / RESULTS).read_text()) for run in args.runs])
         return
@@ -95,8 +106,8 @@ def measure(run: Path, args) -> dict:
     use_one_thread()
     from hwattack.evaluation import evaluate, evaluate_batched, summarize
     from hwattack.players import FixedBiasAttack, ModelPlayer, model_factory, spec_factories, spec_factory
-    from hwattack.search import describe, search_attack
-    from hwattack.training import best_response_config, load_model, train_best_response
+    from hwattack.scan import SEARCH, best_response_scan
+    from hwattack.training import best_response_config, load_model
 
     started = time.perf_counter()
     cfg = override_config(RunFolder.open(run).config(), args.set)
@@ -145,38 +156,28 @@ def measure(run: Path, args) -> dict:
         if threat == "switching":
             scan[threat] += [(f"{threat} scan: {k} ({sign:+d})", spec(k), sign) for k in ("switching", "hopping")
                              for sign in (1, -1)]
-    n_brs = 2 * args.br_seeds
+    n_adaptive = len(args.members) + (1 if args.search_trials else 0)
     with progress:
-        searches = 2 if args.search_trials else 0
-        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * n_brs + 2 * searches)
+        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * 2 * n_adaptive)
         for name, attacker, sign in table:
             play(name, attacker, scenario(sign), baselines)
         for threat, entries in scan.items():
             for name, attacker, sign in entries:
                 play(name, attacker, scenario(sign, threat), {"oracle": baselines["oracle"]}, args.scan_episodes)
-        br_seconds = time.perf_counter()
+        scan_seconds = time.perf_counter()
+        adaptive, found = {}, {}
         for threat in scan:
             br_cfg = best_response_config(cfg, threat)
-            for k in range(args.br_seeds):
-                seed = args.eval_seed + 100 * k + (0 if threat == "beacon" else 50)
-                br = train_best_response(br_cfg, model_factory(model, "defender"),
-                                         args.br_steps, seed, seed + 1)
-                progress.advance(task)
-                attacker = model_factory(br, "attacker", "best response")
-                play(f"{threat} best response {k}", attacker, br_cfg.scenario,
-                     {d: baselines[d] for d in ("oracle", "inverse_variance")})
-        br_seconds = time.perf_counter() - br_seconds
-        search_seconds = time.perf_counter()
-        found = {}
-        for threat in scan if args.search_trials else ():
-            br_cfg = best_response_config(cfg, threat)
-            result = search_attack(br_cfg.scenario, model_factory(model, "defender"), trials=args.search_trials)
-            progress.advance(task)
-            found[threat] = {"attack": describe(result.params), "params": result.params, "search_regret": result.regret,
-                             "seconds": round(result.seconds)}
-            # scored on the held-out episodes of the best responses, not on the ones it was found on
-            play(f"{threat} search", result.attacker(), br_cfg.scenario, {d: baselines[d] for d in ("oracle", "inverse_variance")})
-        search_seconds = time.perf_counter() - search_seconds
+            members = best_response_scan(br_cfg, model_factory(model, "defender"), args.br_steps,
+                                         args.eval_seed + (0 if threat == "beacon" else 50), args.members,
+                                         args.search_trials, progress=lambda: progress.advance(task))
+            adaptive[threat] = [f"{threat} {m.name}" for m in members]
+            for m in members:
+                # scored on the held-out episodes, not on the ones a search found it on
+                play(f"{threat} {m.name}", m.attacker, br_cfg.scenario, {d: baselines[d] for d in ("oracle", "inverse_variance")})
+                if m.name == SEARCH:
+                    found[threat] = m.info
+        scan_seconds = time.perf_counter() - scan_seconds
 
     def ratio(attack, over, key="mean_abs_deviation", defender="learned"):
         return cells[attack][defender][key] / cells[attack][over][key]
@@ -189,9 +190,8 @@ def measure(run: Path, args) -> dict:
     strongest = {}
     for threat in scan:
         scripted = [n for n, _, _ in scan[threat]] + [n for n, _, _ in table if _in_threat(n, threat)]
-        brs = [f"{threat} best response {k}" for k in range(args.br_seeds)] + ([f"{threat} search"] if found else [])
         worst_scripted = max(scripted, key=lambda n: cells[n]["learned"]["mean_regret"])
-        worst_br = max(brs, key=lambda n: cells[n]["learned"]["mean_regret"])
+        worst_br = max(adaptive[threat], key=lambda n: cells[n]["learned"]["mean_regret"])
         strongest[threat] = {"scripted": worst_scripted, "best_response": worst_br}
         targets[f"d_{threat}"] = cells[worst_br]["learned"]["mean_regret"] / cells[worst_scripted]["learned"]["mean_regret"]
     targets["e"] = ratio("none", "inverse_variance")
@@ -201,10 +201,10 @@ def measure(run: Path, args) -> dict:
     return {
         "run": str(run), "training_seed": cfg.seed, "overrides": args.set, "episodes": args.episodes,
         "scan_episodes": args.scan_episodes, "eval_seed": args.eval_seed, "br_steps": args.br_steps,
-        "br_seeds": args.br_seeds, "attacker_algo": cfg.attacker.algo,
+        "scan": [m.name for m in args.members],
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, no GPU",
-        "seconds": round(time.perf_counter() - started), "best_response_seconds": round(br_seconds),
-        "search_trials": args.search_trials, "search_seconds": round(search_seconds), "search": found,
+        "seconds": round(time.perf_counter() - started), "scan_seconds": round(scan_seconds),
+        "search_trials": args.search_trials, "search": found,
         "targets": targets, "strongest": strongest, "cells": cells,
     }
 
@@ -221,9 +221,10 @@ def report(results: list[dict]) -> None:
 
     seeds = [str(r["training_seed"]) for r in results]
     first = results[0]
+    scan = ", ".join(first["scan"]) if "scan" in first else f"{first['br_seeds']} x {first['attacker_algo']}"
     print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({first['scan_episodes']} per scan "
-          f"attack); best responses: {first['br_seeds']} x {first['br_steps']} steps of {first['attacker_algo']} per "
-          f"threat model; {first['machine']}; {', '.join(str(r['seconds']) + ' s' for r in results)}\n")
+          f"attack); best-response scan per threat model: {scan}, {first['br_steps']} steps each, and a search of "
+          f"{first['search_trials']} proposals; {first['machine']}; {', '.join(str(r['seconds']) + ' s' for r in results)}\n")
     rows = []
     for key, (what, bound) in TARGETS.items():
         row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
@@ -240,7 +241,7 @@ def report(results: list[dict]) -> None:
                     title=f"seed {r['training_seed']}: mean |deviation| in m (collision rate)").markdown())
         for threat, found in r.get("search", {}).items():
             held = r["cells"][f"{threat} search"]["learned"]
-            print(f"{threat} threat: the search ({r['search_trials']} proposals, {found['seconds']} s) found {found['attack']}: "
+            print(f"{threat} threat: the search ({r['search_trials']} proposals, {found['seconds']:.0f} s) found {found['attack']}: "
                   f"{held['mean_abs_deviation']:.3g} m on the held-out episodes")
         for threat, which in r["strongest"].items():
             br, sc = (r["cells"][which[k]]["learned"] for k in ("best_response", "scripted"))

@@ -2,6 +2,7 @@
 
     python benchmarks/train_speed.py [--timesteps 40000] [--scenario follow] [--seed 0] [--profile]
                                      [--no-batch-opponents]
+    python benchmarks/train_speed.py --ceiling recurrent-ppo,ppo,sac [--timesteps 20000] [--repeats 2]
 
 Runs the default schedule of `hwattack train --scenario follow` scaled to --timesteps (warm-up,
 attacker and defender phases with their embedded opponents, rollouts and PPO updates) in a
@@ -9,6 +10,11 @@ temporary run folder without recordings, and prints env-steps/s per phase and ov
 >= 1,000 env-steps/s). With --profile the same run happens under cProfile (which slows it) and the
 last lines give the share of the time spent in the env step, in embedded learned opponents, in
 rollout collection as a whole and in the gradient updates.
+
+With --ceiling ALGOS, per algorithm: the defender's first phase (the scenario's scripted pool) for
+--timesteps env steps, with the algorithm's hyperparameters and n_envs, on the game's VecEnv and on
+a zero-cost VecEnv of the same spaces (what SB3 itself costs: the ceiling), interleaved, the best
+of --repeats each; the ratio game / ceiling says how much of the algorithm's speed the env leaves.
 """
 
 from __future__ import annotations
@@ -30,9 +36,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--top", type=int, default=12, help="rows of the cProfile table")
     parser.add_argument("--profile", action="store_true", help="run under cProfile and say where the time goes")
+    parser.add_argument("--ceiling", metavar="ALGOS", help="comma-separated algorithms: game / zero-cost env throughput")
+    parser.add_argument("--repeats", type=int, default=2, help="with --ceiling: runs per env, the best kept")
     parser.add_argument("--no-batch-opponents", action="store_true",
                         help="one policy call per env for embedded learned opponents (the code before GameVecEnv batched them)")
     args = parser.parse_args()
+    if args.ceiling:
+        ceiling(args)
+        return
 
     from hwattack.training import scale_schedule
     from hwattack.config import resolve_train_config
@@ -82,6 +93,86 @@ def main() -> None:
         ]
         for label, secs in rows:
             print(f"{label:>46}: {secs:7.1f} s  {100 * secs / total:5.1f} % of the run")
+
+
+def zero_cost_vec_env(game_env, length: int):
+    """A VecEnv of ``game_env``'s spaces and size that costs nothing: zero observations and rewards,
+    every episode ``length`` steps. SB3's algorithm on it is the ceiling of its training speed."""
+    import numpy as np
+    from stable_baselines3.common.vec_env import VecEnv
+
+    n, layout = game_env.num_envs, game_env.env_method("observation_layout")[0]
+
+    class ZeroCostVecEnv(VecEnv):
+        def __init__(self):
+            super().__init__(n, game_env.observation_space, game_env.action_space)
+            self.t = 0
+            self.obs = np.zeros((n, *self.observation_space.shape), dtype=self.observation_space.dtype)
+            self.rewards = np.zeros(n, dtype=np.float32)
+
+        def reset(self):
+            return self.obs.copy()
+
+        def step_async(self, actions):
+            pass
+
+        def step_wait(self):
+            self.t += 1
+            done = self.t % length == 0
+            infos = [{"terminal_observation": self.obs[0], "TimeLimit.truncated": True} if done else {} for _ in range(n)]
+            return self.obs.copy(), self.rewards.copy(), np.full(n, done), infos
+
+        def close(self):
+            pass
+
+        def get_attr(self, name, indices=None):
+            return [None] * n
+
+        def set_attr(self, name, value, indices=None):
+            pass
+
+        def env_method(self, name, *args, indices=None, **kwargs):  # build_model asks the paper LSTM's layout
+            return [layout if name == "observation_layout" else None] * n
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * n
+
+        def seed(self, seed=None):
+            return [None] * n
+
+    return ZeroCostVecEnv()
+
+
+def ceiling(args) -> None:
+    import warnings
+
+    from hwattack.compute import use_one_thread
+    from hwattack.config import resolve_train_config
+    from hwattack.training import build_model, make_role_env, scripted, set_pool
+
+    use_one_thread()
+    for algo in [a.strip().replace("-", "_") for a in args.ceiling.split(",") if a.strip()]:
+        cfg = resolve_train_config(args.scenario, extra={"recording": {"enabled": False}, "defender": {"algo": algo}})
+        d = cfg.defender
+        best = {"game": 0.0, "zero-cost": 0.0}
+        for _ in range(args.repeats):
+            for kind in best:  # interleaved, so that a change in the machine's speed hits both
+                env = make_role_env(cfg, "defender", d.n_envs, args.seed)
+                set_pool(env, scripted(cfg.schedule.pool_scripted))
+                if kind == "zero-cost":
+                    game_env, env = env, zero_cost_vec_env(env, int(round(cfg.scenario.duration / cfg.scenario.dt)))
+                    game_env.close()
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    model = build_model(algo, d.hyperparams, env, args.seed, None)
+                start = time.perf_counter()
+                model.learn(args.timesteps)
+                best[kind] = max(best[kind], model.num_timesteps / (time.perf_counter() - start))
+                env.close()
+        print(f"{algo:>14}: game {best['game']:7.0f} env-steps/s, zero-cost env {best['zero-cost']:7.0f}, "
+              f"ratio {best['game'] / best['zero-cost']:.2f}", flush=True)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; {args.timesteps} env steps per run, "
+          f"best of {args.repeats}; scenario {args.scenario}; target ratio >= 0.75")
 
 
 if __name__ == "__main__":

@@ -3,9 +3,11 @@
 The grid is (attack setting x defender x seed). Every cell of it is one self-contained job
 (:func:`run_job`): train the defender algorithm with the scenario's schedule scaled to the budget
 (learned defenders only), evaluate it on the same seeded episodes against the setting's scripted
-attacks, then train a fresh best-response attacker against the frozen defender and evaluate
-against that too. The strongest attack found decides the score (the worst case), as robust-RL
-papers report exploitability (e.g. ATLA, Zhang et al. 2021).
+attacks, then run a best-response scan against the frozen defender (:mod:`hwattack.scan`: several
+learned attackers and a search-based one, in the setting's threat model) and evaluate against each
+of them too. The strongest attack found decides the score (the worst case), as robust-RL papers
+report exploitability (e.g. ATLA, Zhang et al. 2021). :mod:`hwattack.statistics` turns the per-episode
+worst cases into rliable's interval estimates.
 
 Jobs depend only on their own fields, so the local process pool and Ray give the same numbers.
 Finished jobs are written to ``OUT/jobs/`` as they end; running the same command again reuses them.
@@ -28,6 +30,7 @@ import numpy as np
 from hwattack import seeds
 from hwattack.config import ALGOS, ConfigError, TrainConfig, resolve_train_config, scenario_names
 from hwattack.runs import read_json
+from hwattack.scan import DEFAULT_MEMBERS, best_response_scan, check_members, check_size, parse_members
 from hwattack.tables import Column, Table, percent, text
 
 #: Short names of the paper's attack settings -> scenario YAMLs in configs/.
@@ -60,6 +63,8 @@ class Job:
     eval_seed: int
     overrides: tuple[str, ...] = ()
     out: str = "."
+    scan: tuple[str, ...] = DEFAULT_MEMBERS  # best-response scan members (hwattack.scan)
+    search_trials: int = 32  # proposals of the scan's search-based attacker (0: none)
 
     @property
     def name(self) -> str:
@@ -78,6 +83,7 @@ class Job:
         out = asdict(self)
         out.pop("out")
         out["overrides"] = list(self.overrides)
+        out["scan"] = list(self.scan)
         return out
 
 
@@ -123,11 +129,13 @@ def plan(
     baselines: list[str] = DEFAULT_BASELINES,
     out: str | Path = ".",
     check: bool = True,
+    scan: list[str] = DEFAULT_MEMBERS,
+    search_trials: int = 32,
 ) -> list[Job]:
     """The grid of jobs, after checking every name and that every config resolves (and, with
     ``check``, that every model can be built) before anything runs."""
     from hwattack.players import validate_spec
-    from hwattack.training import check_constructible
+    from hwattack.training import best_response_config, check_constructible
 
     algos = [algo_name(a) for a in algos]
     unknown = [a for a in algos if a not in ALGOS]
@@ -149,6 +157,9 @@ def plan(
         raise ConfigError("--algos and --baselines are both empty: nothing to compare")
     if not seeds:
         raise ConfigError("--seeds must be >= 1")
+    members = parse_members(list(scan))
+    check_size(members, search_trials)
+    scan = tuple(m.name for m in members)
 
     out = str(Path(out).resolve())  # Ray workers do not share our working directory
     jobs = []
@@ -156,8 +167,8 @@ def plan(
         for defender, trained in [*((a, True) for a in algos), *((b, False) for b in baselines)]:
             for seed in seeds:
                 jobs.append(Job(setting, defender, trained, seed, timesteps if trained else 0, br_timesteps,
-                                episodes, eval_seed, tuple(overrides), str(out)))
-    checked = set()
+                                episodes, eval_seed, tuple(overrides), str(out), scan, search_trials))
+    checked, checked_scan = set(), set()
     for job in jobs:
         key = (job.setting, job.defender if job.trained else None)
         if key in checked:
@@ -167,6 +178,9 @@ def plan(
             cfg = job_config(job)
             if check:
                 check_constructible(cfg)
+                if job.setting not in checked_scan:
+                    checked_scan.add(job.setting)
+                    check_members(best_response_config(cfg), members)
         except ConfigError as e:
             raise ConfigError(f"{job.setting}/{job.defender}: {e}") from None
     return jobs
@@ -184,12 +198,12 @@ def _train_command(job: Job, cfg: TrainConfig) -> list[str]:
 
 
 def run_job(job: Job) -> dict:
-    """Train (learned defenders), evaluate against the scripted attacks, train a fresh best
-    response against the frozen defender and evaluate against it. Returns every raw number."""
+    """Train (learned defenders), evaluate against the scripted attacks, run the best-response scan
+    against the frozen defender and evaluate against each of its attackers. Returns every raw number."""
     from hwattack import evaluation, runs
     from hwattack.compute import use_one_thread
     from hwattack.players import model_factory, spec_factories, spec_factory
-    from hwattack.training import phase_seed, train, train_best_response
+    from hwattack.training import best_response_config, phase_seed, train
 
     use_one_thread()
     started = time.perf_counter()
@@ -218,16 +232,19 @@ def run_job(job: Job) -> dict:
     scripted = spec_factories(cfg.evaluation.attacks, "attacker")
     episodes = evaluation.evaluate(cfg.scenario, {job.defender: defender}, scripted, job.episodes, job.eval_seed)
 
-    # Exploitability: a fresh attacker (the scenario's attacker algorithm and hyperparameters)
-    # learns against this frozen defender only.
+    # Exploitability: the scan's attackers learn (or search) against this frozen defender only, in
+    # the setting's threat model, and are scored on the same held-out episodes as the scripted ones.
     br_start = time.perf_counter()
-    best_response = train_best_response(cfg, defender, job.br_timesteps, phase_seed(job.seed, seeds.BEST_RESPONSE_PHASE))
+    adaptive = best_response_scan(best_response_config(cfg), defender, job.br_timesteps,
+                                  phase_seed(job.seed, seeds.BEST_RESPONSE_PHASE), parse_members(list(job.scan)),
+                                  job.search_trials)
     br_seconds = time.perf_counter() - br_start
-    brs = {"best_response": model_factory(best_response, "attacker", "best_response")}
-    episodes += evaluation.evaluate(cfg.scenario, {job.defender: defender}, brs, job.episodes, job.eval_seed)
+    episodes += evaluation.evaluate(cfg.scenario, {job.defender: defender}, {a.name: a.attacker for a in adaptive},
+                                    job.episodes, job.eval_seed)
 
     out |= {
-        "br_steps": int(best_response.num_timesteps),
+        "adaptive": [a.name for a in adaptive],
+        "scan": [{"name": a.name, **a.info} for a in adaptive],
         "episodes": evaluation.as_dicts(episodes),
         "seconds": {"train": round(train_seconds, 2), "best_response": round(br_seconds, 2),
                     "total": round(time.perf_counter() - started, 2)},
@@ -380,6 +397,7 @@ def _complete(result: dict) -> bool:
     """Holds every field the table reads (a damaged file is a job to run again)."""
     seconds = result.get("seconds")
     return (isinstance(result.get("episodes"), list) and all(isinstance(e, dict) for e in result["episodes"])
+            and isinstance(result.get("adaptive"), list)
             and isinstance(result.get("curve"), list) and isinstance(result.get("train_steps"), int)
             and isinstance(seconds, dict) and isinstance(seconds.get("total"), (int, float)))
 
@@ -406,9 +424,9 @@ METRICS = (  # no "|" in titles: they are markdown table cells
     ("clean", "no attack: mean abs dev (m)"),
     ("scripted", "scripted: mean abs dev (m)"),
     ("worst_scripted", "worst scripted (m)"),
-    ("best_response", "best response (m)"),
+    ("best_response", "strongest of the scan (m)"),
     ("worst_case", "worst case (m)"),
-    ("exploitability", "BR regret / worst scripted regret"),
+    ("exploitability", "scan regret / strongest scripted regret"),
     ("collisions", "collision rate"),
     ("seconds", "wall s / run"),
 )
@@ -423,19 +441,33 @@ def job_metrics(result: dict) -> dict[str, float]:
     def mean(attack: str, key: str) -> float:
         return float(np.mean([e[key] for e in by_attack[attack]]))
 
-    attacks = [a for a in by_attack if a not in ("none", "best_response")]
+    adaptive = result["adaptive"]
+    attacks = [a for a in by_attack if a != "none" and a not in adaptive]
     out = {
         "clean": mean("none", "mean_abs_deviation") if "none" in by_attack else float("nan"),
         "scripted": float(np.mean([mean(a, "mean_abs_deviation") for a in attacks])) if attacks else float("nan"),
         "worst_scripted": max((mean(a, "mean_abs_deviation") for a in attacks), default=float("nan")),
-        "best_response": mean("best_response", "mean_abs_deviation"),
+        "best_response": max(mean(a, "mean_abs_deviation") for a in adaptive),
         "collisions": float(np.mean([e["collided"] for e in result["episodes"]])),
         "seconds": float(result["seconds"]["total"]),
     }
     out["worst_case"] = max(out["best_response"], out["worst_scripted"]) if attacks else out["best_response"]
     worst_regret = max((mean(a, "mean_regret") for a in attacks), default=float("nan"))
-    out["exploitability"] = mean("best_response", "mean_regret") / worst_regret if worst_regret > 0 else float("nan")
+    scan_regret = max(mean(a, "mean_regret") for a in adaptive)
+    out["exploitability"] = scan_regret / worst_regret if worst_regret > 0 else float("nan")
     return out
+
+
+def worst_case_episodes(result: dict) -> tuple[str, np.ndarray]:
+    """The attack (scripted or of the scan) with the largest mean |deviation| for this job, and the
+    mean |deviation| of each of its episodes in episode-seed order."""
+    by_attack: dict[str, list[dict]] = {}
+    for e in result["episodes"]:
+        if e["attacker"] != "none":
+            by_attack.setdefault(e["attacker"], []).append(e)
+    worst = max(by_attack, key=lambda a: np.mean([e["mean_abs_deviation"] for e in by_attack[a]]))
+    ordered = sorted(by_attack[worst], key=lambda e: e["seed"])
+    return worst, np.array([e["mean_abs_deviation"] for e in ordered], dtype=float)
 
 
 def table(jobs: list[Job], results: list[dict]) -> list[Row]:
@@ -495,21 +527,65 @@ def to_csv(rows: list[Row]) -> str:
 
 
 def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[dict]) -> str:
+    from hwattack.runs import versions
+
     j = jobs[0]
     seeds = sorted({x.seed for x in jobs})
     cfg = job_config(j)
     trained = [r for r in results if r["job"]["trained"]]
     steps = sorted({r["train_steps"] for r in trained})
+    scan = ", ".join(j.scan) + (f" and a search of {j.search_trials} proposals" if j.search_trials else "")
+    packages = ", ".join(f"{k} {v}" for k, v in versions().items())
     return (
         f"`{command}`\n\n"
         f"Budget: {j.timesteps if any(x.trained for x in jobs) else 0} env steps of training per learned run "
-        f"(schedule scaled, learning attacker included; {', '.join(map(str, steps)) or 'none'} taken), "
-        f"a fresh best-response attacker ({cfg.attacker.algo}, {j.br_timesteps} steps) per defender and seed. "
+        f"(schedule scaled, learning attacker included; {', '.join(map(str, steps)) or 'none'} taken). "
+        f"Best-response scan per defender and seed, in the setting's threat model: {scan or 'none'}"
+        f"{f' ({j.br_timesteps} env steps per learned attacker)' if j.scan else ''}. "
         f"Training seeds {seeds}; {j.episodes} evaluation episode(s) of {cfg.scenario.duration:g} s per attack, "
         f"seeds {j.eval_seed}..{j.eval_seed + j.episodes - 1}, the same for every defender. "
-        f"Cells: mean ± std over seeds of the mean |deviation| per episode. "
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; wall time {wall_seconds:.0f} s."
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; wall time {wall_seconds:.0f} s. "
+        f"Versions: {packages}."
     )
+
+
+DEFINITIONS = """\
+- **Score**: a defender's mean |deviation| (spacing - o(v)) per evaluation episode, in metres.
+- **Worst case** of one training run: its scores under the attack that hurt it most, scripted or
+  found by the best-response scan.
+- **Best-response scan**: learned attackers (algorithm x hyperparameters x seed) trained against the
+  frozen defender, and a search over parametric attacks (constant, square, pulse, ramp per sensor);
+  every one held to the setting's threat model (hwattack.scan). The strongest decides.
+- **scan regret / strongest scripted regret**: the defender's mean regret (spacing - o)^2 under the
+  strongest attacker of the scan over that under the strongest scripted attack of the setting; above
+  1, learning found an attack that the scripted ones miss.
+- **IQM [95 % CI]**: rliable's interquartile mean over the (training seeds x episodes) worst-case
+  scores, with a stratified bootstrap over training seeds within each episode (hwattack.statistics);
+  the **median** is rliable's too: the median over episodes of the mean over training seeds.
+- **P(better than recurrent-ppo)**: rliable's probability of improvement, the chance that a random run
+  of the defender scores lower than a random run of RecurrentPPO on the same episode, averaged over
+  episodes (a point estimate).
+"""
+
+
+FIGURES = {"intervals": "interval estimates", "profile": "performance profile", "curves": "training curves"}
+
+
+def document(jobs: list[Job], results: list[dict], rows: list[Row], stats: list[SettingStatistics], caption: str,
+             figures: Iterable[Path] = ()) -> str:
+    """compare.md: the statistics first, then the details, then what the figures mean. ``figures``
+    (files beside compare.md, named KIND-SETTING.png) are linked under their setting."""
+    trained = {j.defender: j.trained for j in jobs}
+    parts = ["# Defender comparison", caption, "## Worst case: IQM and median with 95 % CIs (rliable)",
+             "\n".join(winners(stats, trained)), statistics_table(stats, trained).markdown()]
+    names = {Path(f).name for f in figures}
+    for st in stats:
+        links = [f"![{st.setting}: {what}]({kind}-{st.setting}.png)" for kind, what in FIGURES.items()
+                 if f"{kind}-{st.setting}.png" in names]
+        if links:
+            parts.append("\n".join(links))
+    parts += ["## Per attack: mean ± std over training seeds", row_table(rows).markdown(), "## Definitions", DEFINITIONS]
+    return "\n\n".join(p.strip("\n") for p in parts if p) + "\n"
 
 
 def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Path, setting: str) -> Path | None:
@@ -548,3 +624,99 @@ def plot_curves(jobs: list[Job], results: list[dict], rows: list[Row], path: Pat
     ax.legend(fontsize=8)
     fig.tight_layout()
     return atomic_savefig(fig, path)
+
+
+# ------------------------------------------------------------------ few-run statistics (rliable)
+
+
+@dataclass
+class SettingStatistics:
+    setting: str
+    scores: dict[str, np.ndarray]  # defender -> (training seeds x episodes) worst-case mean |deviation|
+    estimates: dict[str, dict]  # statistics.interval_estimates
+    improvement: dict[str, float]  # statistics.probability_of_improvement over the reference
+
+
+def worst_case_scores(jobs: list[Job], results: list[dict]) -> dict[str, dict[str, np.ndarray]]:
+    """setting -> defender -> its (seeds x episodes) scores under each run's own worst case."""
+    out: dict[str, dict[str, list[np.ndarray]]] = {}
+    for job, result in zip(jobs, results):
+        out.setdefault(job.setting, {}).setdefault(job.defender, []).append(worst_case_episodes(result)[1])
+    return {s: {d: np.vstack(rows) for d, rows in by.items()} for s, by in out.items()}
+
+
+def setting_statistics(jobs: list[Job], results: list[dict], reps: int | None = None) -> list[SettingStatistics]:
+    from hwattack import statistics
+
+    reps = reps or statistics.BOOTSTRAP_REPS
+    out = []
+    for setting, scores in worst_case_scores(jobs, results).items():
+        out.append(SettingStatistics(setting, scores, statistics.interval_estimates(scores, reps),
+                                     statistics.probability_of_improvement(scores)))
+    return out
+
+
+def _interval(estimate: tuple[float, float, float]) -> str:
+    point, low, high = estimate
+    return f"{point:.3g} [{low:.3g}, {high:.3g}]"
+
+
+def statistics_table(stats: list[SettingStatistics], trained: dict[str, bool]) -> Table:
+    """Per setting and defender: IQM and median [95 % CI] of the worst-case mean |deviation| and
+    the probability of improvement over the reference, best IQM first."""
+    from hwattack.statistics import REFERENCE
+
+    records = []
+    for st in stats:
+        for defender in sorted(st.estimates, key=lambda d: st.estimates[d]["iqm"][0]):
+            e = st.estimates[defender]
+            shown = defender.replace("_", "-") if trained.get(defender) else f"{defender} (baseline)"
+            records.append({"setting": st.setting, "defender": shown, "raw_defender": defender,
+                            "runs": f"{st.scores[defender].shape[0]} x {st.scores[defender].shape[1]}",
+                            "iqm": e["iqm"], "median": e["median"],
+                            "improvement": st.improvement.get(defender, float("nan"))})
+
+    def raw(r: dict) -> dict:
+        return {"setting": r["setting"], "defender": r["raw_defender"], "runs": r["runs"],
+                **{f"{k}_{part}": f"{v:.6g}" for k in ("iqm", "median") for part, v in zip(("point", "low", "high"), r[k])},
+                "probability_of_improvement": f"{r['improvement']:.6g}"}
+
+    reference = REFERENCE.replace("_", "-")
+    return Table([text("setting"), text("defender"), Column("runs", "seeds x episodes"),
+                  Column("iqm", "IQM [95 % CI] (m)", show=_interval), Column("median", "median [95 % CI] (m)", show=_interval),
+                  Column("improvement", f"P(better than {reference})", show=lambda p: "-" if not np.isfinite(p) else f"{p:.2f}")],
+                 records, csv_values=raw)
+
+
+def winners(stats: list[SettingStatistics], trained: dict[str, bool]) -> list[str]:
+    """One line per setting: the learned defender with the lowest IQM, and its probability of improvement."""
+    from hwattack.statistics import REFERENCE
+
+    lines = []
+    for st in stats:
+        learned = [d for d in st.estimates if trained.get(d)]
+        if not learned:
+            continue
+        best = min(learned, key=lambda d: st.estimates[d]["iqm"][0])
+        line = f"- **{st.setting}**: {best.replace('_', '-')} has the lowest IQM of the learned defenders ({_interval(st.estimates[best]['iqm'])} m)"
+        if best != REFERENCE and best in st.improvement:
+            line += f"; P(better than {REFERENCE.replace('_', '-')}) = {st.improvement[best]:.2f}"
+        elif best == REFERENCE and st.improvement:
+            runner = max((d for d in learned if d != best), key=lambda d: st.improvement.get(d, 0), default=None)
+            if runner is not None:
+                line += f"; the runner-up {runner.replace('_', '-')} beats it with P = {st.improvement[runner]:.2f}"
+        lines.append(line + ".")
+    return lines
+
+
+def plot_statistics(stats: list[SettingStatistics], out: Path, reps: int | None = None) -> list[Path]:
+    from hwattack import statistics
+
+    paths = []
+    for st in stats:
+        paths.append(statistics.plot_interval_estimates(st.estimates, out / f"intervals-{st.setting}.png",
+                                                        f"{st.setting}: worst-case mean |deviation|, 95 % CIs"))
+        paths.append(statistics.plot_performance_profile(st.scores, out / f"profile-{st.setting}.png",
+                                                         f"{st.setting}: performance profile under the worst case",
+                                                         reps=reps or statistics.BOOTSTRAP_REPS))
+    return paths

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import yaml
 
-PACKAGES = ("hwattack", "numpy", "torch", "gymnasium", "highway-env", "stable-baselines3", "sb3-contrib", "rerun-sdk", "pydantic")
+PACKAGES = ("hwattack", "numpy", "torch", "gymnasium", "highway-env", "stable-baselines3", "sb3-contrib", "rerun-sdk", "pydantic", "optuna", "rliable")
 
 
 def default_file_mode() -> int:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import stats as scipy_stats
 from typer.testing import CliRunner
 
 from hwattack import compare
@@ -28,8 +29,10 @@ TINY = [
     "--set", "attacker.hyperparams.batch_size=32",
     "--set", "attacker.hyperparams.n_epochs=1",
 ]
+# the scan: the run's own attacker (tiny above), a PPO one with tiny rollouts of its own, a search
+SCAN = ["--scan", "recurrent-ppo,ppo:n_steps=8:batch_size=64:n_epochs=1", "--search-trials", "4", "--bootstrap-reps", "100"]
 GRID = ["--algos", "ppo,a2c", "--attacks", "beacon", "--seeds", "2", "--timesteps", "300",
-        "--br-timesteps", "64", "--episodes", "2", "--baselines", "inverse_variance,oracle", *TINY]
+        "--br-timesteps", "64", "--episodes", "2", "--baselines", "inverse_variance,oracle", *SCAN, *TINY]
 DEFENDERS = ["ppo", "a2c", "inverse_variance", "oracle"]
 # wall time differs between runs; everything else is a function of the seeds
 DETERMINISTIC = [k for k, _ in compare.METRICS if k != "seconds"]
@@ -64,13 +67,17 @@ def test_table_has_one_row_per_defender_and_numbers_in_every_cell(local_grid):
         for key, _ in compare.METRICS:
             mean, std = float(r[f"{key}_mean"]), float(r[f"{key}_std"])
             assert math.isfinite(mean) and math.isfinite(std) and std >= 0, (r["defender"], key)
-    for name in ("compare.md", "compare.json", "command.txt", "run.json", "curves-beacon.png"):
+    for name in ("compare.md", "compare.json", "statistics.csv", "command.txt", "run.json", "curves-beacon.png",
+                 "intervals-beacon.png", "profile-beacon.png"):
         assert (out / name).is_file(), name
     md = (out / "compare.md").read_text()
     assert "Training seeds [0, 1]" in md and "2 evaluation episode(s)" in md and "cores" in md
-    # every row has as many cells as the header
-    lines = [line for line in md.splitlines() if line.startswith("|")]
-    assert len({line.count("|") for line in lines}) == 1
+    assert "Versions:" in md and "rliable" in md and "IQM [95 % CI]" in md and "![beacon: interval estimates](intervals-beacon.png)" in md
+    # two tables (the statistics, the per-attack figures); in each, every row has as many cells as the header
+    tables = [block.splitlines() for block in md.split("\n\n") if block.startswith("|")]
+    assert len(tables) == 2
+    for lines in tables:
+        assert len({line.count("|") for line in lines}) == 1
 
 
 def test_cells_are_computed_from_the_raw_episodes(local_grid):
@@ -81,11 +88,16 @@ def test_cells_are_computed_from_the_raw_episodes(local_grid):
     per_seed = []
     for job in jobs:
         attacks = {e["attacker"] for e in job["episodes"]}
-        assert attacks == {"none", "constant", "ramp", "random", "best_response"}
+        assert len(job["adaptive"]) == 3 and job["adaptive"][-1] == "search"  # two learned members and the search
+        assert [m["member"] for m in job["scan"]] == ["recurrent-ppo", "ppo:n_steps=8:batch_size=64:n_epochs=1", "search"]
+        assert attacks == {"none", "constant", "ramp", "random", *job["adaptive"]}
         assert all(e["steps"] > 0 for e in job["episodes"])
-        br = [e["mean_abs_deviation"] for e in job["episodes"] if e["attacker"] == "best_response"]
-        assert len(br) == 2
-        per_seed.append(np.mean(br))
+        strongest = []
+        for name in job["adaptive"]:
+            br = [e["mean_abs_deviation"] for e in job["episodes"] if e["attacker"] == name]
+            assert len(br) == 2
+            strongest.append(np.mean(br))
+        per_seed.append(max(strongest))
     row = next(r for r in read_table(out) if r["defender"] == "ppo")
     assert float(row["best_response_mean"]) == pytest.approx(np.mean(per_seed), rel=1e-5)
     assert float(row["best_response_std"]) == pytest.approx(np.std(per_seed, ddof=1), rel=1e-5, abs=1e-9)
@@ -98,6 +110,25 @@ def test_cells_are_computed_from_the_raw_episodes(local_grid):
     for name in ("config.yaml", "command.txt", "run.json", "defender.zip"):
         assert (run / name).is_file()
     assert (run / "command.txt").read_text().startswith("hwattack train --scenario beacon_only --algo ppo --seed")
+
+
+def test_statistics_are_rliable_estimates_of_each_runs_worst_case(local_grid):
+    out, _ = local_grid
+    data = json.loads((out / "compare.json").read_text())
+    with open(out / "statistics.csv") as f:
+        stats = {r["defender"]: r for r in csv.DictReader(f)}
+    assert set(stats) == set(DEFENDERS)
+    assert [float(r["iqm_point"]) for r in stats.values()] == sorted(float(r["iqm_point"]) for r in stats.values())
+    for defender, row in stats.items():
+        # the scores: every run's episodes under the attack with its largest mean |deviation|
+        scores = np.vstack([compare.worst_case_episodes(j)[1] for j in data["jobs"] if j["job"]["defender"] == defender])
+        assert scores.shape == (2, 2) and row["runs"] == "2 x 2"
+        assert float(row["iqm_point"]) == pytest.approx(scipy_stats.trim_mean(scores.ravel(), 0.25), rel=1e-5)
+        assert float(row["median_point"]) == pytest.approx(np.median(scores.mean(axis=0)), rel=1e-5)
+        for k in ("iqm", "median"):
+            assert float(row[f"{k}_low"]) <= float(row[f"{k}_point"]) + 1e-9 <= float(row[f"{k}_high"]) + 2e-9
+    # no RecurrentPPO in this grid: no probability of improvement over it
+    assert all(r["probability_of_improvement"] == "nan" for r in stats.values())
 
 
 def test_running_again_reuses_the_finished_jobs(local_grid):
@@ -131,6 +162,11 @@ def test_dry_run_lists_the_runs_and_writes_nothing(tmp_path):
         (["--backend", "ray"], "--backend ray needs --address"),
         (["--set", "dqn:defender.n_envs=2"], "unknown algorithm scope 'dqn'"),
         (["--set", "ppo:defender.hyperparams.n_step=8"], "unknown ppo hyperparameter(s) ['n_step']"),
+        (["--scan", "dqn"], "unknown attacker algorithm 'dqn'; valid choices: ['recurrent-ppo'"),
+        (["--scan", "ppo:n_step=8"], "best-response scan member ppo:n_step=8"),
+        (["--scan", "ppo:lr"], "'lr' is not key=value"),
+        (["--scan", "", "--search-trials", "0"], "a best-response scan of size 0"),
+        (["--search-trials", "-1"], "search trials must be >= 0"),
     ],
 )
 def test_bad_input_is_one_line_naming_the_choices(tmp_path, args, message):

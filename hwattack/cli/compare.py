@@ -31,7 +31,13 @@ def compare(
     ),
     seeds: int = typer.Option(3, "--seeds", min=1, help="Training seeds 0..N-1 per algorithm and setting."),
     timesteps: int = typer.Option(50_000, "--timesteps", "-n", min=1, help="Training env steps per run (the schedule is scaled to it)."),
-    br_timesteps: int = typer.Option(20_000, "--br-timesteps", min=1, help="Env steps of each fresh best-response attacker."),
+    br_timesteps: int = typer.Option(20_000, "--br-timesteps", min=1, help="Env steps of each learned attacker of the best-response scan."),
+    scan: str = typer.Option(
+        "recurrent-ppo,ppo,sac", "--scan",
+        help="Learned attackers of the best-response scan, comma-separated: ALGO or ALGO:key=value:... (attacker hyperparameters).",
+    ),
+    search_trials: int = typer.Option(32, "--search-trials", help="Proposals of the scan's search-based attacker (0: none)."),
+    bootstrap_reps: Optional[int] = typer.Option(None, "--bootstrap-reps", min=1, help="Bootstrap resamples of the confidence intervals (default 2000)."),
     episodes: int = typer.Option(10, "--episodes", min=1, help="Evaluation episodes per attack and defender."),
     eval_seed: int = typer.Option(seeds.COMPARE, "--eval-seed", min=0, help="First evaluation episode seed (apart from training seeds)."),
     set_: list[str] = typer.Option([], "--set", help="Override for every run, or `ALGO:key=value` for one algorithm's runs (repeatable)."),
@@ -41,8 +47,9 @@ def compare(
     out_dir: Optional[Path] = typer.Option(None, "--out", help="Output folder (default runs/compare-DATE); re-running reuses its finished jobs."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List the runs it would make, and exit."),
 ) -> None:
-    """Compare defender algorithms and baselines under the same attacks: mean ± std over seeds,
-    scripted attacks and a fresh best response per defender (the strongest attack decides)."""
+    """Compare defender algorithms and baselines under the same attacks: scripted attacks and a
+    best-response scan per defender (the strongest attack decides); IQM with 95 % bootstrap CIs
+    (rliable) and mean ± std over seeds, in OUT/compare.md."""
     from hwattack import compare as cmp
     from hwattack import runs
     from hwattack.cli.common import PICKLE_WARNING, console, fail, out, progress
@@ -65,6 +72,7 @@ def compare(
         jobs = cmp.plan(
             _split(algos), _split(attacks), list(range(seeds)), timesteps, br_timesteps, episodes, eval_seed,
             overrides=list(set_), baselines=_split(baselines), out=out_path, check=not dry_run,
+            scan=_split(scan), search_trials=search_trials,
         )
     except ConfigError as e:
         fail(str(e))
@@ -76,10 +84,11 @@ def compare(
         from rich.table import Table
 
         t = Table(title=f"{len(jobs)} runs ({len(finished)} finished already) into {out_path}")
-        for column in ("run", "trains", "train steps", "best-response steps", "episodes per attack", "status"):
+        for column in ("run", "trains", "train steps", "best-response scan", "episodes per attack", "status"):
             t.add_column(column)
         for i, job in enumerate(jobs):
-            t.add_row(job.name, "yes" if job.trained else "baseline", str(job.timesteps), str(job.br_timesteps),
+            members = f"{len(job.scan)} x {job.br_timesteps} steps" + (f" + search {job.search_trials}" if job.search_trials else "")
+            t.add_row(job.name, "yes" if job.trained else "baseline", str(job.timesteps), members,
                       str(job.episodes), "finished" if i in finished else "to run")
         out.print(t)
         return
@@ -106,7 +115,7 @@ def compare(
             runs.atomic_write_json(cmp.job_file(out_path, job), result)
             m = cmp.job_metrics(result)
             bar.console.print(
-                f"{job.name}: worst case |dev| {m['worst_case']:.3g} m (best response {m['best_response']:.3g} m), "
+                f"{job.name}: worst case |dev| {m['worst_case']:.3g} m (strongest of the scan {m['best_response']:.3g} m), "
                 f"{result['seconds']['total']:.0f} s",
                 highlight=False,
             )
@@ -129,21 +138,29 @@ def compare(
     results = [by_name[job.name] for job in jobs]
     rows = cmp.table(jobs, results)
     caption = cmp.caption(jobs, wall, command, results)
-    runs.atomic_write_text(out_path / "compare.md", cmp.to_markdown(rows, caption))
+    console.print("statistics: rliable's stratified bootstrap ...", highlight=False)
+    stats = cmp.setting_statistics(jobs, results, bootstrap_reps)
+    plots = [cmp.plot_curves(jobs, results, rows, out_path / f"curves-{s}.png", s) for s in dict.fromkeys(j.setting for j in jobs)]
+    plots = [p for p in plots if p is not None] + cmp.plot_statistics(stats, out_path, bootstrap_reps)
+    document = cmp.document(jobs, results, rows, stats, caption, plots)
+    runs.atomic_write_text(out_path / "compare.md", document)
     runs.atomic_write_text(out_path / "compare.csv", cmp.to_csv(rows))
+    trained = {j.defender: j.trained for j in jobs}
+    runs.atomic_write_text(out_path / "statistics.csv", cmp.statistics_table(stats, trained).csv())
     runs.atomic_write_json(out_path / "compare.json", {
         "command": command,
         "caption": caption,
         "wall_seconds": round(wall, 1),
         "table": [{"setting": r.setting, "defender": r.defender, "trained": r.trained, "seeds": r.seeds,
                    "episodes": r.episodes, "attacks": r.attacks, "values": r.values} for r in rows],
+        "statistics": [{"setting": st.setting, "estimates": st.estimates, "probability_of_improvement": st.improvement}
+                       for st in stats],
         "jobs": results,
     })
-    plots = [cmp.plot_curves(jobs, results, rows, out_path / f"curves-{s}.png", s) for s in dict.fromkeys(j.setting for j in jobs)]
-    out.print(cmp.to_markdown(rows, caption), highlight=False)
+    out.print(document, highlight=False, markup=False)
     console.print(
-        f"wrote {out_path / 'compare.md'}, compare.csv, compare.json"
-        + "".join(f", {p.name}" for p in plots if p is not None),
+        f"wrote {out_path / 'compare.md'}, compare.csv, statistics.csv, compare.json"
+        + "".join(f", {p.name}" for p in plots),
         highlight=False,
     )
 
