@@ -526,7 +526,8 @@ def to_csv(rows: list[Row]) -> str:
     return row_table(rows).csv()
 
 
-def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[dict]) -> str:
+def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[dict], resumed: int = 0) -> str:
+    """``resumed``: how many of the jobs an earlier call had finished."""
     from hwattack.runs import versions
 
     j = jobs[0]
@@ -536,6 +537,7 @@ def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[di
     steps = sorted({r["train_steps"] for r in trained})
     scan = ", ".join(j.scan) + (f" and a search of {j.search_trials} proposals" if j.search_trials else "")
     packages = ", ".join(f"{k} {v}" for k, v in versions().items())
+    job_seconds = sum(r["seconds"]["total"] for r in results)
     return (
         f"`{command}`\n\n"
         f"Budget: {j.timesteps if any(x.trained for x in jobs) else 0} env steps of training per learned run "
@@ -544,9 +546,18 @@ def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[di
         f"{f' ({j.br_timesteps} env steps per learned attacker)' if j.scan else ''}. "
         f"Training seeds {seeds}; {j.episodes} evaluation episode(s) of {cfg.scenario.duration:g} s per attack, "
         f"seeds {j.eval_seed}..{j.eval_seed + j.episodes - 1}, the same for every defender. "
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; wall time {wall_seconds:.0f} s. "
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU. The runs took {job_seconds:.0f} s, summed "
+        f"over runs; {_who_ran(len(jobs), resumed, wall_seconds)}. "
         f"Versions: {packages}."
     )
+
+
+def _who_ran(n_jobs: int, resumed: int, wall_seconds: float) -> str:
+    if not resumed:
+        return f"this call ran them in {wall_seconds:.0f} s"
+    if resumed == n_jobs:
+        return "an earlier call of the same command ran them all"
+    return f"this call ran {n_jobs - resumed} of the {n_jobs} in {wall_seconds:.0f} s, an earlier call the others"
 
 
 DEFINITIONS = """\
@@ -704,7 +715,8 @@ def winners(stats: list[SettingStatistics], trained: dict[str, bool]) -> list[st
         elif best == REFERENCE and st.improvement:
             runner = max((d for d in learned if d != best), key=lambda d: st.improvement.get(d, 0), default=None)
             if runner is not None:
-                line += f"; the runner-up {runner.replace('_', '-')} beats it with P = {st.improvement[runner]:.2f}"
+                line += (f"; of the others, {runner.replace('_', '-')} comes closest: P({runner.replace('_', '-')} better "
+                         f"than {REFERENCE.replace('_', '-')}) = {st.improvement[runner]:.2f}")
         lines.append(line + ".")
     return lines
 

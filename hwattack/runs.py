@@ -123,7 +123,13 @@ def new_run_dir(root: str | Path, name: str) -> Path:
 def command_line(argv: list[str] | None = None) -> str:
     """The command as a user would type it again (``hwattack ...``), shell-quoted."""
     argv = sys.argv if argv is None else argv
-    return shlex.join(["hwattack", *argv[1:]]) if argv and argv[0].endswith("hwattack") else shlex.join(argv)
+    # the console script, or `python -m hwattack` / `python -m hwattack.cli` (argv[0] is then the
+    # path of the __main__.py, which names the machine, not the command)
+    entry = Path(argv[0]).parts[-3:] if argv else ()
+    if argv and (argv[0].endswith("hwattack") or entry[-2:] == ("hwattack", "__main__.py")
+                 or entry == ("hwattack", "cli", "__main__.py")):
+        return shlex.join(["hwattack", *argv[1:]])
+    return shlex.join(argv)
 
 
 def atomic_savefig(fig, path: str | Path, **savefig_kwargs) -> Path:

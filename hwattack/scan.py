@@ -121,7 +121,7 @@ def best_response_scan(
     defender: Callable,
     steps: int,
     seed: int,
-    members: list[Member] = None,
+    members: list[Member] | None = None,
     search_trials: int = 32,
     progress: Callable[[], None] = lambda: None,
 ) -> list[Adaptive]:

@@ -303,3 +303,12 @@ def test_a_signal_ends_every_command_and_its_children_cleanly(tmp_path, command,
     time.sleep(0.5)
     assert not [pid for pid in children if _alive(pid)], "a child outlived the command"
     assert not hidden_files(tmp_path), "no temp file left"
+
+
+@pytest.mark.parametrize("argv0", ["/usr/bin/hwattack", "/some/venv/lib/python3.11/site-packages/hwattack/__main__.py",
+                                   "/src/hwattack/cli/__main__.py"])
+def test_the_command_a_run_records_is_what_a_user_types(argv0):
+    from hwattack.runs import command_line
+
+    assert command_line([argv0, "compare", "--out", "a b"]) == "hwattack compare --out 'a b'"
+    assert command_line(["benchmarks/soak.py", "--x"]) == "benchmarks/soak.py --x"

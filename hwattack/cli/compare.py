@@ -137,7 +137,7 @@ def compare(
     by_name = {r["name"]: r for r in [*finished.values(), *new]}
     results = [by_name[job.name] for job in jobs]
     rows = cmp.table(jobs, results)
-    caption = cmp.caption(jobs, wall, command, results)
+    caption = cmp.caption(jobs, wall, command, results, resumed=len(finished))
     console.print("statistics: rliable's stratified bootstrap ...", highlight=False)
     stats = cmp.setting_statistics(jobs, results, bootstrap_reps)
     plots = [cmp.plot_curves(jobs, results, rows, out_path / f"curves-{s}.png", s) for s in dict.fromkeys(j.setting for j in jobs)]
