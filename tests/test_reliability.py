@@ -197,7 +197,7 @@ def test_evaluate_reads_metrics_before_replaying_any_episode(finished_run, tmp_p
 
 @settings(max_examples=30, deadline=None)
 @given(raw=st.one_of(st.binary(max_size=80), st.sampled_from([b"[]", b"{}", b"null", b'{"job": 1}'])),
-       fields=st.one_of(st.none(), st.dictionaries(st.sampled_from(["episodes", "seconds", "curve", "train_steps"]),
+       fields=st.one_of(st.none(), st.dictionaries(st.sampled_from(["episodes", "seconds", "curve", "train_steps", "adaptive"]),
                                                    st.sampled_from([[], {}, 1, None, "x"]), max_size=3)))
 def test_a_damaged_compare_job_file_is_run_again(tmp_path_factory, raw, fields):
     """Garbage, or the job's own spec with fields missing or of the wrong type: not reused."""
@@ -212,7 +212,8 @@ def test_a_damaged_compare_job_file_is_run_again(tmp_path_factory, raw, fields):
 def test_a_complete_compare_job_file_is_reused(tmp_path):
     job = cmp.Job("beacon", "equal", False, 0, 0, 16, 1, 3_000_000, (), str(tmp_path))
     (tmp_path / "jobs").mkdir()
-    result = {"job": job.spec(), "name": job.name, "episodes": [], "curve": [], "train_steps": 0, "seconds": {"total": 1.0}}
+    result = {"job": job.spec(), "name": job.name, "episodes": [], "curve": [], "train_steps": 0, "seconds": {"total": 1.0},
+              "adaptive": []}
     cmp.job_file(tmp_path, job).write_text(json.dumps(result))
     assert cmp.load_finished(tmp_path, [job]) == {0: result}
 
