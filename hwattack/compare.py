@@ -432,11 +432,17 @@ METRICS = (  # no "|" in titles: they are markdown table cells
 )
 
 
-def job_metrics(result: dict) -> dict[str, float]:
-    """The table's numbers for one job, computed from its episodes."""
+def episodes_by_attack(result: dict) -> dict[str, list[dict]]:
+    """A job's episodes grouped by attacker, in the order they were played."""
     by_attack: dict[str, list[dict]] = {}
     for e in result["episodes"]:
         by_attack.setdefault(e["attacker"], []).append(e)
+    return by_attack
+
+
+def job_metrics(result: dict) -> dict[str, float]:
+    """The table's numbers for one job, computed from its episodes."""
+    by_attack = episodes_by_attack(result)
 
     def mean(attack: str, key: str) -> float:
         return float(np.mean([e[key] for e in by_attack[attack]]))
@@ -461,10 +467,7 @@ def job_metrics(result: dict) -> dict[str, float]:
 def worst_case_episodes(result: dict) -> tuple[str, np.ndarray]:
     """The attack (scripted or of the scan) with the largest mean |deviation| for this job, and the
     mean |deviation| of each of its episodes in episode-seed order."""
-    by_attack: dict[str, list[dict]] = {}
-    for e in result["episodes"]:
-        if e["attacker"] != "none":
-            by_attack.setdefault(e["attacker"], []).append(e)
+    by_attack = {a: e for a, e in episodes_by_attack(result).items() if a != "none"}
     worst = max(by_attack, key=lambda a: np.mean([e["mean_abs_deviation"] for e in by_attack[a]]))
     ordered = sorted(by_attack[worst], key=lambda e: e["seed"])
     return worst, np.array([e["mean_abs_deviation"] for e in ordered], dtype=float)
