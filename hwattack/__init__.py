@@ -7,6 +7,7 @@ __version__ = "0.1.0"
 ENV_IDS = {
     "hwattack/follow-v0": "hwattack.envs.follow:FollowEnv",
     "hwattack/follow-attacker-v0": "hwattack.envs.follow:FollowAttackerEnv",
+    "hwattack/platoon-v0": "hwattack.envs.platoon:PlatoonEnv",
 }
 
 

@@ -217,6 +217,36 @@ class BaselineConfig(_Strict):
     kalman_gate: float = Field(6.635, gt=0, le=1e6, allow_inf_nan=False)  # chi2(1 dof) 99% quantile
 
 
+MAX_FOLLOWERS = 16
+
+
+class PlatoonConfig(_Strict):
+    """A string of followers behind the leader (the ``platoon`` scenario); 1 is the ``follow`` pair.
+
+    Follower k measures its predecessor k-1 (vehicle 0 is the leader) with the four sensors; its
+    beacon reading is what k-1 broadcasts. ``attacked`` are the followers whose readings the attacker
+    reaches, on ``attack.surface``: an attack on vehicle k's beacon transmitter is follower k+1 with
+    surface [beacon]. Each attacked follower meets its own draw of the attacker pool."""
+
+    followers: int = Field(1, ge=1, le=MAX_FOLLOWERS)
+    attacked: list[int] = Field(default_factory=lambda: [1])  # follower numbers, 1 = behind the leader
+
+    @field_validator("attacked")
+    @classmethod
+    def _sorted(cls, v):
+        return sorted(set(v))
+
+    @model_validator(mode="after")
+    def _in_the_string(self):
+        outside = sorted({k for k in self.attacked if not 1 <= k <= self.followers})
+        if outside:
+            raise ValueError(f"platoon.attacked: follower(s) {outside} outside the string of {self.followers} "
+                             f"follower(s) (valid: 1..{self.followers}; vehicle k's beacon transmitter is follower k+1)")
+        if not self.attacked:
+            raise ValueError(f"platoon.attacked is empty; give follower numbers in 1..{self.followers}")
+        return self
+
+
 class ScenarioConfig(_Strict):
     """The ``follow`` scenario: every parameter of the game and the picture."""
 
@@ -241,6 +271,7 @@ class ScenarioConfig(_Strict):
     spacing_feedback: SpacingFeedbackConfig = Field(default_factory=SpacingFeedbackConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
+    platoon: PlatoonConfig = Field(default_factory=PlatoonConfig)
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -260,6 +291,9 @@ class ScenarioConfig(_Strict):
                 raise ValueError(f"reward.{role}.steady_deviation_expected needs follower.law gm_feedback (got {f.law!r}): "
                                  f"without the spacing term a held bias never settles; set it to 0 and weigh "
                                  f"reward.{role}.oracle_gap_expected instead")
+        if self.platoon.followers > 1 and f.initial_spacing != "optimal":
+            raise ValueError(f"follower.initial_spacing = {f.initial_spacing!r} with platoon.followers = "
+                             f"{self.platoon.followers}: a string starts at o(v) and speed nu (give 'optimal')")
         if not (3.0 <= 1.0 / self.dt <= 1000.0):
             raise ValueError(f"dt = {self.dt} s gives a policy frequency outside [3, 1000] Hz")
         if self.steps > 10**6:

@@ -6,7 +6,7 @@ are kept apart from the training seeds. Metrics are computed from the env's own 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Protocol
 
 import numpy as np
@@ -14,9 +14,10 @@ import torch
 
 from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FollowEnv
+from hwattack.envs.platoon import Platoon
 from hwattack.game import N_SENSORS
 from hwattack.players import ModelPlayer, Player
-from hwattack.tables import Column, Table, text
+from hwattack.tables import Column, Table, number, text
 
 
 @dataclass
@@ -32,6 +33,20 @@ class EpisodeResult:
 
 
 @dataclass
+class PlatoonEpisodeResult(EpisodeResult):
+    """A platoon episode: the pair's fields over the whole string (mean |deviation| and regret
+    averaged over the followers, the largest final |deviation|, a collision anywhere), and per
+    follower (front to back) with the string-stability figures of :func:`string_stability`."""
+
+    follower_mean_abs_deviation: list[float] = field(default_factory=list)
+    follower_mean_regret: list[float] = field(default_factory=list)
+    follower_peak_abs_deviation: list[float] = field(default_factory=list)
+    amplification: float = float("nan")
+    first_collision_time: float | None = None  # [s]
+    first_collision_follower: int | None = None  # 1 = behind the leader
+
+
+@dataclass
 class CellSummary:
     defender: str
     attacker: str
@@ -40,6 +55,99 @@ class CellSummary:
     final_abs_deviation: float
     mean_regret: float
     collision_rate: float
+    # platoon cells only (None for a pair): the means over the cell's episodes
+    amplification: float | None = None
+    peak_abs_deviation: float | None = None  # the largest per-step |deviation| of any follower [m]
+    follower_mean_abs_deviation: list[float] | None = None
+    first_collision_time: float | None = None  # mean over the episodes that collided [s]
+
+
+def string_stability(abs_deviation_sum: np.ndarray, square_sum: np.ndarray, peak: np.ndarray, steps: int) -> dict:
+    """Per follower (front to back) from the sums over an episode: mean |deviation|, the largest
+    |deviation|, and the amplification ratio max_k ||delta_k||_2 / ||delta_1||_2 (> 1: a
+    disturbance at the head of the string grows on its way down)."""
+    norms = np.sqrt(square_sum)
+    return {
+        "follower_mean_abs_deviation": (abs_deviation_sum / steps).tolist(),
+        "follower_peak_abs_deviation": peak.tolist(),
+        "amplification": float(norms.max() / norms[0]) if norms[0] > 0 else float("inf"),
+    }
+
+
+def run_platoon_episode(
+    platoon: Platoon,
+    defenders: list[Player],
+    attacker: Callable[[], Player],
+    seed: int,
+    defender_name: str,
+    attacker_name: str,
+    observer=None,
+) -> PlatoonEpisodeResult:
+    """One seeded episode of ``platoon``: ``defenders[k]`` drives follower k+1 (learned players of
+    one model move in one batched forward, each with its own LSTM state), a fresh ``attacker()`` on
+    each attacked follower. Stops at the first collision anywhere."""
+    from hwattack.envs.pairs import step_pairs
+
+    platoon.set_attackers([attacker])
+    reset = platoon.reset(seed)
+    pairs = platoon.pairs
+    if observer is not None:  # sees every follower's info: [info of follower 1, ...]
+        observer.on_reset([info for _, info in reset])
+    for defender, pair in zip(defenders, pairs):
+        defender.reset(pair)
+    batched = all(isinstance(d, ModelPlayer) and d.batch_key == defenders[0].batch_key for d in defenders)
+    n = len(pairs)
+    abs_sum, square_sum, peak, regret = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    collision_time = collision_follower = None
+    while True:
+        moves = ModelPlayer.act_batched(defenders, pairs) if batched else [d.act(p) for d, p in zip(defenders, pairs)]
+        results = step_pairs(pairs, moves)
+        deviation = np.array([r[4]["deviation"] for r in results])
+        abs_sum += np.abs(deviation)
+        square_sum += deviation**2
+        peak = np.maximum(peak, np.abs(deviation))
+        regret += [r[4]["regret"] for r in results]
+        crashed = [bool(r[4]["crashed"]) for r in results]
+        if any(crashed):
+            collision_follower = crashed.index(True) + 1
+            collision_time = results[0][4]["time"]
+        done = any(crashed) or any(r[3] for r in results)
+        if observer is not None:
+            observer.on_step([r[4] for r in results], done)
+        if done:
+            break
+    steps = pairs[0].step_count
+    stability = string_stability(abs_sum, square_sum, peak, steps)
+    return PlatoonEpisodeResult(
+        defender_name, attacker_name, seed, steps,
+        mean_abs_deviation=float(np.mean(stability["follower_mean_abs_deviation"])),
+        final_abs_deviation=float(np.max(np.abs(deviation))),
+        mean_regret=float(np.mean(regret / steps)),
+        collided=collision_time is not None,
+        follower_mean_regret=(regret / steps).tolist(),
+        first_collision_time=collision_time,
+        first_collision_follower=collision_follower,
+        **stability,
+    )
+
+
+def _platoon_episodes(scenario: ScenarioConfig, defenders: dict, attackers: dict, episodes: int, seed: int,
+                      progress: Callable[[int], None] | None) -> list[PlatoonEpisodeResult]:
+    """:func:`evaluate`'s episodes for a platoon, in its order: each defender factory gives one player
+    per follower (a learned one shares its model, each follower with its own recurrent state)."""
+    platoon = Platoon(scenario, "defender")
+    out = []
+    try:
+        for attacker_name, attacker in attackers.items():
+            for defender_name, factory in defenders.items():
+                for i in range(episodes):
+                    players = [factory() for _ in range(platoon.followers)]
+                    out.append(run_platoon_episode(platoon, players, attacker, seed + i, defender_name, attacker_name))
+                    if progress is not None:
+                        progress(1)
+    finally:
+        platoon.close()
+    return out
 
 
 def make_eval_env(scenario: ScenarioConfig) -> FollowEnv:
@@ -204,7 +312,11 @@ def mean_abs_deviation_batched(
 ) -> dict[str, float]:
     """Mean |deviation| of a learned defender against each attacker (:func:`evaluate_batched`):
     validation during training calls it."""
-    results = evaluate_batched(scenario, defender, attackers, episodes, seed)
+    if scenario.platoon.followers > 1:
+        factory = lambda: ModelPlayer(defender.model, "defender", defender.name, defender.deterministic)  # noqa: E731
+        results = evaluate(scenario, {defender.name: factory}, attackers, episodes, seed)
+    else:
+        results = evaluate_batched(scenario, defender, attackers, episodes, seed)
     return {name: float(np.mean([r.mean_abs_deviation for r in results if r.attacker == name])) for name in attackers}
 
 
@@ -221,7 +333,13 @@ def evaluate(
     """Every defender against every attacker on ``episodes`` seeded episodes (seeds seed, seed+1,
     ...), in the order attacker, defender, episode. The one episode engine of every command and
     benchmark: a learned defender plays its episodes in lockstep (``batched``), a baseline one by
-    one; ``observe`` gives each episode an observer."""
+    one; ``observe`` gives each episode an observer. A platoon (scenario.platoon.followers > 1)
+    plays every defender on every follower (:func:`run_platoon_episode`), with no observer."""
+    if scenario.platoon.followers > 1:
+        if observe is not None:
+            raise ValueError("evaluate: episode observers (recordings, traces) watch one pair, not a platoon")
+        by_cell = {(r.attacker, r.defender, r.seed): r for r in _platoon_episodes(scenario, defenders, attackers, episodes, seed, progress)}
+        return [by_cell[a, d, seed + i] for a in attackers for d in defenders for i in range(episodes)]
     results: dict[tuple[str, str, int], EpisodeResult] = {}
     env = make_eval_env(scenario)
     try:
@@ -263,9 +381,20 @@ def summarize(results: Iterable[EpisodeResult]) -> list[CellSummary]:
                 final_abs_deviation=float(np.mean([r.final_abs_deviation for r in rs])),
                 mean_regret=float(np.mean([r.mean_regret for r in rs])),
                 collision_rate=float(np.mean([r.collided for r in rs])),
+                **(_platoon_cell(rs) if isinstance(rs[0], PlatoonEpisodeResult) else {}),
             )
         )
     return out
+
+
+def _platoon_cell(rs: list[PlatoonEpisodeResult]) -> dict:
+    times = [r.first_collision_time for r in rs if r.first_collision_time is not None]
+    return {
+        "amplification": float(np.mean([r.amplification for r in rs])),
+        "peak_abs_deviation": float(np.mean([max(r.follower_peak_abs_deviation) for r in rs])),
+        "follower_mean_abs_deviation": np.mean([r.follower_mean_abs_deviation for r in rs], axis=0).tolist(),
+        "first_collision_time": float(np.mean(times)) if times else None,
+    }
 
 
 COLUMNS = (
@@ -279,9 +408,30 @@ COLUMNS = (
 )
 
 
+PLATOON_COLUMNS = (
+    Column("amplification", "amplification"),
+    Column("peak_abs_deviation", "peak abs dev (m)"),
+    Column("followers", "mean abs dev per follower (m)", text=True),
+    Column("first_collision_time", "first collision (s)", show=lambda v: "-" if v is None else number(v)),
+)
+PLATOON_LEGEND = ("platoon: mean abs dev and regret over the followers; amplification: max_k ||delta_k||_2 / "
+                  "||delta_1||_2 (> 1: the disturbance grows down the string); peak: the largest |delta_k| of any "
+                  "follower; per follower: front to back; first collision: mean over the episodes that collided")
+
+
 def table(rows: list[CellSummary], caption: str = "") -> Table:
-    """The full evaluation table: one row per (attacker, defender) cell."""
-    return Table(list(COLUMNS), as_dicts(rows), title=caption, group_by=("attacker",))
+    """The full evaluation table: one row per (attacker, defender) cell, with the string-stability
+    columns for a platoon."""
+    dicts = as_dicts(rows)
+    platoon = any(r.amplification is not None for r in rows)
+    columns = list(COLUMNS) + (list(PLATOON_COLUMNS) if platoon else [])
+    for d in dicts:
+        if platoon:
+            d["followers"] = " / ".join(number(v) for v in d["follower_mean_abs_deviation"] or [])
+        else:
+            for key in ("amplification", "peak_abs_deviation", "follower_mean_abs_deviation", "first_collision_time"):
+                d.pop(key)
+    return Table(columns, dicts, title=caption, group_by=("attacker",), legend=PLATOON_LEGEND if platoon else "")
 
 
 def to_markdown(rows: list[CellSummary], caption: str = "") -> str:

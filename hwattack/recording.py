@@ -163,6 +163,74 @@ def record_episodes(
     """
     import rerun as rr
 
+    _check_recording(episodes, frame_every)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    defender_name = defender().name
+    attacker_name = attacker().name
+    rec_id = recording_id_for(application_id, seed, episodes, defender_name, attacker_name, round_label, scenario)
+    platoon = scenario.platoon.followers > 1
+    play = _play_platoon_episodes if platoon else _play_pair_episodes
+
+    started = time.perf_counter()
+    stream = None
+    with atomic_target(path) as tmp:
+        try:
+            stream = rr.RecordingStream(application_id, recording_id=rec_id)
+            blueprint = platoon_blueprint(episodes, scenario) if platoon else default_blueprint(episodes, scenario)
+            stream.save(tmp, default_blueprint=blueprint)
+            stream.set_log_time_enabled(False)
+            stream.set_log_tick_enabled(False)
+            title = (f"platoon of {scenario.platoon.followers}: " if platoon else "") + f"{defender_name} vs {attacker_name}, seed {seed}"
+            stream.send_recording_name(title + (f", {round_label}" if round_label else ""))
+            if not platoon:
+                stream.log("about", rr.TextDocument(_about_text(scenario, frame_every), media_type="text/markdown"), static=True)
+            results, traces, frames = play(stream, scenario, defender, attacker, episodes, seed, frame_every, round_label)
+            try:
+                stream.flush()
+                stream.disconnect()  # closes the file sink and writes the footer
+                stream = None
+            except RuntimeError as e:  # rerun's file-writer thread died: it says why only in its log
+                raise _sink_error(e, tmp, path) from None
+        finally:
+            if stream is not None:
+                stream.disconnect()
+    return RecordingSummary(
+        path=path,
+        application_id=application_id,
+        recording_id=rec_id,
+        results=results,
+        traces=traces,
+        steps=sum(r.steps for r in results),
+        frames=frames,
+        bytes=path.stat().st_size,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def _play_pair_episodes(stream, scenario, defender, attacker, episodes, seed, frame_every, round_label):
+    """The recorded pair episodes: (results, traces, frames)."""
+    env = evaluation.make_eval_env(scenario)
+    # make_eval_env creates the env without a render mode; its config already renders offscreen
+    # (highway-env sets offscreen_rendering when the mode is not "human"), so this only lets
+    # env.render() return the picture. It draws from no random generator of the env.
+    env.render_mode = "rgb_array"
+    results: list[EpisodeResult] = []
+    traces: list[EpisodeTrace] = []
+    try:
+        for i in range(episodes):
+            player = defender()
+            recorder = _EpisodeRecorder(stream, env, i, seed + i, frame_every, round_label, player.name)
+            result = evaluation.run_episode(env, player, attacker, seed + i, observer=recorder)
+            recorder.finish(result)
+            results.append(result)
+            traces.append(recorder.trace())
+    finally:
+        env.close()
+    return results, traces, sum(len(t.frame_steps) for t in traces)
+
+
+def _check_recording(episodes: int, frame_every: int) -> None:
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if frame_every < 0:
@@ -172,61 +240,6 @@ def record_episodes(
             "SDL_VIDEODRIVER=dummy makes highway-env skip drawing (blank frames); unset it or set it to "
             "'offscreen', or record with frame_every=0"
         )
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    defender_name = defender().name
-    attacker_name = attacker().name
-    rec_id = recording_id_for(application_id, seed, episodes, defender_name, attacker_name, round_label, scenario)
-
-    env = evaluation.make_eval_env(scenario)
-    # make_eval_env creates the env without a render mode; its config already renders offscreen
-    # (highway-env sets offscreen_rendering when the mode is not "human"), so this only lets
-    # env.render() return the picture. It draws from no random generator of the env.
-    env.render_mode = "rgb_array"
-
-    started = time.perf_counter()
-    results: list[EpisodeResult] = []
-    traces: list[EpisodeTrace] = []
-    stream = None
-    try:
-        with atomic_target(path) as tmp:
-            try:
-                stream = rr.RecordingStream(application_id, recording_id=rec_id)
-                stream.save(tmp, default_blueprint=default_blueprint(episodes, scenario))
-                stream.set_log_time_enabled(False)
-                stream.set_log_tick_enabled(False)
-                title = f"{defender_name} vs {attacker_name}, seed {seed}" + (f", {round_label}" if round_label else "")
-                stream.send_recording_name(title)
-                stream.log("about", rr.TextDocument(_about_text(scenario, frame_every), media_type="text/markdown"), static=True)
-                for i in range(episodes):
-                    player = defender()
-                    recorder = _EpisodeRecorder(stream, env, i, seed + i, frame_every, round_label, player.name)
-                    result = evaluation.run_episode(env, player, attacker, seed + i, observer=recorder)
-                    recorder.finish(result)
-                    results.append(result)
-                    traces.append(recorder.trace())
-                try:
-                    stream.flush()
-                    stream.disconnect()  # closes the file sink and writes the footer
-                    stream = None
-                except RuntimeError as e:  # rerun's file-writer thread died: it says why only in its log
-                    raise _sink_error(e, tmp, path) from None
-            finally:
-                if stream is not None:
-                    stream.disconnect()
-    finally:
-        env.close()
-    return RecordingSummary(
-        path=path,
-        application_id=application_id,
-        recording_id=rec_id,
-        results=results,
-        traces=traces,
-        steps=sum(r.steps for r in results),
-        frames=sum(len(t.frame_steps) for t in traces),
-        bytes=path.stat().st_size,
-        seconds=time.perf_counter() - started,
-    )
 
 
 def _sink_error(e: RuntimeError, tmp: Path, path: Path) -> OSError:
@@ -674,3 +687,184 @@ def view(target: str | Path, web: bool = False, port: int = 9090, grpc_port: int
         return subprocess.call(plan.argv)
     except KeyboardInterrupt:
         return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Platoon recordings
+
+#: One colour per follower position down the string (matplotlib's tab10 without the leader's orange).
+FOLLOWER_SERIES_COLORS = [(31, 119, 180), (44, 160, 44), (148, 103, 189), (140, 86, 75), (227, 119, 194),
+                          (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+ATTACKED_MARK = (200, 40, 200)  # magenta, as in the highway-env picture
+
+
+def _play_platoon_episodes(stream, scenario, defender, attacker, episodes, seed, frame_every, round_label):
+    """The recorded platoon episodes (scenario.platoon.followers > 1): (results, no traces, frames).
+    The episodes of :func:`hwattack.evaluation.run_platoon_episode` itself, one defender player per
+    follower; a PlatoonEnv only draws the picture of the chain it holds."""
+    from hwattack.envs.platoon import PlatoonEnv
+
+    env = PlatoonEnv(config=scenario.model_dump(), render_mode="rgb_array" if frame_every else None)
+    results, frames = [], 0
+    defender_name, attacker_name = defender().name, attacker().name
+    try:
+        for i in range(episodes):
+            env.reset(seed=seed + i)  # the picture's road and vehicles for this episode
+            recorder = _PlatoonRecorder(stream, env, i, seed + i, frame_every)
+            players = [defender() for _ in range(env.followers)]
+            result = evaluation.run_platoon_episode(env.platoon, players, attacker, seed + i, defender_name,
+                                                    attacker_name, observer=recorder)
+            recorder.finish(result)
+            results.append(result)
+            frames += recorder.frames
+    finally:
+        env.close()
+    return results, [], frames
+
+
+class _PlatoonRecorder:
+    """Logs one platoon episode (an observer of run_platoon_episode): the series per follower and
+    the road view go out as columns at the end, pictures as they happen."""
+
+    def __init__(self, stream, env, index: int, seed: int, frame_every: int):
+        self.stream, self.env, self.index, self.seed, self.frame_every = stream, env, index, seed, frame_every
+        self.prefix = f"episode_{index}"
+        self.dt = float(env.params.dt)
+        self.attacked = set(env.platoon.attacked)
+        self.rows: list[list[dict]] = []
+        self.frames = 0
+
+    def name(self, k: int) -> str:
+        return f"follower {k + 1}" + (" (attacked)" if k in self.attacked else "")
+
+    def on_reset(self, infos: list[dict]) -> None:
+        import rerun as rr
+
+        log = self.stream.log
+        for k in range(len(infos)):
+            color = ATTACKED_MARK if k in self.attacked else FOLLOWER_SERIES_COLORS[k % len(FOLLOWER_SERIES_COLORS)]
+            for group in ("deviation", "regret", "speed", "estimation_error"):
+                log(f"{self.prefix}/plots/{group}/follower_{k + 1}", rr.SeriesLines(colors=[color], names=[self.name(k)], widths=[1.5]), static=True)
+        log(f"{self.prefix}/plots/speed/leader", rr.SeriesLines(colors=[LEADER_COLOR], names=["leader"], widths=[1.5]), static=True)
+        for group in ("attack", "weights"):
+            for s in SENSORS:
+                log(f"{self.prefix}/plots/{group}/{s}", rr.SeriesLines(colors=[SENSOR_COLORS[s]], names=[s], widths=[1.5]), static=True)
+        self._set_time(0)
+        self.stream.log("events", rr.TextLog(f"episode {self.index} start: platoon of {len(infos)}, attacked "
+                                             f"{sorted(k + 1 for k in self.attacked)}, seed {self.seed}", level="INFO"))
+        self.rows.append(infos)
+        self._frame(0, last=False)
+
+    def on_step(self, infos: list[dict], done: bool) -> None:
+        import rerun as rr
+
+        self.rows.append(infos)
+        k = len(self.rows) - 1
+        self._set_time(k)
+        crashed = [j + 1 for j, i in enumerate(infos) if i["crashed"]]
+        if crashed:
+            self.stream.log("events", rr.TextLog(f"episode {self.index}: collision of follower(s) {crashed} at step {k}", level="WARN"))
+        self._frame(k, last=done)
+
+    def finish(self, result) -> None:
+        import rerun as rr
+
+        self._send_columns()
+        self._set_time(result.steps)
+        per = ", ".join(f"{v:.3g}" for v in result.follower_mean_abs_deviation)
+        self.stream.log("events", rr.TextLog(
+            f"episode {self.index} end: {result.defender} vs {result.attacker}, {result.steps} steps, mean |deviation| per "
+            f"follower [{per}] m, amplification {result.amplification:.3g}, {'COLLISION' if result.collided else 'no collision'}",
+            level="WARN" if result.collided else "INFO"))
+
+    def _set_time(self, k: int) -> None:
+        self.stream.set_time("step", sequence=k)
+        self.stream.set_time("sim_time", duration=k * self.dt)
+
+    def _frame(self, k: int, last: bool) -> None:
+        import rerun as rr
+
+        if self.frame_every and (k % self.frame_every == 0 or last):
+            self.env.place_vehicles()
+            self.stream.log(f"{self.prefix}/frame", rr.Image(self.env.render()))
+            self.frames += 1
+
+    def _send_columns(self) -> None:
+        import rerun as rr
+
+        steps = np.arange(len(self.rows))
+        send = self.stream.send_columns
+
+        def times(mask):
+            return [rr.TimeColumn("step", sequence=steps[mask]), rr.TimeColumn("sim_time", duration=steps[mask] * self.dt)]
+
+        every, moves = np.ones(len(steps), dtype=bool), steps > 0
+        p = f"{self.prefix}/plots"
+        n = len(self.rows[0])
+        column = lambda key, k: np.array([row[k][key] for row in self.rows], dtype=float)  # noqa: E731
+        for k in range(n):
+            send(f"{p}/deviation/follower_{k + 1}", indexes=times(every), columns=rr.Scalars.columns(scalars=column("deviation", k)))
+            send(f"{p}/regret/follower_{k + 1}", indexes=times(every), columns=rr.Scalars.columns(scalars=column("regret", k)))
+            send(f"{p}/speed/follower_{k + 1}", indexes=times(every), columns=rr.Scalars.columns(scalars=column("follower_speed", k)))
+            error = column("estimated_speed", k) - column("leader_speed", k)
+            send(f"{p}/estimation_error/follower_{k + 1}", indexes=times(moves), columns=rr.Scalars.columns(scalars=error[moves]))
+        send(f"{p}/speed/leader", indexes=times(every), columns=rr.Scalars.columns(scalars=column("leader_speed", 0)))
+        watched = min(self.attacked)
+        for group, key in (("attack", "attack"), ("weights", "weights")):
+            data = np.stack([np.asarray(row[watched][key], dtype=float) for row in self.rows[1:]])
+            for j, s in enumerate(SENSORS):
+                send(f"{p}/{group}/{s}", indexes=times(moves), columns=rr.Scalars.columns(scalars=data[:, j]))
+        # Road view in the leader's frame: the leader's rear bumper at x = 0, the string behind it.
+        spacing = np.stack([column("spacing", k) for k in range(n)], axis=1)
+        rears = np.concatenate([np.zeros((len(steps), 1)), -np.cumsum(spacing + CAR_LENGTH, axis=1)], axis=1)
+        crashed = np.stack([column("crashed", k) for k in range(n)], axis=1) > 0
+        for v in range(n + 1):
+            name = "leader" if v == 0 else f"follower_{v}"
+            color = LEADER_COLOR if v == 0 else (ATTACKED_MARK if v - 1 in self.attacked else FOLLOWER_COLOR)
+            colors = np.tile(np.array(color + (255,), dtype=np.uint8), (len(steps), 1))
+            hit = crashed[:, v - 1] if v > 0 else crashed[:, 0]
+            colors[hit] = CRASH_COLOR
+            centers = np.stack([rears[:, v] + CAR_LENGTH / 2, np.zeros(len(steps))], axis=1)
+            self.stream.log(f"{self.prefix}/road/{name}", rr.Boxes2D.from_fields(
+                half_sizes=[(CAR_LENGTH / 2, CAR_WIDTH / 2)], labels=["leader" if v == 0 else str(v)], radii=[0.08]), static=True)
+            send(f"{self.prefix}/road/{name}", indexes=times(every), columns=rr.Boxes2D.columns(centers=centers, colors=colors))
+
+
+def platoon_blueprint(episodes: int, scenario: ScenarioConfig):
+    """One tab per episode: the picture and the road view of the whole string, then one plot per
+    quantity with a series per follower (readable for 8 followers: a legend, colours per position,
+    the attacked followers in magenta) and the first attacked follower's injection and weights."""
+    import rerun.blueprint as rrb
+
+    n = scenario.platoon.followers
+    length = (n + 1) * (scenario.spacing.standstill + scenario.spacing.headway * scenario.leader.mean_speed + CAR_LENGTH)
+    bounds = rrb.VisualBounds2D(x_range=(-length - 5.0, CAR_LENGTH + 5.0), y_range=(-length / 8, length / 8))
+
+    def plot(origin, name, **kwargs):
+        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop), **kwargs)
+
+    def tab(i: int):
+        p = f"episode_{i}"
+        return rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=f"{p}/frame", name="highway-env"),
+                rrb.Spatial2DView(origin=f"{p}/road", name="road [m], leader frame", visual_bounds=bounds),
+                rrb.TextLogView(origin="events", name="events"),
+                row_shares=[1, 2, 1],
+            ),
+            rrb.Grid(
+                plot(f"{p}/plots/deviation", "deviation per follower [m]"),
+                plot(f"{p}/plots/speed", "speeds [m/s]"),
+                plot(f"{p}/plots/regret", "regret per follower [m^2]"),
+                plot(f"{p}/plots/estimation_error", "estimate - predecessor speed [m/s]"),
+                plot(f"{p}/plots/attack", "injection on the first attacked follower [m/s]"),
+                plot(f"{p}/plots/weights", "its weights", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
+                grid_columns=2,
+            ),
+            column_shares=[2, 3],
+            name=f"episode {i}",
+        )
+
+    return rrb.Blueprint(rrb.Tabs(*[tab(i) for i in range(episodes)], active_tab=0),
+                         rrb.TimePanel(timeline="step", state="expanded"),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))

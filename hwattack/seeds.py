@@ -4,7 +4,7 @@ them replays training's (seeded from the run seed and phase_seed)."""
 
 VALIDATION = 900_000  # the episodes that choose the kept defender (validation.seed)
 EVALUATION = 1_000_000  # a run's own evaluation table (evaluation.seed), and recordings
-DEFENDER_QUALITY = 2_000_000  # benchmarks/defender_quality.py and benchmarks/switch_lag.py
+DEFENDER_QUALITY = 2_000_000  # benchmarks/defender_quality.py, benchmarks/switch_lag.py and benchmarks/platoon.py
 SEARCH = 2_500_000  # the episodes a search-based attacker (hwattack.search) optimises on
 COMPARE = 3_000_000  # hwattack compare
 

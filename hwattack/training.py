@@ -24,11 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -38,6 +36,8 @@ from pydantic import ValidationError
 from hwattack.config import (ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, TrainConfig, deep_merge,
                              format_validation_error, one_line, quote)
 from hwattack.envs.follow import FollowEnv
+from hwattack.envs.platoon import Platoon
+from hwattack.vec_env import GameVecEnv, PlatoonAttackerVecEnv, PlatoonVecEnv
 from hwattack.players import ModelPlayer, Player, model_factory, spec_factories, spec_factory
 from hwattack import seeds
 from hwattack.compute import DEVICE, use_one_thread
@@ -215,73 +215,20 @@ def role_env_config(cfg: TrainConfig, role: str) -> dict:
     return env_config
 
 
-class GameVecEnv(DummyVecEnv):
-    """SB3's DummyVecEnv for the game, with two savings measured on these machines:
-
-    - embedded opponents that are the same saved model (a frozen defender in the attacker's
-      phases, an attacker snapshot in the defender's) move with one batched policy call per vec
-      step instead of one per env (``batch_opponents``; the LSTM call is most of an env step);
-    - no deepcopy of the info dicts at every step (about 8 % of a training step): FollowEnv builds
-      a fresh info dict, with copied arrays, at every step, so the dicts handed out are never
-      touched again by the env.
-    """
-
-    batch_opponents = True  # class default; benchmarks/train_speed.py --no-batch-opponents turns it off
-
-    def __init__(self, env_fns, batch_opponents: bool | None = None):
-        super().__init__(env_fns)
-        if batch_opponents is not None:
-            self.batch_opponents = batch_opponents
-        self._action_paths = [_action_path(env) for env in self.envs]
-
-    def _play_opponents_batched(self) -> None:
-        """Start every env's step up to its opponent's move (FollowEnv.step_to_opponent), then play
-        the embedded models' moves, one forward pass per model."""
-        groups: dict[tuple, list] = {}
-        for env, action, path in zip(self.envs, self.actions, self._action_paths):
-            if path is None:
-                continue  # a wrapper we cannot see through: the env steps on its own
-            game_env = env.unwrapped
-            for wrapper in path:
-                action = wrapper.action(action)
-            game_env.step_to_opponent(action)
-            if game_env.awaiting_opponent and isinstance(game_env.opponent, ModelPlayer):
-                groups.setdefault(game_env.opponent.batch_key, []).append(game_env)
-        for game_envs in groups.values():
-            if len(game_envs) > 1:  # a lone env makes the same call inside its own step
-                moves = ModelPlayer.act_batched([e.opponent for e in game_envs], game_envs)
-                for game_env, move in zip(game_envs, moves):
-                    game_env.set_opponent_move(move)
-
-    def step_wait(self):
-        if self.batch_opponents:
-            self._play_opponents_batched()
-        for i, env in enumerate(self.envs):
-            obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.step(self.actions[i])
-            self.buf_dones[i] = terminated or truncated
-            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
-            if self.buf_dones[i]:
-                self.buf_infos[i]["terminal_observation"] = obs
-                obs, self.reset_infos[i] = env.reset()
-            self._save_obs(i, obs)
-        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
-
-
-def _action_path(env) -> list | None:
-    """The ActionWrappers between a VecEnv's env and its FollowEnv, outermost first, or None when
-    another kind of wrapper (other than SB3's Monitor, which only keeps statistics) is in between."""
-    path = []
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, gym.ActionWrapper):
-            path.append(env)
-        elif not isinstance(env, Monitor):
-            return None
-        env = env.env
-    return path if isinstance(env, FollowEnv) else None
-
-
 def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int) -> DummyVecEnv:
+    """``role``'s training VecEnv: ``n_envs`` pairs, or for a platoon the defender's view (one slot
+    per follower of n_envs // followers platoons, at least one) or the attacker's (n_envs platoons)."""
     algo = getattr(cfg, role)
+    followers = cfg.scenario.platoon.followers
+    if followers > 1:
+        if algo.algo in DISCRETE_ALGOS:
+            raise ConfigError(f"{role}.algo {algo.algo!r}: the platoon trains continuous-action algorithms only "
+                              f"(valid: {[a for a in ALGOS if a not in DISCRETE_ALGOS]})")
+        count = max(1, n_envs // followers) if role == "defender" else n_envs
+        platoons = [Platoon(cfg.scenario, role, role_env_config(cfg, role)) for _ in range(count)]
+        vec_env = PlatoonVecEnv(platoons) if role == "defender" else PlatoonAttackerVecEnv(platoons)
+        vec_env.seed(seed)
+        return vec_env
     wrapper, wrapper_kwargs = None, None
     if algo.algo in DISCRETE_ALGOS:
         from hwattack.paper_dqn import DiscreteGameActions
@@ -293,9 +240,9 @@ def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int) -> DummyV
     )
 
 
-def set_pool(vec_env: DummyVecEnv, pool: list[Callable[[], Player]], probabilities=None) -> None:
-    for env in vec_env.envs:
-        env.unwrapped.set_opponents(pool, probabilities)
+def set_pool(vec_env, pool: list[Callable[[], Player]], probabilities=None) -> None:
+    """The embedded opponents of ``vec_env`` (a pair's GameVecEnv or a platoon's view), drawn per episode."""
+    vec_env.set_pool(pool, probabilities)
 
 
 def scripted(specs: list[str], role: str = "attacker") -> list[Callable[[], Player]]:
@@ -743,8 +690,7 @@ def train_best_response(cfg: TrainConfig, defender: Callable[[], Player], steps:
     """A fresh attacker (cfg's attacker algorithm and hyperparameters, on the sensors its learning
     attacker reaches) trained ``steps`` env steps against one frozen defender: the exploitability test."""
     env = make_role_env(cfg, "attacker", cfg.attacker.n_envs, env_seed)
-    for e in env.envs:
-        e.unwrapped.set_opponents([defender])
+    set_pool(env, [defender])
     model = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, env, env_seed if model_seed is None else model_seed, None)
     model.learn(steps)
     env.close()

@@ -113,6 +113,8 @@ def record(
         highlight=False,
         soft_wrap=True,
     )
+    if png and not summary.traces:
+        cli.fail("--png draws one pair's episode; a platoon's recording has no such summary (open the .rrd)")
     if png:
         png_path = recording.write_png_summary(summary.path.with_suffix(".png"), summary.traces[0])
         cli.console.print(f"wrote {png_path}", highlight=False, soft_wrap=True)

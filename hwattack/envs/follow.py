@@ -86,6 +86,9 @@ class FollowEnv(AbstractEnv):
         self.opponent: Player | None = None
         self.awaiting_opponent = self._step_started = False
         self._opponent_move = None
+        # In a platoon (hwattack.envs.platoon) the leader of this pair is the follower of the pair ahead:
+        # its speed comes from that env's step instead of the leader's process.
+        self.predecessor: FollowEnv | None = None
         super().__init__(config, render_mode)
 
     # ------------------------------------------------------------------ configuration
@@ -415,6 +418,8 @@ class FollowEnv(AbstractEnv):
                                             f.feedback_gain, self.deviation))
 
     def _next_leader_speed(self) -> float:
+        if self.predecessor is not None:  # already stepped: the platoon steps its pairs front to back
+            return self.predecessor.follower_speed
         leader = self.params.leader
         dt = self.params.dt
         xi = self.np_random.standard_normal() if leader.process == "ou" else 0.0
@@ -436,10 +441,8 @@ class FollowEnv(AbstractEnv):
         self.follower.speed = self.follower_speed
 
     def render(self):
-        # Headless machines often have no XDG_RUNTIME_DIR; SDL then prints a harmless "error:" line
-        # that reads like a failure in the middle of a training log. Give it a private one.
-        if self.render_mode is not None and not os.environ.get("XDG_RUNTIME_DIR"):
-            os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="hwattack-xdg-")
+        if self.render_mode is not None:
+            headless_sdl()
         return super().render()
 
     # ------------------------------------------------------------------ observations, rewards
@@ -527,6 +530,13 @@ class FollowAttackerEnv(FollowEnv):
         config = super().default_config()
         config.update({"player": "attacker", "opponent": "inverse_variance"})
         return config
+
+
+def headless_sdl() -> None:
+    """Headless machines often have no XDG_RUNTIME_DIR; SDL then prints a harmless "error:" line
+    that reads like a failure in the middle of a training log. Give it a private one."""
+    if not os.environ.get("XDG_RUNTIME_DIR"):
+        os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="hwattack-xdg-")
 
 
 def idm_driver(road: Road, follower: Vehicle, leader: Vehicle, params: ScenarioConfig) -> tuple[IDMVehicle, Vehicle]:

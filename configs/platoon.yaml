@@ -1,0 +1,12 @@
+# A leader and four followers on one road; the attacker reaches the first follower (its readings of
+# the leader, the leader's beacon transmitter among them), as in `follow`. One defender policy drives
+# every follower (shared parameters, an observation and LSTM state each).
+# `hwattack train --scenario platoon`; `--set scenario.platoon.followers=8` for a longer string.
+base: follow
+scenario:
+  platoon:
+    followers: 4
+    attacked: [1]        # follower numbers; vehicle k's beacon transmitter is follower k+1's beacon
+evaluation:
+  attacks: [none, constant:beacon, switching, constant:camera+radar, constant]
+  defenders: [inverse_variance, median, kalman_gated, oracle]

@@ -1,0 +1,260 @@
+"""The ``platoon`` scenario: a leader and N followers on one road, each follower a ``follow`` pair.
+
+Follower k measures its predecessor k-1 (vehicle 0 is the leader) with the four sensors, fuses
+them, and drives with the scenario's law; so the string is a chain of FollowEnv pairs in which pair
+k's leader speed is pair k-1's follower speed (FollowEnv.predecessor). Every equation, the sensors,
+the attack bounds, observations and rewards are the pair's: a platoon of one is the ``follow`` game,
+step for step (tests/test_platoon.py). The attacker reaches the followers of
+``scenario.platoon.attacked``: an attack on vehicle k's beacon transmitter is follower k+1's beacon
+reading.
+
+:class:`Platoon` is the chain; :class:`PlatoonEnv` is its gymnasium / highway-env face
+(``hwattack/platoon-v0``): observation and action one row per follower, the whole string drawn on
+one road. The training views (one slot per follower, or per platoon for the attacker) are in
+:mod:`hwattack.vec_env`; the PettingZoo view in :mod:`hwattack.envs.platoon_parallel`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.common.observation import ObservationType
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
+
+from hwattack import game
+from hwattack.config import ConfigError, ScenarioConfig, deep_merge, validate_scenario
+from hwattack.envs.pairs import step_pairs
+from hwattack.envs.follow import CRASH_COLOR, FOLLOWER_COLOR, LEADER_COLOR, FollowEnv, headless_sdl
+from hwattack.players import Player, spec_factory
+
+ATTACKED_COLOR = (200, 40, 200)  # magenta: a follower whose readings the attacker reaches
+
+
+def pair_seeds(seed: int, followers: int) -> list[int]:
+    """Each pair's episode seed from the platoon's: the first pair's is the platoon's own (so that a
+    platoon of one plays the ``follow`` episode of that seed), the others are drawn from it."""
+    rest = np.random.SeedSequence(seed).generate_state(max(followers - 1, 1), dtype=np.uint32)
+    return [int(seed)] + [int(s) for s in rest[: followers - 1]]
+
+
+class Platoon:
+    """N FollowEnv pairs chained front to back, all of one role.
+
+    ``role="defender"``: each pair's gym action is its follower's fusion; the attacker pool
+    (:meth:`set_attackers`) is embedded in the attacked followers' pairs, the others meet ``none``.
+    ``role="attacker"``: each pair's gym action is the injection on its follower's readings; the
+    defender pool (:meth:`set_defenders`) is embedded in every pair.
+    Step the pairs in order (front to back), e.g. with :func:`hwattack.vec_env.step_pairs`."""
+
+    def __init__(self, scenario: ScenarioConfig, role: str = "defender", pair_config: dict | None = None):
+        """``pair_config``: every pair's FollowEnv config (training.role_env_config's), by default
+        ``scenario`` with ``role`` as the player."""
+        if role not in ("defender", "attacker"):
+            raise ValueError(f"role must be 'defender' or 'attacker', got {role!r}")
+        self.scenario = scenario
+        self.role = role
+        self.render_mode = None  # SB3's VecEnv asks; the training views draw nothing
+        self.followers = scenario.platoon.followers
+        self.attacked = [k - 1 for k in scenario.platoon.attacked]  # pair indices
+        config = pair_config or {**scenario.model_dump(), "opponent": "none" if role == "defender" else "inverse_variance"}
+        config = {**config, "player": role}
+        self.pairs = [FollowEnv(config=config) for _ in range(self.followers)]
+        for ahead, behind in zip(self.pairs, self.pairs[1:]):
+            behind.predecessor = ahead
+
+    def set_attackers(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
+        if self.role != "defender":
+            raise ValueError("set_attackers: the attacker is this platoon's learner (role 'attacker')")
+        none = [spec_factory("none", "attacker")]
+        for k, pair in enumerate(self.pairs):
+            pair.set_opponents(pool if k in self.attacked else none, probabilities if k in self.attacked else None)
+
+    def set_defenders(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
+        if self.role != "attacker":
+            raise ValueError("set_defenders: the defender is this platoon's learner (role 'defender')")
+        for pair in self.pairs:
+            pair.set_opponents(pool, probabilities)
+
+    def reset(self, seed: int | list[int | None] | None = None) -> list[tuple[np.ndarray, dict]]:
+        """Reset every pair (front to back): one seed for the platoon (:func:`pair_seeds`), a seed
+        per pair, or None (each pair continues its own random stream)."""
+        if seed is None or isinstance(seed, (int, np.integer)):
+            seeds = [None] * self.followers if seed is None else pair_seeds(int(seed), self.followers)
+        else:
+            seeds = list(seed)
+        return [pair.reset(seed=s) for pair, s in zip(self.pairs, seeds)]
+
+    def close(self) -> None:
+        for pair in self.pairs:
+            pair.close()
+
+
+class PlatoonObservation(ObservationType):
+    """Every follower's defender observation, one row each."""
+
+    def __init__(self, env: PlatoonEnv) -> None:
+        super().__init__(env)
+
+    def space(self) -> spaces.Space:
+        pair = self.env.platoon.pairs[0]
+        row = pair.observation_space
+        return spaces.Box(row.low[0], row.high[0], shape=(self.env.followers, row.shape[0]), dtype=np.float32)
+
+    def observe(self) -> np.ndarray:
+        return self.env.observation
+
+
+class PlatoonEnv(AbstractEnv):
+    """The platoon as one gymnasium env: observation (N, d) and action (N, 4), row k for follower
+    k+1; the reward is the mean of the followers' defender rewards; the episode ends at the first
+    collision anywhere (terminated) or at ``duration`` (truncated). ``info["followers"]`` holds
+    every pair's own info. The embedded attacker is ``opponent`` (a spec) on the attacked followers,
+    or a pool given with :meth:`set_opponents`."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update({
+            "simulation_frequency": 10, "policy_frequency": 10,
+            "screen_width": 1200, "screen_height": 200, "centering_position": [0.5, 0.5], "scaling": 3.0,
+            **ScenarioConfig(platoon={"followers": 4}).model_dump(),
+        })
+        return config
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        self.platoon: Platoon | None = None
+        self._pool: list[Callable[[], Player]] | None = None
+        self._pool_probs = None
+        super().__init__(config, render_mode)
+
+    def configure(self, config: dict | None) -> None:
+        if config:
+            unknown = sorted(set(config) - set(self.config))
+            if unknown:
+                raise ConfigError(f"unknown config key(s) {unknown}; scenario keys: {sorted(ScenarioConfig.model_fields)}")
+            self.config = deep_merge(self.config, config)
+        self.params = validate_scenario({k: self.config[k] for k in ScenarioConfig.model_fields})
+        if self.params.player != "defender":
+            raise ConfigError("platoon-v0 is the defenders' view (player: defender); the attacker's is "
+                              "hwattack.vec_env.PlatoonAttackerVecEnv")
+        self.config.update(self.params.model_dump())
+        self.config["policy_frequency"] = self.config["simulation_frequency"] = int(round(1.0 / self.params.dt))
+        super().configure(None)
+        self.followers = self.params.platoon.followers
+        if "scaling" not in (config or {}):  # [px/m] the whole string in the picture
+            p = self.params
+            string = (self.followers + 1) * (p.spacing.standstill + p.spacing.headway * p.leader.mean_speed + Vehicle.LENGTH)
+            self.config["scaling"] = min(6.0, 0.9 * self.config["screen_width"] / string)
+        if self.platoon is not None:
+            self.platoon.close()
+        self.platoon = Platoon(self.params, "defender")
+        self.set_opponents(self._pool or [spec_factory(self.params.opponent, "attacker")], self._pool_probs)
+
+    def set_opponents(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
+        self._pool, self._pool_probs = list(pool), probabilities
+        self.platoon.set_attackers(self._pool, probabilities)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A seeded reset plays the platoon episode of ``seed`` (:func:`pair_seeds`), the one that
+        :func:`hwattack.evaluation.run_platoon_episode` plays with that seed."""
+        self._episode_seed = seed
+        return super().reset(seed=seed, options=options)
+
+    def define_spaces(self) -> None:
+        self.observation_type = PlatoonObservation(self)
+        self.observation_space = self.observation_type.space()
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.followers, game.N_SENSORS), dtype=np.float32)
+
+    def _reset(self) -> None:
+        seed = getattr(self, "_episode_seed", None)
+        results = self.platoon.reset(int(self.np_random.integers(2**31 - 1)) if seed is None else seed)
+        self.observation = np.stack([obs for obs, _ in results])
+        self.pair_infos = [info for _, info in results]
+        self.rewards = [0.0] * self.followers
+        self.crashed = False
+        self._create_scene()
+
+    def _create_scene(self) -> None:
+        p = self.params
+        length = max(10_000.0, 2.0 * p.leader.mean_speed * p.duration + 1_000.0)
+        self.road = Road(network=RoadNetwork.straight_road_network(p.lanes_count, length=length, speed_limit=None),
+                         np_random=self.np_random, record_history=self.config["show_trajectories"])
+        self.lane = self.road.network.get_lane(("0", "1", min(1, p.lanes_count - 1)))
+        self.vehicles = [Vehicle(self.road, self.lane.position(0.0, 0), self.lane.heading_at(0.0), 0.0)
+                         for _ in range(self.followers + 1)]
+        self.vehicles[0].color = LEADER_COLOR
+        for k, v in enumerate(self.vehicles[1:]):
+            v.color = ATTACKED_COLOR if k in self.platoon.attacked else FOLLOWER_COLOR
+        self.road.vehicles = list(self.vehicles)
+        # highway-env centres the picture on the first controlled vehicle: the middle of the string
+        middle = self.vehicles[(self.followers + 1) // 2]
+        self.controlled_vehicles = [middle] + [v for v in self.vehicles[1:] if v is not middle]
+        # where the first pair's own leader starts (FollowEnv puts it at 200 m), ahead of the string
+        self.x_offset = self.followers * (p.spacing.standstill + p.spacing.headway * p.leader.mean_speed + Vehicle.LENGTH)
+        self.place_vehicles()
+
+    def place_vehicles(self) -> None:
+        """Put the picture's vehicles where the chain's state says (the pairs' spacings and speeds)."""
+        pairs = self.platoon.pairs
+        x = self.x_offset + float(pairs[0].leader.position[0])
+        positions = [x]
+        for pair in pairs:
+            x = x - pair.spacing - Vehicle.LENGTH
+            positions.append(x)
+        speeds = [pairs[0].leader_speed] + [pair.follower_speed for pair in pairs]
+        for v, x, speed in zip(self.vehicles, positions, speeds):
+            v.position = self.lane.position(x, 0)
+            v.speed = speed
+        for k, pair in enumerate(pairs):
+            if pair.crashed:
+                self.vehicles[k].color = self.vehicles[k + 1].color = CRASH_COLOR
+                self.vehicles[k].crashed = self.vehicles[k + 1].crashed = True
+
+    def step(self, action):
+        if not (isinstance(action, (list, tuple)) and all(isinstance(a, game.Defence) for a in action)):
+            action = np.asarray(action)
+            if action.shape != (self.followers, game.N_SENSORS):
+                raise ValueError(f"platoon action must have shape ({self.followers}, {game.N_SENSORS}): one row per "
+                                 f"follower (or a list of {self.followers} Defence moves)")
+        results = step_pairs(self.platoon.pairs, list(action))
+        self.time += self.params.dt
+        self.observation = np.stack([r[0] for r in results])
+        self.pair_infos = [r[4] for r in results]
+        self.crashed = any(r[2] for r in results)
+        self.place_vehicles()
+        self.rewards = [float(r[1]) for r in results]
+        reward = float(np.mean(self.rewards))
+        truncated = not self.crashed and any(r[3] for r in results)
+        info = self._info(self.observation, action)
+        if self.render_mode == "human":
+            self.render()
+        return self.observation, reward, self.crashed, truncated, info
+
+    def _reward(self, action) -> float:  # AbstractEnv's abstract method; step computes the reward
+        return 0.0
+
+    def _is_terminated(self) -> bool:
+        return self.crashed
+
+    def _is_truncated(self) -> bool:
+        return self.platoon.pairs[0].step_count >= self.params.steps
+
+    def _info(self, obs, action=None) -> dict:
+        deviations = [float(i["deviation"]) for i in self.pair_infos]
+        return {"followers": self.pair_infos, "deviation": deviations, "crashed": self.crashed,
+                "rewards": list(getattr(self, "rewards", [0.0] * self.followers)),
+                "time": self.platoon.pairs[0].step_count * self.params.dt}
+
+    def render(self):
+        if self.render_mode is not None:
+            headless_sdl()
+        return super().render()
+
+    def close(self) -> None:
+        if self.platoon is not None:
+            self.platoon.close()
+        super().close()
