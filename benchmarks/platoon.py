@@ -2,7 +2,7 @@
 held-out episodes, string stability under a beacon attack, and what a platoon step costs.
 
     python benchmarks/platoon.py RUN_DIR [RUN_DIR ...]    # run folders of `hwattack train --scenario platoon`
-    python benchmarks/platoon.py --cost                   # a platoon step (N = 8) / a follow step, side by side
+    python benchmarks/platoon.py --cost                   # a platoon step (N = 8) / a follow step, and training, side by side
 
 Every cell plays --episodes (default 20) seeded episodes from seed 2,000,000 (used neither in
 training nor in a run's own evaluation); every defender plays the same episodes. The attacks: a full
@@ -32,17 +32,21 @@ def main() -> None:
     parser.add_argument("runs", nargs="*", type=Path)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--cost", action="store_true", help="time a platoon step against a follow step")
+    parser.add_argument("--beyond", action="store_true",
+                        help="attacks outside the targets instead: camera+radar and switching on follower 1, "
+                             "a beacon bias on follower 3 (the second follower's transmitter)")
     parser.add_argument("--followers", type=int, default=8, help="--cost: the platoon's length")
     parser.add_argument("--steps", type=int, default=3000, help="--cost: steps per measurement")
+    parser.add_argument("--train-steps", type=int, default=16384, help="--cost: env steps of each training measurement (0: none)")
     args = parser.parse_args()
     from hwattack.compute import use_one_thread
 
     use_one_thread()
     if args.cost:
-        cost(args.followers, args.steps)
+        cost(args.followers, args.steps, args.train_steps)
     baselines: dict[str, list] = {}  # the baselines' rows per scenario: the same episodes for every run
     for run in args.runs:
-        quality(run, args.episodes, baselines)
+        (beyond if args.beyond else quality)(run, args.episodes, baselines)
 
 
 def quality(run: Path, episodes: int, baseline_cache: dict) -> None:
@@ -84,25 +88,73 @@ def quality(run: Path, episodes: int, baseline_cache: dict) -> None:
     }
     atomic_write_json(run / RESULTS, result)
     print(f"\n{run}: {episodes} episodes per cell, {result['seconds']} s")
-    print("| attack | defender | mean abs dev per follower (m) | amplification | peak (m) | collisions |")
-    print("|---|---|---|---:|---:|---:|")
+    print("| attack | defender | mean abs dev per follower (m) | amplification | downstream ratio | peak (m) | collisions |")
+    print("|---|---|---|---:|---:|---:|---:|")
     for r in rows:
         per = " / ".join(f"{v:.3g}" for v in r.follower_mean_abs_deviation)
-        print(f"| {r.attacker} | {r.defender} | {per} | {r.amplification:.3g} | {r.peak_abs_deviation:.3g} | {r.collision_rate:.2g} |")
+        print(f"| {r.attacker} | {r.defender} | {per} | {r.amplification:.3g} | {r.downstream_ratio:.3g} | "
+              f"{r.peak_abs_deviation:.3g} | {r.collision_rate:.2g} |", flush=True)
     for name, (value, bound) in result["targets"].items():
         print(f"- {name}: {value:.3g} (target <= {bound:g}){'' if value <= bound else ': not met'}")
 
 
-def cost(followers: int, steps: int, repeats: int = 3) -> None:
-    """Env steps per second of a follow pair and of a platoon of ``followers`` (inverse variance on
-    every follower, a constant beacon bias), interleaved, best of ``repeats``."""
+def beyond(run: Path, episodes: int, baseline_cache: dict) -> None:
+    """The learned defender beside the baselines under attacks outside the targets (and outside its
+    training's threat model for the follower-3 cell): written to RUN_DIR/platoon_beyond.json."""
+    from hwattack.evaluation import evaluate, summarize
+    from hwattack.players import model_factory, spec_factories
+    from hwattack.runs import RunFolder, atomic_write_json
+    from hwattack.training import load_model
+
+    cfg = RunFolder.open(run).config()
+    model = load_model(cfg.defender.algo, run / "defender.zip")
+    start = time.perf_counter()
+    rows = []
+    n = cfg.scenario.platoon.followers
+    cells = [("camera+radar +tau, follower 1", [1], "constant:camera+radar"), ("switching, follower 1", [1], "switching"),
+             (f"beacon +tau, follower {min(3, n)}", [min(3, n)], "constant:beacon")]
+    for label, attacked, spec in cells:
+        sc = cfg.scenario.model_copy(update={"platoon": cfg.scenario.platoon.model_copy(update={"attacked": attacked})})
+        attackers = spec_factories([spec], "attacker")
+        key = sc.model_dump_json() + spec + str(episodes)
+        if key not in baseline_cache:
+            baseline_cache[key] = summarize(evaluate(sc, spec_factories(BASELINES, "defender"), attackers, episodes, seeds.DEFENDER_QUALITY))
+        learned = summarize(evaluate(sc, {"learned": model_factory(model, "defender")}, attackers, episodes, seeds.DEFENDER_QUALITY))
+        for r in learned + baseline_cache[key]:
+            r = dataclasses.replace(r, attacker=label)
+            rows.append(r)
+    atomic_write_json(run / "platoon_beyond.json", {"run": str(run), "episodes": episodes, "seconds": round(time.perf_counter() - start, 1),
+                                                    "cells": [r.__dict__ for r in rows]})
+    print(f"\n{run}: beyond the targets, {episodes} episodes per cell")
+    print("| attack | defender | mean abs dev per follower (m) | amplification | collisions |")
+    print("|---|---|---|---:|---:|")
+    for r in rows:
+        per = " / ".join(f"{v:.3g}" for v in r.follower_mean_abs_deviation)
+        print(f"| {r.attacker} | {r.defender} | {per} | {r.amplification:.3g} | {r.collision_rate:.2g} |", flush=True)
+
+
+def cost(followers: int, steps: int, train_steps: int = 0, repeats: int = 3) -> None:
+    """Steps per second of a follow pair (FollowEnv.step) and of a platoon of ``followers``
+    (BatchedPairs.step), interleaved, best of ``repeats``; inverse variance on every follower, a
+    constant beacon bias on the first."""
     from hwattack.config import ScenarioConfig
     from hwattack.envs.platoon import Platoon
+    from hwattack.evaluation import make_eval_env
     from hwattack.players import spec_factory
-    from hwattack.envs.pairs import step_pairs
 
-    def rate(n: int) -> float:
-        chain = Platoon(ScenarioConfig(duration=10_000.0, platoon={"followers": n}))
+    def pair_rate() -> float:
+        env = make_eval_env(ScenarioConfig(duration=10_000.0))
+        env.set_opponents([spec_factory("constant:beacon", "attacker")])
+        env.reset(seed=0)
+        defender = spec_factory("inverse_variance", "defender")()
+        defender.reset(env)
+        start = time.perf_counter()
+        for _ in range(steps):
+            env.step(defender.act(env))
+        return steps / (time.perf_counter() - start)
+
+    def platoon_rate() -> float:
+        chain = Platoon(ScenarioConfig(duration=10_000.0, platoon={"followers": followers}))
         chain.set_attackers([spec_factory("constant:beacon", "attacker")])
         chain.reset(0)
         defenders = [spec_factory("inverse_variance", "defender")() for _ in chain.pairs]
@@ -110,16 +162,36 @@ def cost(followers: int, steps: int, repeats: int = 3) -> None:
             d.reset(pair)
         start = time.perf_counter()
         for _ in range(steps):
-            step_pairs(chain.pairs, [d.act(p) for d, p in zip(defenders, chain.pairs)])
+            chain.step([d.act(p) for d, p in zip(defenders, chain.pairs)])
         return steps / (time.perf_counter() - start)
 
-    best = {1: 0.0, followers: 0.0}
+    def training_rate(scenario: str) -> float:
+        """RecurrentPPO's defaults learning the defender's warm-up pool, env steps (one per follower) per second."""
+        from hwattack.config import resolve_train_config
+        from hwattack.training import build_model, make_role_env, scripted, set_pool
+
+        cfg = resolve_train_config(scenario, None, ["recording.enabled=false"])
+        env = make_role_env(cfg, "defender", cfg.defender.n_envs, 0)
+        set_pool(env, scripted(cfg.schedule.warmup_pool))
+        model = build_model(cfg.defender.algo, cfg.defender.hyperparams, env, 0, None)
+        start = time.perf_counter()
+        model.learn(train_steps)
+        return model.num_timesteps / (time.perf_counter() - start)
+
+    best = {"pair": 0.0, "platoon": 0.0, "train follow": 0.0, "train platoon": 0.0}
     for _ in range(repeats):
-        for n in best:
-            best[n] = max(best[n], rate(n))
-    ratio = best[1] / best[followers]
-    print(f"follow step: {best[1]:,.0f} steps/s; platoon of {followers}: {best[followers]:,.0f} steps/s "
-          f"({best[followers] * followers:,.0f} follower-steps/s); a platoon step costs {ratio:.2f} follow steps (target <= 3)")
+        best["pair"] = max(best["pair"], pair_rate())
+        best["platoon"] = max(best["platoon"], platoon_rate())
+        if train_steps:
+            best["train follow"] = max(best["train follow"], training_rate("follow"))
+            best["train platoon"] = max(best["train platoon"], training_rate("platoon"))
+    ratio = best["pair"] / best["platoon"]
+    print(f"follow step: {best['pair']:,.0f} steps/s; platoon of {followers}: {best['platoon']:,.0f} steps/s "
+          f"({best['platoon'] * followers:,.0f} follower-steps/s); a platoon step costs {ratio:.2f} follow steps (target <= 3)")
+    if train_steps:
+        print(f"training (RecurrentPPO defaults, {train_steps} env steps, best of {repeats}): follow {best['train follow']:,.0f} "
+              f"env-steps/s, platoon of 4 {best['train platoon']:,.0f} follower-steps/s "
+              f"({best['train platoon'] / best['train follow']:.2f} of the pair's; target >= 1)")
 
 
 if __name__ == "__main__":

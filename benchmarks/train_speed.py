@@ -1,7 +1,7 @@
 """Training speed of the default configuration, end to end, and where the time goes.
 
     python benchmarks/train_speed.py [--timesteps 40000] [--scenario follow] [--seed 0] [--profile]
-                                     [--no-batch-opponents]
+                                     [--no-batch-opponents] [--no-batched-pairs]
     python benchmarks/train_speed.py --ceiling recurrent-ppo,ppo,sac [--timesteps 20000] [--repeats 2]
 
 Runs the default schedule of `hwattack train --scenario follow` scaled to --timesteps (warm-up,
@@ -15,6 +15,8 @@ With --ceiling ALGOS, per algorithm: the defender's first phase (the scenario's 
 --timesteps env steps, with the algorithm's hyperparameters and n_envs, on the game's VecEnv and on
 a zero-cost VecEnv of the same spaces (what SB3 itself costs: the ceiling), interleaved, the best
 of --repeats each; the ratio game / ceiling says how much of the algorithm's speed the env leaves.
+--no-batched-pairs trains on FollowEnvs in a GameVecEnv instead of the batched engine (the code
+before it), for the two side by side.
 """
 
 from __future__ import annotations
@@ -38,9 +40,15 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="run under cProfile and say where the time goes")
     parser.add_argument("--ceiling", metavar="ALGOS", help="comma-separated algorithms: game / zero-cost env throughput")
     parser.add_argument("--repeats", type=int, default=2, help="with --ceiling: runs per env, the best kept")
+    parser.add_argument("--no-batched-pairs", action="store_true",
+                        help="train on FollowEnvs in a GameVecEnv instead of the batched engine (the code before it)")
     parser.add_argument("--no-batch-opponents", action="store_true",
                         help="one policy call per env for embedded learned opponents (the code before GameVecEnv batched them)")
     args = parser.parse_args()
+    if args.no_batched_pairs:
+        from hwattack import training
+
+        training.BATCHED_PAIRS = False
     if args.ceiling:
         ceiling(args)
         return
@@ -85,7 +93,7 @@ def main() -> None:
 
         rows = [
             ("env step, embedded opponents included", seconds(("follow.py",), "step")
-             + seconds(("training.py",), "_play_opponents_batched")),
+             + seconds(("vec_env.py",), "play_opponents_batched")),
             ("  of which players acting (learned ones dominate)", seconds(("players.py",), "act")
              + seconds(("players.py",), "act_batched")),
             ("rollout collection (collect_rollouts)", seconds(("ppo_recurrent.py", "on_policy_algorithm.py"), "collect_rollouts")),

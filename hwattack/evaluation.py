@@ -12,6 +12,7 @@ from typing import Callable, Iterable, Protocol
 import numpy as np
 import torch
 
+from hwattack import theory
 from hwattack.config import ScenarioConfig
 from hwattack.envs.follow import FollowEnv
 from hwattack.envs.platoon import Platoon
@@ -42,6 +43,7 @@ class PlatoonEpisodeResult(EpisodeResult):
     follower_mean_regret: list[float] = field(default_factory=list)
     follower_peak_abs_deviation: list[float] = field(default_factory=list)
     amplification: float = float("nan")
+    downstream_ratio: float = float("nan")  # max_{k >= 2} ||delta_k||_2 / ||delta_1||_2
     first_collision_time: float | None = None  # [s]
     first_collision_follower: int | None = None  # 1 = behind the leader
 
@@ -57,6 +59,7 @@ class CellSummary:
     collision_rate: float
     # platoon cells only (None for a pair): the means over the cell's episodes
     amplification: float | None = None
+    downstream_ratio: float | None = None
     peak_abs_deviation: float | None = None  # the largest per-step |deviation| of any follower [m]
     follower_mean_abs_deviation: list[float] | None = None
     first_collision_time: float | None = None  # mean over the episodes that collided [s]
@@ -67,10 +70,13 @@ def string_stability(abs_deviation_sum: np.ndarray, square_sum: np.ndarray, peak
     |deviation|, and the amplification ratio max_k ||delta_k||_2 / ||delta_1||_2 (> 1: a
     disturbance at the head of the string grows on its way down)."""
     norms = np.sqrt(square_sum)
+    ratios = norms / norms[0] if norms[0] > 0 else np.full(len(norms), np.inf)
     return {
         "follower_mean_abs_deviation": (abs_deviation_sum / steps).tolist(),
         "follower_peak_abs_deviation": peak.tolist(),
-        "amplification": float(norms.max() / norms[0]) if norms[0] > 0 else float("inf"),
+        "amplification": float(ratios.max()),
+        # max over k >= 2 alone: below 1 says by how much the string damps what reaches the first follower
+        "downstream_ratio": float(ratios[1:].max()) if len(ratios) > 1 else float("nan"),
     }
 
 
@@ -86,13 +92,11 @@ def run_platoon_episode(
     """One seeded episode of ``platoon``: ``defenders[k]`` drives follower k+1 (learned players of
     one model move in one batched forward, each with its own LSTM state), a fresh ``attacker()`` on
     each attacked follower. Stops at the first collision anywhere."""
-    from hwattack.envs.pairs import step_pairs
-
     platoon.set_attackers([attacker])
-    reset = platoon.reset(seed)
+    obs = platoon.reset(seed)
     pairs = platoon.pairs
     if observer is not None:  # sees every follower's info: [info of follower 1, ...]
-        observer.on_reset([info for _, info in reset])
+        observer.on_reset([platoon.batch.info(i) for i in range(len(pairs))])
     for defender, pair in zip(defenders, pairs):
         defender.reset(pair)
     batched = all(isinstance(d, ModelPlayer) and d.batch_key == defenders[0].batch_key for d in defenders)
@@ -100,20 +104,22 @@ def run_platoon_episode(
     abs_sum, square_sum, peak, regret = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     collision_time = collision_follower = None
     while True:
-        moves = ModelPlayer.act_batched(defenders, pairs) if batched else [d.act(p) for d, p in zip(defenders, pairs)]
-        results = step_pairs(pairs, moves)
-        deviation = np.array([r[4]["deviation"] for r in results])
+        if batched:
+            moves = ModelPlayer.act_batched(defenders, pairs, platoon.batch.observe("defender", defenders[0].steps))
+        else:
+            moves = [d.act(p) for d, p in zip(defenders, pairs)]
+        obs, _, terminated, truncated, infos = platoon.step(moves)
+        deviation = platoon.batch.deviation
         abs_sum += np.abs(deviation)
         square_sum += deviation**2
         peak = np.maximum(peak, np.abs(deviation))
-        regret += [r[4]["regret"] for r in results]
-        crashed = [bool(r[4]["crashed"]) for r in results]
-        if any(crashed):
-            collision_follower = crashed.index(True) + 1
-            collision_time = results[0][4]["time"]
-        done = any(crashed) or any(r[3] for r in results)
+        regret += theory.regret(deviation)
+        if terminated.any():
+            collision_follower = int(np.flatnonzero(terminated)[0]) + 1
+            collision_time = infos[0]["time"]
+        done = bool(terminated.any() or truncated.any())
         if observer is not None:
-            observer.on_step([r[4] for r in results], done)
+            observer.on_step(infos, done)
         if done:
             break
     steps = pairs[0].step_count
@@ -391,6 +397,7 @@ def _platoon_cell(rs: list[PlatoonEpisodeResult]) -> dict:
     times = [r.first_collision_time for r in rs if r.first_collision_time is not None]
     return {
         "amplification": float(np.mean([r.amplification for r in rs])),
+        "downstream_ratio": float(np.mean([r.downstream_ratio for r in rs])),
         "peak_abs_deviation": float(np.mean([max(r.follower_peak_abs_deviation) for r in rs])),
         "follower_mean_abs_deviation": np.mean([r.follower_mean_abs_deviation for r in rs], axis=0).tolist(),
         "first_collision_time": float(np.mean(times)) if times else None,
@@ -410,12 +417,14 @@ COLUMNS = (
 
 PLATOON_COLUMNS = (
     Column("amplification", "amplification"),
+    Column("downstream_ratio", "downstream ratio"),
     Column("peak_abs_deviation", "peak abs dev (m)"),
     Column("followers", "mean abs dev per follower (m)", text=True),
     Column("first_collision_time", "first collision (s)", show=lambda v: "-" if v is None else number(v)),
 )
 PLATOON_LEGEND = ("platoon: mean abs dev and regret over the followers; amplification: max_k ||delta_k||_2 / "
-                  "||delta_1||_2 (> 1: the disturbance grows down the string); peak: the largest |delta_k| of any "
+                  "||delta_1||_2 (> 1: the disturbance grows down the string); downstream ratio: the same max over "
+                  "k >= 2 (< 1: the string damps it); peak: the largest |delta_k| of any "
                   "follower; per follower: front to back; first collision: mean over the episodes that collided")
 
 
@@ -429,7 +438,7 @@ def table(rows: list[CellSummary], caption: str = "") -> Table:
         if platoon:
             d["followers"] = " / ".join(number(v) for v in d["follower_mean_abs_deviation"] or [])
         else:
-            for key in ("amplification", "peak_abs_deviation", "follower_mean_abs_deviation", "first_collision_time"):
+            for key in ("amplification", "downstream_ratio", "peak_abs_deviation", "follower_mean_abs_deviation", "first_collision_time"):
                 d.pop(key)
     return Table(columns, dicts, title=caption, group_by=("attacker",), legend=PLATOON_LEGEND if platoon else "")
 

@@ -173,11 +173,11 @@ def oracle_weights(precision: np.ndarray, injection: np.ndarray) -> np.ndarray:
     ``precision`` is 1 / sigma_k^2 (computed once per episode: this runs at every env step).
     """
     clean = injection == 0.0
-    w = precision * clean if clean.any() else precision
-    return w / w.sum()
+    w = np.where(clean.any(axis=-1, keepdims=True), precision * clean, precision)
+    return w / w.sum(axis=-1, keepdims=True)
 
 
-def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.ndarray, variance: np.ndarray) -> float:
+def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.ndarray, variance: np.ndarray):
     """E[(w^T (z + a) - w_o^T (z + a))^2 | w, a] over the sensor noise, z = v 1 + e, e ~ N(0, diag(sigma^2)):
     ((w - w_o)^T a)^2 + sum_k (w_k - w_o,k)^2 sigma_k^2.
 
@@ -186,11 +186,12 @@ def expected_oracle_gap(weights: np.ndarray, oracle: np.ndarray, injection: np.n
     over w_o's. The mean of the sampled oracle gap, without its sampling noise: a noise-free
     training signal in which a small bias is not drowned by the noise of each step's readings.
     """
-    return float(((weights - oracle) @ injection) ** 2 + np.square(weights - oracle) @ variance)
+    gap = weights - oracle
+    return np.sum(gap * injection, axis=-1) ** 2 + np.sum(np.square(gap) * variance, axis=-1)
 
 
 def expected_steady_regret(weights: np.ndarray, injection: np.ndarray, variance: np.ndarray,
-                           bias_gain: float, noise_gain: float) -> float:
+                           bias_gain: float, noise_gain: float):
     """E[delta^2] once the spacing has settled under a fusion w and an attack a held still, with white
     sensor noise, under gm_feedback: (bias_gain w^T a)^2 + noise_gain sum_k w_k^2 sigma_k^2.
 
@@ -201,7 +202,7 @@ def expected_steady_regret(weights: np.ndarray, injection: np.ndarray, variance:
     ranks the weights when every sensor is attacked, with no reference estimator.
     """
     weights = np.asarray(weights, dtype=float)
-    return float((bias_gain * (weights @ injection)) ** 2 + noise_gain * (np.square(weights) @ variance))
+    return (bias_gain * np.sum(weights * injection, axis=-1)) ** 2 + noise_gain * np.sum(np.square(weights) * variance, axis=-1)
 
 
 def gm_follower_speed(

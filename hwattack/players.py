@@ -444,12 +444,14 @@ class ModelPlayer(Player):
         return id(self.model), self.deterministic, self.role, self.steps
 
     @staticmethod
-    def act_batched(players: list[ModelPlayer], envs: list[FollowEnv]) -> list:
+    def act_batched(players: list[ModelPlayer], envs: list[FollowEnv], observations: np.ndarray | None = None) -> list:
         """``[p.act(e) for p, e in zip(players, envs)]`` with one policy forward pass for all of
         them: the players share a model (equal :attr:`batch_key`), each keeps its own LSTM state.
-        Equal to the one-by-one moves up to the float rounding of batched matrix products."""
+        Equal to the one-by-one moves up to the float rounding of batched matrix products.
+        ``observations``: the players' observations, one row each, when the caller has them."""
         lead = players[0]
-        observations = np.stack([e.observe(p.role, p.steps) for p, e in zip(players, envs)])
+        if observations is None:
+            observations = np.stack([e.observe(p.role, p.steps) for p, e in zip(players, envs)])
         state, starts = None, None
         if lead.recurrent:
             shape = list(lead.model.policy.lstm_hidden_state_shape)  # (layers, 1, hidden)

@@ -28,7 +28,7 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import LinearSchedule
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import VecMonitor
 
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
 from pydantic import ValidationError
@@ -36,6 +36,7 @@ from pydantic import ValidationError
 from hwattack.config import (ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, TrainConfig, deep_merge,
                              format_validation_error, one_line, quote)
 from hwattack.envs.follow import FollowEnv
+from hwattack.envs.batched import batchable
 from hwattack.envs.platoon import Platoon
 from hwattack.vec_env import GameVecEnv, PlatoonAttackerVecEnv, PlatoonVecEnv
 from hwattack.players import ModelPlayer, Player, model_factory, spec_factories, spec_factory
@@ -215,20 +216,29 @@ def role_env_config(cfg: TrainConfig, role: str) -> dict:
     return env_config
 
 
-def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int) -> DummyVecEnv:
-    """``role``'s training VecEnv: ``n_envs`` pairs, or for a platoon the defender's view (one slot
-    per follower of n_envs // followers platoons, at least one) or the attacker's (n_envs platoons)."""
+#: Train on the batched engine (hwattack.envs.batched) wherever it plays the scenario: every pair of
+#: the VecEnv stepped as arrays, step for step the FollowEnvs' game (tests/test_platoon.py).
+#: benchmarks/train_speed.py --no-batched-pairs turns it off to measure what it saves.
+BATCHED_PAIRS = True
+
+
+def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int):
+    """``role``'s training VecEnv. A pair's: ``n_envs`` pairs of the batched engine (FollowEnvs in a
+    GameVecEnv for what it does not play: the idm law, the opt-in feedback through the weights,
+    discrete-action algorithms, or with BATCHED_PAIRS off). A platoon's: the defender's view (one
+    slot per follower of n_envs // followers platoons, at least one) or the attacker's (n_envs platoons)."""
     algo = getattr(cfg, role)
     followers = cfg.scenario.platoon.followers
-    if followers > 1:
-        if algo.algo in DISCRETE_ALGOS:
-            raise ConfigError(f"{role}.algo {algo.algo!r}: the platoon trains continuous-action algorithms only "
-                              f"(valid: {[a for a in ALGOS if a not in DISCRETE_ALGOS]})")
+    discrete = algo.algo in DISCRETE_ALGOS
+    if followers > 1 and discrete:
+        raise ConfigError(f"{role}.algo {algo.algo!r}: the platoon trains continuous-action algorithms only "
+                          f"(valid: {[a for a in ALGOS if a not in DISCRETE_ALGOS]})")
+    if followers > 1 or (BATCHED_PAIRS and not discrete and batchable(cfg.scenario)):
         count = max(1, n_envs // followers) if role == "defender" else n_envs
-        platoons = [Platoon(cfg.scenario, role, role_env_config(cfg, role)) for _ in range(count)]
-        vec_env = PlatoonVecEnv(platoons) if role == "defender" else PlatoonAttackerVecEnv(platoons)
+        platoon = Platoon(cfg.scenario, role, role_env_config(cfg, role), count)
+        vec_env = PlatoonVecEnv(platoon) if role == "defender" else PlatoonAttackerVecEnv(platoon)
         vec_env.seed(seed)
-        return vec_env
+        return VecMonitor(vec_env)  # the episode returns and lengths SB3 logs, as Monitor gives a GameVecEnv
     wrapper, wrapper_kwargs = None, None
     if algo.algo in DISCRETE_ALGOS:
         from hwattack.paper_dqn import DiscreteGameActions

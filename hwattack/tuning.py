@@ -10,6 +10,7 @@ validation episodes (mean |deviation| [m], lower is better).
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from pathlib import Path
@@ -109,6 +110,10 @@ def trial_config(cfg: TrainConfig, params: dict) -> TrainConfig:
     return TrainConfig.model_validate(merged)
 
 
+#: Validations per trial, about: the pruner's reports.
+VALIDATIONS = 8
+
+
 def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, seed: int,
          log: Callable[[str], None] = print, study_path: Path | None = None):
     """Run ``trials`` more trials of the study in ``study_path`` (default ``out/study.journal``);
@@ -124,6 +129,9 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
     out.mkdir(parents=True, exist_ok=True)
     study = open_study(study_path or out / STUDY_FILE, f"{algo}", seed)
     base = scale_schedule(cfg, timesteps)
+    # A validation every eighth of the budget (the run's own validation.every is sized for a full
+    # run, longer than a trial): the pruner needs several reports per trial to stop the bad ones.
+    base = base.model_copy(update={"validation": base.validation.model_copy(update={"every": max(1, timesteps // VALIDATIONS)})})
 
     def objective(trial) -> float:
         params = SEARCH_SPACES[algo](trial)
@@ -133,8 +141,12 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
         except ConfigError as e:  # a proposal the algorithm refuses (e.g. a batch larger than a rollout)
             raise optuna.TrialPruned(str(e)) from None
 
+        reports = itertools.count()
+
         def report(step: int, score: float) -> None:
-            trial.report(score, step)
+            # reported by validation number, not env step: trials whose rollout sizes differ validate
+            # at different steps, and the median pruner compares trials at equal step keys
+            trial.report(score, next(reports))
             if trial.should_prune():
                 raise optuna.TrialPruned(f"validation {score:.3f} m at step {step}")
 

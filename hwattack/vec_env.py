@@ -7,22 +7,67 @@
 - :class:`PlatoonAttackerVecEnv`: the attacker's view, one slot per platoon, the shared defender
   embedded in every follower.
 
-All three step their FollowEnvs with :func:`step_pairs`, which batches the embedded opponents'
-policy calls across the envs.
+The pair's steps its FollowEnvs with :func:`step_pairs`, which batches the embedded opponents'
+policy calls across the envs; the platoon's step one :class:`~hwattack.envs.batched.BatchedPairs`
+of all their followers.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
+import gymnasium as gym
+from gymnasium import spaces
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from hwattack.envs.pairs import action_path, step_pairs
-from hwattack.players import Player
+from hwattack import game
+from hwattack.envs.follow import OBS_CLIP, FollowEnv
+from hwattack.envs.platoon import Platoon
+from hwattack.players import ModelPlayer, Player
 
-if TYPE_CHECKING:
-    from hwattack.envs.platoon import Platoon
+
+def action_path(env) -> list | None:
+    """The ActionWrappers between a VecEnv's env and its FollowEnv, outermost first, or None when
+    another kind of wrapper (other than SB3's Monitor, which only keeps statistics) is in between."""
+    path = []
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.ActionWrapper):
+            path.append(env)
+        elif not isinstance(env, Monitor):
+            return None
+        env = env.env
+    return path if isinstance(env, FollowEnv) else None
+
+
+def play_opponents_batched(envs, actions, paths) -> None:
+    """Start every env's step up to its opponent's move (FollowEnv.step_to_opponent), then play the
+    embedded models' moves, one forward pass per model. The envs are started in order: a platoon's
+    pairs come front to back, so that each pair's follower has moved before the pair behind reads it."""
+    groups: dict[tuple, list] = {}
+    for env, action, path in zip(envs, actions, paths):
+        if path is None:
+            continue  # a wrapper we cannot see through: the env steps on its own
+        game_env = env.unwrapped
+        for wrapper in path:
+            action = wrapper.action(action)
+        game_env.step_to_opponent(action)
+        if game_env.awaiting_opponent and isinstance(game_env.opponent, ModelPlayer):
+            groups.setdefault(game_env.opponent.batch_key, []).append(game_env)
+    for game_envs in groups.values():
+        if len(game_envs) > 1:  # a lone env makes the same call inside its own step
+            moves = ModelPlayer.act_batched([e.opponent for e in game_envs], game_envs)
+            for game_env, move in zip(game_envs, moves):
+                game_env.set_opponent_move(move)
+
+
+def step_pairs(envs, actions, paths=None, batch: bool = True) -> list[tuple]:
+    """``[env.step(a) for env, a in zip(envs, actions)]``, in order, with the embedded opponents
+    batched (``batch``)."""
+    if batch:
+        play_opponents_batched(envs, actions, paths if paths is not None else [action_path(e) for e in envs])
+    return [env.step(action) for env, action in zip(envs, actions)]
 
 
 class GameVecEnv(DummyVecEnv):
@@ -61,134 +106,118 @@ class GameVecEnv(DummyVecEnv):
         return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
 
 
-class PlatoonVecEnv(GameVecEnv):
-    """The defender's view of ``platoons``: one slot per follower, the platoons' pairs in order.
+class _PlatoonViews(VecEnv):
+    """What the platoon's two training views share: one :class:`~hwattack.envs.platoon.Platoon` of
+    ``count`` platoons stepped as one batch; a platoon's episode ends for all its followers at once
+    (a collision anywhere is the end of the game for every one of them: a termination, not a time
+    limit), and its pairs are reset together."""
 
-    A platoon's episode ends for all its followers at once (a collision anywhere is the end of the
-    game for every one of them: a termination, not a time limit), and its pairs are reset together.
-    Set the attacker pool with :meth:`set_pool`: it reaches the attacked followers only."""
-
-    def __init__(self, platoons: list[Platoon], batch_opponents: bool | None = None):
-        self.platoons = platoons
-        super().__init__([(lambda env=env: env) for p in platoons for env in p.pairs], batch_opponents)
-        self._slots = []
-        i = 0
-        for p in platoons:
-            self._slots.append(range(i, i + len(p.pairs)))
-            i += len(p.pairs)
-
-    def set_pool(self, pool, probabilities=None) -> None:
-        for p in self.platoons:
-            p.set_attackers(pool, probabilities)
-
-    def reset(self):
-        for p, slots in zip(self.platoons, self._slots):
-            for i, (obs, info) in zip(slots, p.reset([self._seeds[i] for i in slots])):
-                self._save_obs(i, obs)
-                self.reset_infos[i] = info
-        self._reset_seeds()
-        self._reset_options()
-        return self._obs_from_buf()
-
-    def step_wait(self):
-        results = step_pairs(self.envs, self.actions, self._action_paths, self.batch_opponents)
-        for p, slots in zip(self.platoons, self._slots):
-            crashed = any(results[i][2] for i in slots)
-            done = crashed or any(results[i][3] for i in slots)
-            for i in slots:
-                obs, self.buf_rews[i], _, truncated, info = results[i]
-                self.buf_infos[i] = info
-                self.buf_dones[i] = done
-                info["TimeLimit.truncated"] = done and not crashed
-                if done:
-                    info["terminal_observation"] = obs
-                self._save_obs(i, obs)
-            if done:
-                for i, (obs, info) in zip(slots, p.reset()):
-                    self._save_obs(i, obs)
-                    self.reset_infos[i] = info
-        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
-
-
-class PlatoonAttackerVecEnv(VecEnv):
-    """The attacker's view of ``platoons`` (attacker-role pairs): one slot per platoon. Its move is
-    the injection on every attacked follower (the others get none); its observation is the first
-    attacked follower's; its reward the mean of every follower's attacker reward (the damage to the
-    string). The embedded defenders are set with :meth:`set_pool` and move in one batched forward."""
-
-    def __init__(self, platoons: list[Platoon]):
-        self.platoons = platoons
-        self.pairs = [env for p in platoons for env in p.pairs]
-        self._paths = [action_path(env) for env in self.pairs]
-        first = platoons[0].pairs[0]
-        super().__init__(len(platoons), first.observation_space, first.action_space)
-        self._seeds_given: list[int | None] = [None] * len(platoons)
+    def __init__(self, platoon: Platoon, num_envs: int):
+        self.platoon = platoon
+        size = platoon.batch.layout[platoon.role].size
+        observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, shape=(size,), dtype=np.float32)
+        super().__init__(num_envs, observation_space, spaces.Box(-1.0, 1.0, shape=(game.N_SENSORS,), dtype=np.float32))
         self._actions = None
-
-    def set_pool(self, pool, probabilities=None) -> None:
-        for p in self.platoons:
-            p.set_defenders(pool, probabilities)
-
-    def seed(self, seed: int | None = None):
-        self._seeds_given = [None if seed is None else seed + j for j in range(self.num_envs)]
-        return self._seeds_given
-
-    def _obs(self, platoon: Platoon, observations) -> np.ndarray:
-        return observations[platoon.attacked[0]]
-
-    def reset(self):
-        out = []
-        for j, p in enumerate(self.platoons):
-            out.append(self._obs(p, [obs for obs, _ in p.reset(self._seeds_given[j])]))
-        self._seeds_given = [None] * self.num_envs
-        return np.stack(out)
 
     def step_async(self, actions) -> None:
         self._actions = actions
 
-    def step_wait(self):
-        moves = []
-        for p, action in zip(self.platoons, self._actions):
-            moves += [action if k in p.attacked else np.zeros_like(action) for k in range(len(p.pairs))]
-        results = step_pairs(self.pairs, moves, self._paths, True)
-        obs, rewards, dones, infos = [], np.zeros(self.num_envs, dtype=np.float32), np.zeros(self.num_envs, dtype=bool), []
-        i = 0
-        for j, p in enumerate(self.platoons):
-            mine = results[i : i + len(p.pairs)]
-            i += len(p.pairs)
-            crashed = any(r[2] for r in mine)
-            done = crashed or any(r[3] for r in mine)
-            rewards[j] = float(np.mean([r[1] for r in mine]))
-            dones[j] = done
-            info = dict(mine[p.attacked[0]][4])
-            info["TimeLimit.truncated"] = done and not crashed
-            info["platoon"] = platoon_step_summary([r[4] for r in mine])
-            observation = self._obs(p, [r[0] for r in mine])
-            if done:
-                info["terminal_observation"] = observation
-                observation = self._obs(p, [o for o, _ in p.reset()])
-            obs.append(observation)
-            infos.append(info)
-        return np.stack(obs), rewards, dones, infos
+    def _step_platoons(self, moves):
+        """Step every pair; per platoon (done, crashed); done platoons are reset (their final
+        observations are returned first)."""
+        obs, rewards, terminated, truncated, infos = self.platoon.step(moves)
+        ends = []
+        for j in range(self.platoon.count):
+            slots = self.platoon.slots(j)
+            crashed = bool(terminated[slots.start:slots.stop].any())
+            ends.append((crashed or bool(truncated[slots.start:slots.stop].any()), crashed))
+        return obs, rewards, infos, ends
 
     def close(self) -> None:
-        for env in self.pairs:
-            env.close()
+        self.platoon.close()
 
     def get_attr(self, attr_name, indices=None):
-        return [getattr(self.platoons[j], attr_name) for j in self._get_indices(indices)]
+        return [getattr(self.platoon, attr_name) for _ in self._get_indices(indices)]
 
     def set_attr(self, attr_name, value, indices=None) -> None:
-        for j in self._get_indices(indices):
-            setattr(self.platoons[j], attr_name, value)
+        setattr(self.platoon, attr_name, value)
 
     def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
-        return [getattr(self.platoons[j], method_name)(*method_args, **method_kwargs) for j in self._get_indices(indices)]
+        return [getattr(self.platoon, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
 
     def env_is_wrapped(self, wrapper_class, indices=None):
         return [False for _ in self._get_indices(indices)]
 
 
-def platoon_step_summary(infos: list[dict]) -> dict:
-    """One platoon step's per-follower deviations and crashes, from its pairs' infos."""
-    return {"deviation": [float(i["deviation"]) for i in infos], "crashed": [bool(i["crashed"]) for i in infos]}
+class PlatoonVecEnv(_PlatoonViews):
+    """The defender's view of ``count`` platoons: one slot per follower, the platoons' pairs in
+    order, one shared policy for all of them (SB3 keeps an LSTM state per slot). Set the attacker
+    pool with :meth:`set_pool`: it reaches the attacked followers only."""
+
+    def __init__(self, platoon: Platoon):
+        super().__init__(platoon, platoon.batch.size)
+
+    def set_pool(self, pool, probabilities=None) -> None:
+        self.platoon.set_attackers(pool, probabilities)
+
+    def reset(self):
+        obs = np.zeros((self.num_envs, *self.observation_space.shape), dtype=np.float32)
+        for j in range(self.platoon.count):
+            slots = self.platoon.slots(j)
+            obs[slots.start:slots.stop] = self.platoon.reset([self._seeds[i] for i in slots], j)
+        self._reset_seeds()
+        return obs
+
+    def step_wait(self):
+        obs, rewards, infos, ends = self._step_platoons(np.asarray(self._actions, dtype=float))
+        dones = np.zeros(self.num_envs, dtype=bool)
+        for j, (done, crashed) in enumerate(ends):
+            if not done:
+                continue
+            slots = self.platoon.slots(j)
+            for i in slots:
+                infos[i]["terminal_observation"] = obs[i].copy()
+                infos[i]["TimeLimit.truncated"] = not crashed
+            dones[slots.start:slots.stop] = True
+            obs[slots.start:slots.stop] = self.platoon.reset(None, j)
+        for info in infos:
+            info.setdefault("TimeLimit.truncated", False)
+        return obs, rewards.astype(np.float32), dones, infos
+
+
+class PlatoonAttackerVecEnv(_PlatoonViews):
+    """The attacker's view of ``count`` platoons (an attacker-role Platoon): one slot per platoon.
+    Its move is the injection on every attacked follower (the others get none); its observation is
+    the first attacked follower's; its reward the mean of every follower's attacker reward (the
+    damage to the string). The embedded defenders (:meth:`set_pool`) move in one batched forward."""
+
+    def __init__(self, platoon: Platoon):
+        super().__init__(platoon, platoon.count)
+        self.first = [self.platoon.slots(j).start + platoon.attacked[0] for j in range(platoon.count)]
+
+    def set_pool(self, pool, probabilities=None) -> None:
+        self.platoon.set_defenders(pool, probabilities)
+
+    def reset(self):
+        out = [self.platoon.reset(self._seeds[j], j)[self.platoon.attacked[0]] for j in range(self.num_envs)]
+        self._reset_seeds()
+        return np.stack(out)
+
+    def step_wait(self):
+        n, zero = self.platoon.followers, np.zeros(game.N_SENSORS)
+        moves = [action if k in self.platoon.attacked else zero for action in self._actions for k in range(n)]
+        obs, rewards, infos, ends = self._step_platoons(moves)
+        out_obs = obs[self.first].copy()
+        out_rewards = np.array([rewards[self.platoon.slots(j).start:self.platoon.slots(j).stop].mean()
+                                for j in range(self.num_envs)], dtype=np.float32)
+        out_infos = []
+        for j, (done, crashed) in enumerate(ends):
+            slots = self.platoon.slots(j)
+            info = dict(infos[self.first[j]])
+            info["TimeLimit.truncated"] = done and not crashed
+            info["platoon"] = {"deviation": [infos[i]["deviation"] for i in slots], "crashed": [infos[i]["crashed"] for i in slots]}
+            if done:
+                info["terminal_observation"] = out_obs[j].copy()
+                out_obs[j] = self.platoon.reset(None, j)[self.platoon.attacked[0]]
+            out_infos.append(info)
+        return out_obs, out_rewards, np.array([d for d, _ in ends]), out_infos

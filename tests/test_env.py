@@ -24,7 +24,7 @@ def test_checkers_pass_on_every_registered_env(env_id):
     sb3_check_env(env.unwrapped, warn=True)
 
 
-@pytest.mark.parametrize("env_id", sorted(hwattack.ENV_IDS))
+@pytest.mark.parametrize("env_id", sorted(e for e in hwattack.ENV_IDS if "platoon" not in e))  # a platoon's: test_platoon
 def test_info_carries_the_game_state(env_id):
     env = gym.make(env_id, config={"duration": 2.0})
     _, info = env.reset(seed=0)

@@ -10,7 +10,6 @@ from hwattack.envs.platoon import Platoon, PlatoonEnv, pair_seeds
 from hwattack.evaluation import make_eval_env, run_episode, run_platoon_episode, string_stability
 from hwattack.players import ModelPlayer, spec_factory
 from hwattack.training import build_model, make_role_env, set_pool
-from hwattack.envs.pairs import step_pairs
 
 SHORT = {"duration": 8.0}
 runner = CliRunner()
@@ -20,58 +19,119 @@ def scenario(**platoon) -> ScenarioConfig:
     return ScenarioConfig(**SHORT, platoon=platoon)
 
 
-@pytest.mark.parametrize("defender", ["inverse_variance", "kalman_gated", "oracle"])
-@pytest.mark.parametrize("attack", ["constant:beacon", "switching", "piecewise"])
-def test_a_platoon_of_one_plays_the_follow_episode(defender, attack):
+class Steps:
+    """An episode observer keeping every step's info (a pair's, or a platoon's list of them)."""
+
+    def __init__(self):
+        self.rows = []
+
+    def on_reset(self, info):
+        self.rows = [info]
+
+    def on_step(self, info, done):
+        self.rows.append(info)
+
+
+KEYS = ("spacing", "deviation", "leader_speed", "follower_speed", "estimated_speed", "readings", "attack", "weights")
+
+
+def assert_same_info(a: dict, b: dict) -> None:
+    for key in KEYS:
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=1e-12, err_msg=key)
+    assert a["crashed"] == b["crashed"]
+    assert a["rewards"] == pytest.approx(b["rewards"], rel=1e-12, abs=1e-15)
+
+
+@pytest.mark.parametrize("defender", ["inverse_variance", "kalman_gated", "median", "oracle"])
+@pytest.mark.parametrize("attack", ["constant:beacon", "switching", "piecewise", "random"])
+def test_a_platoon_of_one_plays_the_follow_episode_step_for_step(defender, attack):
     sc = scenario(followers=1)
-    pair = run_episode(make_eval_env(sc), spec_factory(defender, "defender")(), spec_factory(attack, "attacker"), seed=11)
-    chain = run_platoon_episode(Platoon(sc), [spec_factory(defender, "defender")()], spec_factory(attack, "attacker"),
-                                11, defender, attack)
-    assert chain.steps == pair.steps
-    assert chain.mean_abs_deviation == pytest.approx(pair.mean_abs_deviation, rel=1e-12)
-    assert chain.mean_regret == pytest.approx(pair.mean_regret, rel=1e-12)
-    assert chain.amplification == 1.0
+    pair, chain = Steps(), Steps()
+    run_episode(make_eval_env(sc), spec_factory(defender, "defender")(), spec_factory(attack, "attacker"), seed=11, observer=pair)
+    run_platoon_episode(Platoon(sc), [spec_factory(defender, "defender")()], spec_factory(attack, "attacker"),
+                        11, defender, attack, observer=chain)
+    assert len(pair.rows) == len(chain.rows) == sc.steps + 1
+    for a, b in zip(pair.rows[1:], chain.rows[1:]):
+        assert_same_info(a, b[0])
 
 
-def test_a_platoon_of_one_trains_on_the_follow_vec_env_step_for_step():
-    follow = TrainConfig(scenario=scenario(followers=1))
-    vec_follow = make_role_env(follow, "defender", 2, seed=5)
-    platoon = Platoon(follow.scenario, "defender")
-    from hwattack.vec_env import PlatoonVecEnv
+def test_a_platoon_of_one_trains_on_the_follow_vec_env_step_for_step(monkeypatch):
+    from hwattack import training
+    from hwattack.vec_env import GameVecEnv, PlatoonVecEnv
 
-    vec_platoon = PlatoonVecEnv([platoon, Platoon(follow.scenario, "defender")])
+    follow = TrainConfig(scenario=scenario(followers=1), recording={"enabled": False})
+    monkeypatch.setattr(training, "BATCHED_PAIRS", False)  # the reference: FollowEnvs in a GameVecEnv
+    vec_follow = make_role_env(follow, "defender", 3, seed=5)
+    assert isinstance(vec_follow, GameVecEnv)
+    vec_platoon = PlatoonVecEnv(Platoon(follow.scenario, "defender", count=3))
     vec_platoon.seed(5)
     for v in (vec_follow, vec_platoon):
-        set_pool(v, [spec_factory("piecewise", "attacker")])
-    a, b = vec_follow.reset(), vec_platoon.reset()
+        set_pool(v, [spec_factory("piecewise", "attacker"), spec_factory("hopping", "attacker")])
+    assert_same_vec_envs(vec_follow, vec_platoon, steps=200, tolerance=1e-6)  # past the 80-step episodes: resets
+
+
+def assert_same_vec_envs(reference, batched, steps: int, tolerance: float) -> None:
+    """Both VecEnvs, given the same random actions, give the same observations, rewards and ends
+    (float32 observations; the embedded policies' batched matrix products round differently)."""
+    a, b = reference.reset(), batched.reset()
     rng = np.random.default_rng(0)
-    for _ in range(200):  # past the end of an episode (80 steps): resets included
-        np.testing.assert_array_equal(a, b)
-        action = rng.uniform(-1, 1, (2, 4)).astype(np.float32)
-        a, ra, da, _ = vec_follow.step(action)
-        b, rb, db, _ = vec_platoon.step(action)
-        np.testing.assert_array_equal(ra, rb)
+    for _ in range(steps):
+        np.testing.assert_allclose(b, a, rtol=tolerance, atol=tolerance)
+        action = rng.uniform(-1, 1, (reference.num_envs, 4)).astype(np.float32)
+        a, ra, da, ia = reference.step(action)
+        b, rb, db, ib = batched.step(action)
+        np.testing.assert_allclose(rb, ra, rtol=tolerance, atol=1e-8)
         np.testing.assert_array_equal(da, db)
+        assert [i["TimeLimit.truncated"] for i in ia] == [i["TimeLimit.truncated"] for i in ib]
 
 
-def test_each_follower_measures_its_predecessor_and_the_attack_reaches_the_attacked_one_only():
+def test_the_attacker_view_of_a_platoon_of_one_is_the_follow_attackers_env(monkeypatch):
+    from hwattack import training
+    from hwattack.vec_env import GameVecEnv, PlatoonAttackerVecEnv
+
+    cfg = TrainConfig(scenario=scenario(followers=1), recording={"enabled": False})
+    monkeypatch.setattr(training, "BATCHED_PAIRS", False)  # the reference: FollowEnvs in a GameVecEnv
+    defender_env = make_role_env(cfg, "defender", 2, 0)
+    model = build_model("recurrent_ppo", {"policy": "MlpLstmPolicy", "n_steps": 8, "batch_size": 16,
+                                          "policy_kwargs": {"lstm_hidden_size": 8}}, defender_env, 0, None)
+    frozen = [lambda: ModelPlayer(model, "defender")]
+    pair_env = make_role_env(cfg, "attacker", 2, 9)
+    assert isinstance(pair_env, GameVecEnv)
+    platoon_env = PlatoonAttackerVecEnv(Platoon(cfg.scenario, "attacker", count=2))
+    platoon_env.seed(9)
+    for v in (pair_env, platoon_env):
+        set_pool(v, frozen)
+    assert_same_vec_envs(pair_env, platoon_env, steps=100, tolerance=1e-5)
+
+
+def test_the_batched_platoon_is_the_chain_of_follow_pairs():
+    """The reference: FollowEnv pairs chained by FollowEnv.predecessor, stepped front to back."""
+    from hwattack.envs.follow import FollowEnv
+
     sc = scenario(followers=3, attacked=[2])
+    reference = [FollowEnv(config={**sc.model_dump(), "opponent": "none"}) for _ in range(3)]
+    for ahead, behind in zip(reference, reference[1:]):
+        behind.predecessor = ahead
+    reference[1].set_opponents([spec_factory("switching", "attacker")])
+    for pair, seed in zip(reference, pair_seeds(3, 3)):
+        pair.reset(seed=seed)
     chain = Platoon(sc)
-    chain.set_attackers([spec_factory("constant", "attacker")])
+    chain.set_attackers([spec_factory("switching", "attacker")])
     chain.reset(3)
-    defenders = [spec_factory("inverse_variance", "defender")() for _ in chain.pairs]
-    for d, pair in zip(defenders, chain.pairs):
-        d.reset(pair)
-    before = [pair.follower_speed for pair in chain.pairs]
-    for _ in range(30):
-        infos = [r[4] for r in step_pairs(chain.pairs, [d.act(p) for d, p in zip(defenders, chain.pairs)])]
-        # the readings of follower k+1 at this step measured follower k's speed after the last step
-        assert infos[1]["leader_speed"] == before[0] and infos[2]["leader_speed"] == before[1]
-        before = [i["follower_speed"] for i in infos]
+    ref_defenders = [spec_factory("kalman_gated", "defender")() for _ in range(3)]
+    defenders = [spec_factory("kalman_gated", "defender")() for _ in range(3)]
+    for d, r, v in zip(defenders, ref_defenders, range(3)):
+        r.reset(reference[v])
+        d.reset(chain.pairs[v])
+    for _ in range(sc.steps):
+        expected = [pair.step(d.act(pair))[4] for d, pair in zip(ref_defenders, reference)]
+        _, _, _, _, infos = chain.step([d.act(p) for d, p in zip(defenders, chain.pairs)])
+        for a, b in zip(expected, infos):
+            assert_same_info(a, b)
         assert not infos[0]["attack"].any() and not infos[2]["attack"].any()
         assert infos[1]["attack"].any()
-        # the pair's spacing update with the predecessor's speed as the leader's
-        assert chain.pairs[1].leader_speed == chain.pairs[0].follower_speed
+    # each follower measured its predecessor's speed after the step before
+    assert chain.batch.leader_speed[1] == chain.batch.follower_speed[0]
 
 
 def test_pair_seeds_keep_the_first_pair_on_the_platoon_seed():
@@ -85,6 +145,7 @@ def test_string_stability_against_closed_forms():
     out = string_stability(np.abs(deviations).sum(0), (deviations**2).sum(0), np.abs(deviations).max(0), len(deviations))
     norms = np.sqrt((deviations**2).sum(0))
     assert out["amplification"] == pytest.approx(norms.max() / norms[0])
+    assert out["downstream_ratio"] == pytest.approx(norms[1:].max() / norms[0])
     assert out["follower_mean_abs_deviation"] == pytest.approx(np.abs(deviations).mean(0))
     assert out["follower_peak_abs_deviation"] == pytest.approx([1.0, 2.0, 3.0])
 
@@ -92,16 +153,16 @@ def test_string_stability_against_closed_forms():
 def test_a_collision_anywhere_ends_every_followers_episode_as_a_termination():
     from hwattack.vec_env import PlatoonVecEnv
 
-    vec = PlatoonVecEnv([Platoon(scenario(followers=3))])
+    vec = PlatoonVecEnv(Platoon(scenario(followers=3), count=2))
     vec.seed(0)
     vec.reset()
-    vec.platoons[0].pairs[2].spacing = -5.0  # the last follower is inside its predecessor
-    _, _, dones, infos = vec.step(np.zeros((3, 4), dtype=np.float32))
-    assert dones.all()
-    assert [i["crashed"] for i in infos] == [False, False, True]
+    vec.platoon.batch.spacing[2] = -5.0  # the last follower of platoon 0 is inside its predecessor
+    _, _, dones, infos = vec.step(np.zeros((6, 4), dtype=np.float32))
+    assert dones.tolist() == [True] * 3 + [False] * 3
+    assert [i["crashed"] for i in infos[:3]] == [False, False, True]
     assert not any(i["TimeLimit.truncated"] for i in infos)
-    assert all("terminal_observation" in i for i in infos)
-    assert all(p.step_count == 0 for p in vec.platoons[0].pairs)  # reset together
+    assert all("terminal_observation" in i for i in infos[:3])
+    assert vec.platoon.batch.step_count.tolist() == [0, 0, 0, 1, 1, 1]  # platoon 0 reset together
 
 
 def test_the_attacker_view_plays_the_shared_defender_on_every_follower():
@@ -115,7 +176,7 @@ def test_the_attacker_view_plays_the_shared_defender_on_every_follower():
     for _ in range(5):
         obs, rewards, dones, infos = env.step(np.ones((2, 4), dtype=np.float32))
     assert len(infos[0]["platoon"]["deviation"]) == 3
-    assert all(pair.opponent.model is model for p in env.platoons for pair in p.pairs)
+    assert all(opponent.model is model for opponent in env.platoon.batch.opponents)
     assert np.isfinite(rewards).all()
 
 
@@ -127,7 +188,11 @@ def test_the_gym_env_draws_the_whole_string_and_the_pettingzoo_view_passes_its_a
     env = PlatoonEnv({"duration": 2.0, "platoon": {"followers": 8}}, render_mode="rgb_array")
     obs, _ = env.reset(seed=0)
     assert obs.shape[0] == 8
-    env.step(np.zeros((8, 4)))
+    _, reward, _, _, info = env.step(np.zeros((8, 4)))
+    assert len(info["followers"]) == 8 and reward == pytest.approx(np.mean(info["rewards"]))
+    for pair in info["followers"]:
+        assert pair["deviation"] == pytest.approx(pair["spacing"] - pair["optimal_spacing"])
+        assert np.sum(pair["weights"]) == pytest.approx(1.0)
     assert env.render().shape == (200, 1200, 3)
     parallel_api_test(PlatoonParallelEnv({"duration": 3.0}), num_cycles=40)
 
@@ -136,6 +201,7 @@ def test_the_gym_env_draws_the_whole_string_and_the_pettingzoo_view_passes_its_a
     ("scenario.platoon.followers=0", "scenario.platoon.followers"),
     ("scenario.platoon.followers=17", "scenario.platoon.followers"),
     ("scenario.platoon.attacked=[5]", "follower(s) [5] outside the string of 4"),
+    ("scenario.spacing_feedback.gain=3", "scenario.spacing_feedback (the opt-in feedback through the weights) is not batched"),
 ])
 def test_bad_platoon_input_is_one_line_and_exit_2(tmp_path, setting, pattern):
     result = runner.invoke(app, ["train", "--scenario", "platoon", "--set", setting, "--out", str(tmp_path), "--dry-run"])
@@ -184,3 +250,26 @@ def test_a_platoon_recording_holds_every_follower_of_the_scored_episode(tmp_path
     assert "attacked" in str(data["episode_0/plots/deviation/follower_2"]["static"])
     assert data["episode_0/frame"]["frames"]  # the highway-env picture of the whole string
     assert summary.frames == len(data["episode_0/frame"]["frames"])
+
+
+def test_the_idm_law_is_refused_in_one_line():
+    from hwattack.config import ConfigError
+
+    sc = ScenarioConfig(follower={"law": "idm"}, reward={"defender": {"steady_deviation_expected": 0.0}}, platoon={"followers": 2})
+    with pytest.raises(ConfigError, match="follower.law 'idm' is not batched"):
+        Platoon(sc)
+
+
+def test_a_pair_scenario_trains_on_the_batched_engine_unless_it_cannot():
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from hwattack.vec_env import GameVecEnv, PlatoonVecEnv
+
+    cfg = TrainConfig(scenario=scenario(followers=1), recording={"enabled": False})
+    env = make_role_env(cfg, "defender", 4, 0)
+    assert isinstance(env, VecMonitor) and isinstance(env.venv, PlatoonVecEnv) and env.num_envs == 4
+    idm = TrainConfig(scenario=ScenarioConfig(**SHORT, follower={"law": "idm"}, reward={"defender": {"steady_deviation_expected": 0.0}}),
+                      recording={"enabled": False})
+    assert isinstance(make_role_env(idm, "defender", 2, 0), GameVecEnv)
+    dqn = TrainConfig(scenario=scenario(followers=1), defender={"algo": "paper_dqn"}, recording={"enabled": False})
+    assert isinstance(make_role_env(dqn, "defender", 2, 0), GameVecEnv)

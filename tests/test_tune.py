@@ -72,3 +72,15 @@ def test_every_algorithms_search_space_gives_a_valid_config():
         trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
         cfg = trial_config(resolve_train_config("follow", extra={"defender": {"algo": algo}}), space(trial))
         assert cfg.defender.algo == algo and cfg.defender.hyperparams["learning_rate"] == trial.params["learning_rate"]
+
+
+def test_trials_report_several_validations_at_the_same_keys_for_the_pruner(tmp_path):
+    result = runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "2", "--timesteps", "1024", "--out", str(tmp_path), *SMALL])
+    assert result.exit_code == 0, result.output
+    from hwattack.tuning import open_study
+
+    (folder,) = tmp_path.iterdir()
+    study = open_study(folder / "study.journal", "ppo", 0)
+    keys = [sorted(t.intermediate_values) for t in study.trials if t.intermediate_values]
+    assert keys and max(len(k) for k in keys) >= 2, keys  # validations within a phase, not only at its end
+    assert all(k == list(range(len(k))) for k in keys)  # keyed by validation number, equal across trials

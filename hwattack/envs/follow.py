@@ -86,8 +86,9 @@ class FollowEnv(AbstractEnv):
         self.opponent: Player | None = None
         self.awaiting_opponent = self._step_started = False
         self._opponent_move = None
-        # In a platoon (hwattack.envs.platoon) the leader of this pair is the follower of the pair ahead:
-        # its speed comes from that env's step instead of the leader's process.
+        # Pairs chained into a string: the leader of this pair is the follower of the pair ahead, its
+        # speed that env's step instead of the leader's process. The reference the batched platoon
+        # (hwattack.envs.batched) is tested against; the platoon itself does not step FollowEnvs.
         self.predecessor: FollowEnv | None = None
         super().__init__(config, render_mode)
 
@@ -112,22 +113,9 @@ class FollowEnv(AbstractEnv):
 
     def _derive_constants(self) -> None:
         p = self.params
-        self.noise_std = np.array([p.sensors.noise_std[s] for s in game.SENSORS])
-        self.tau = np.array([p.attack.tau[s] for s in game.SENSORS])
-        self.variance = np.square(self.noise_std)
-        self.precision = 1.0 / self.variance
-        # the privileged expectations cost a few dot products per step: computed only when a reward weighs them
-        rewards = (p.reward.defender, p.reward.attacker)
-        self.track_expected_oracle_gap = any(r.oracle_gap_expected for r in rewards)
-        self.track_steady_deviation = any(r.steady_deviation_expected for r in rewards)
-        if self.track_steady_deviation:  # gm_feedback only (ScenarioConfig checks it)
-            self.steady_bias_gain = p.lam / p.follower.spacing_gain
-            self.steady_noise_gain = theory.feedback_noise_gain(p.lam, p.follower.spacing_gain, p.dt)
-        self.surface = game.sensor_mask(p.attack.surface)
-        self.max_attacked = p.attack.max_attacked
+        self.__dict__.update(game_constants(p))
         self.attack_sign = 1.0 if p.attack.sign == "random" else float(p.attack.sign)  # random: drawn at reset
         self.n_hat = theory.history_length(p.lam, p.dt, p.history_eps)
-        self.defender_prior = -2.0 * np.log(self.noise_std) if p.defender_prior == "inverse_variance" else 0.0
         # Steps of history kept; an embedded model that observes more (the history is a per-player
         # choice, AlgoConfig.history) lengthens it at its reset (history_steps).
         self.history_buffer = p.observation.history
@@ -154,12 +142,7 @@ class FollowEnv(AbstractEnv):
 
     def observation_layout(self, role: str | None = None, steps: int | None = None) -> ObservationLayout:
         """Where each part of ``role``'s observation sits (by default the role the gym action plays)."""
-        role = role or self.params.player
-        obs = self.params.observation
-        blocks: tuple[str, ...] = ()
-        if role == "defender" and obs.readings != "none":
-            blocks = ("residuals",) + ("average",) * (obs.readings_smoothing > 0) + ("slow_average",) * (obs.readings_smoothing_slow > 0)
-        return ObservationLayout(steps or obs.history, blocks)
+        return observation_layout(self.params, role or self.params.player, steps)
 
     def observation_size(self, role: str, steps: int | None = None) -> int:
         return self.observation_layout(role, steps).size
@@ -319,7 +302,7 @@ class FollowEnv(AbstractEnv):
         self.readings = self.clean_readings
 
     def _apply_attack(self, injection) -> None:
-        injection = _finite_vector(injection, "attacker injection")
+        injection = finite_vector(injection, "attacker injection")
         self.injection = game.bound_injection(injection, self.tau, self.surface, self.max_attacked)
         self.readings = game.attacked_readings(self.clean_readings, self.injection)
         smoothing = self.params.observation.readings_smoothing
@@ -331,7 +314,7 @@ class FollowEnv(AbstractEnv):
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
-        action = _finite_vector(action, f"{role} action")
+        action = finite_vector(action, f"{role} action")
         if role == "defender":
             return self.spacing_feedback(game.softmax_weights(game.clip(action, -1.0, 1.0),
                                                               self.params.defender_temperature, self.defender_prior))
@@ -350,12 +333,12 @@ class FollowEnv(AbstractEnv):
     def _play(self, defence: Defence) -> None:
         """Advance the game one step with the defender's move (the attack is already applied)."""
         p = self.params
-        self.weights = _finite_vector(defence.weights, "defender weights")
+        self.weights = finite_vector(defence.weights, "defender weights")
         if (self.weights < 0).any() or abs(self.weights.sum() - 1.0) > 1e-6:
             raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {self.weights.tolist()}")
         if defence.estimate is not None and not np.isfinite(defence.estimate):
             raise ValueError(f"defender estimate must be finite, got {defence.estimate}")
-        self.policy_weights = self.weights if defence.scored is None else _finite_vector(defence.scored, "defender scored weights")
+        self.policy_weights = self.weights if defence.scored is None else finite_vector(defence.scored, "defender scored weights")
         estimate = game.fuse(self.weights, self.readings) if defence.estimate is None else defence.estimate
         self.estimated_speed = float(estimate)
         self.measured_leader_speed = self.leader_speed
@@ -532,6 +515,39 @@ class FollowAttackerEnv(FollowEnv):
         return config
 
 
+def game_constants(p: ScenarioConfig) -> dict:
+    """What a pair's step needs from the scenario, computed once per episode config (FollowEnv's and
+    the batched engine's attributes of the same names)."""
+    noise_std = np.array([p.sensors.noise_std[s] for s in game.SENSORS])
+    rewards = (p.reward.defender, p.reward.attacker)
+    out = {
+        "noise_std": noise_std,
+        "tau": np.array([p.attack.tau[s] for s in game.SENSORS]),
+        "variance": np.square(noise_std),
+        "precision": 1.0 / np.square(noise_std),
+        # the privileged expectations cost a few dot products per step: computed only when a reward weighs them
+        "track_expected_oracle_gap": any(r.oracle_gap_expected for r in rewards),
+        "track_steady_deviation": any(r.steady_deviation_expected for r in rewards),
+        "surface": game.sensor_mask(p.attack.surface),
+        "max_attacked": p.attack.max_attacked,
+        "defender_prior": -2.0 * np.log(noise_std) if p.defender_prior == "inverse_variance" else 0.0,
+    }
+    if out["track_steady_deviation"]:  # gm_feedback only (ScenarioConfig checks it)
+        out["steady_bias_gain"] = p.lam / p.follower.spacing_gain
+        out["steady_noise_gain"] = theory.feedback_noise_gain(p.lam, p.follower.spacing_gain, p.dt)
+    return out
+
+
+def observation_layout(p: ScenarioConfig, role: str, steps: int | None = None) -> ObservationLayout:
+    """Where each part of ``role``'s observation sits: its history of (own move, deviation) rows and,
+    for the defender, the residual blocks the scenario turns on."""
+    obs = p.observation
+    blocks: tuple[str, ...] = ()
+    if role == "defender" and obs.readings != "none":
+        blocks = ("residuals",) + ("average",) * (obs.readings_smoothing > 0) + ("slow_average",) * (obs.readings_smoothing_slow > 0)
+    return ObservationLayout(steps or obs.history, blocks)
+
+
 def headless_sdl() -> None:
     """Headless machines often have no XDG_RUNTIME_DIR; SDL then prints a harmless "error:" line
     that reads like a failure in the middle of a training log. Give it a private one."""
@@ -563,7 +579,7 @@ def idm_follower_speed(driver: IDMVehicle, follower: Vehicle, perceived_leader: 
     return max(follower.speed + dt * accel, 0.0)
 
 
-def _finite_vector(value, what: str) -> np.ndarray:
+def finite_vector(value, what: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (game.N_SENSORS,):
         raise ValueError(f"{what} must have shape ({game.N_SENSORS},) for {list(game.SENSORS)}, got {arr.shape}")

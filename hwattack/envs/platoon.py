@@ -1,18 +1,18 @@
 """The ``platoon`` scenario: a leader and N followers on one road, each follower a ``follow`` pair.
 
-Follower k measures its predecessor k-1 (vehicle 0 is the leader) with the four sensors, fuses
-them, and drives with the scenario's law; so the string is a chain of FollowEnv pairs in which pair
-k's leader speed is pair k-1's follower speed (FollowEnv.predecessor). Every equation, the sensors,
-the attack bounds, observations and rewards are the pair's: a platoon of one is the ``follow`` game,
-step for step (tests/test_platoon.py). The attacker reaches the followers of
-``scenario.platoon.attacked``: an attack on vehicle k's beacon transmitter is follower k+1's beacon
-reading.
+Follower k measures its predecessor k-1 (vehicle 0 is the leader) with the four sensors, fuses the
+readings and drives with the scenario's law, so the string is a chain of pairs in which pair k's
+leader speed is pair k-1's follower speed. Every equation, the sensors, the attack bounds,
+observations and rewards are the pair's: :mod:`hwattack.envs.batched` steps all the pairs as arrays,
+and a platoon of one is the ``follow`` game step for step (tests/test_platoon.py, which also checks
+a longer string against FollowEnv pairs chained by FollowEnv.predecessor). The attacker reaches the
+followers of ``scenario.platoon.attacked``: an attack on vehicle k's beacon transmitter is follower
+k+1's beacon reading.
 
-:class:`Platoon` is the chain; :class:`PlatoonEnv` is its gymnasium / highway-env face
-(``hwattack/platoon-v0``): observation and action one row per follower, the whole string drawn on
-one road. The training views (one slot per follower, or per platoon for the attacker) are in
-:mod:`hwattack.vec_env`; the PettingZoo view in :mod:`hwattack.envs.platoon_parallel`.
-"""
+:class:`Platoon` is one or more strings in one batch; :class:`PlatoonEnv` is the gymnasium /
+highway-env face of one (``hwattack/platoon-v0``): observation and action one row per follower, the
+whole string drawn on one road. The training views (one slot per follower, or per platoon for the
+attacker) are in :mod:`hwattack.vec_env`; the PettingZoo view in :mod:`hwattack.envs.platoon_parallel`."""
 
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from hwattack import game
 from hwattack.config import ConfigError, ScenarioConfig, deep_merge, validate_scenario
-from hwattack.envs.pairs import step_pairs
-from hwattack.envs.follow import CRASH_COLOR, FOLLOWER_COLOR, LEADER_COLOR, FollowEnv, headless_sdl
+from hwattack.envs.batched import BatchedPairs
+from hwattack.envs.follow import OBS_CLIP, CRASH_COLOR, FOLLOWER_COLOR, LEADER_COLOR, headless_sdl
 from hwattack.players import Player, spec_factory
 
 ATTACKED_COLOR = (200, 40, 200)  # magenta: a follower whose readings the attacker reaches
@@ -42,55 +42,65 @@ def pair_seeds(seed: int, followers: int) -> list[int]:
 
 
 class Platoon:
-    """N FollowEnv pairs chained front to back, all of one role.
+    """``count`` platoons of ``scenario.platoon.followers`` followers, all of one learner role, as
+    one :class:`~hwattack.envs.batched.BatchedPairs` (platoon j's pairs are j N .. j N + N - 1,
+    front to back; follower k's leader is follower k-1, the first's the leader's own process).
 
-    ``role="defender"``: each pair's gym action is its follower's fusion; the attacker pool
-    (:meth:`set_attackers`) is embedded in the attacked followers' pairs, the others meet ``none``.
-    ``role="attacker"``: each pair's gym action is the injection on its follower's readings; the
-    defender pool (:meth:`set_defenders`) is embedded in every pair.
-    Step the pairs in order (front to back), e.g. with :func:`hwattack.vec_env.step_pairs`."""
+    ``role="defender"``: each pair's learner move is its follower's fusion; the attacker pool
+    (:meth:`set_attackers`) plays on the attacked followers, the others meet ``none``.
+    ``role="attacker"``: each pair's learner move is the injection on its follower's readings; the
+    defender pool (:meth:`set_defenders`) drives every follower."""
 
-    def __init__(self, scenario: ScenarioConfig, role: str = "defender", pair_config: dict | None = None):
-        """``pair_config``: every pair's FollowEnv config (training.role_env_config's), by default
-        ``scenario`` with ``role`` as the player."""
-        if role not in ("defender", "attacker"):
-            raise ValueError(f"role must be 'defender' or 'attacker', got {role!r}")
-        self.scenario = scenario
-        self.role = role
+    def __init__(self, scenario: ScenarioConfig, role: str = "defender", pair_config: dict | None = None, count: int = 1):
+        """``pair_config``: the pairs' FollowEnv config (training.role_env_config's: the learner's own
+        threat model and history), by default ``scenario``."""
+        params = scenario if pair_config is None else validate_scenario({k: pair_config[k] for k in ScenarioConfig.model_fields})
+        self.scenario, self.role, self.count = params, role, count
         self.render_mode = None  # SB3's VecEnv asks; the training views draw nothing
-        self.followers = scenario.platoon.followers
-        self.attacked = [k - 1 for k in scenario.platoon.attacked]  # pair indices
-        config = pair_config or {**scenario.model_dump(), "opponent": "none" if role == "defender" else "inverse_variance"}
-        config = {**config, "player": role}
-        self.pairs = [FollowEnv(config=config) for _ in range(self.followers)]
-        for ahead, behind in zip(self.pairs, self.pairs[1:]):
-            behind.predecessor = ahead
+        self.followers = n = params.platoon.followers
+        self.attacked = [k - 1 for k in params.platoon.attacked]  # pair indices within a platoon
+        predecessors = [j * n + k - 1 if k else -1 for j in range(count) for k in range(n)]
+        self.batch = BatchedPairs(params.model_copy(update={"player": role}), predecessors, role)
+        self.pairs = self.batch.views
+
+    def observation_layout(self, role: str | None = None, steps: int | None = None):
+        """FollowEnv.observation_layout: where each part of ``role``'s observation sits."""
+        return self.batch._layout(role or self.role, steps)
+
+    def slots(self, j: int = 0) -> range:
+        return range(j * self.followers, (j + 1) * self.followers)
 
     def set_attackers(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
         if self.role != "defender":
             raise ValueError("set_attackers: the attacker is this platoon's learner (role 'attacker')")
         none = [spec_factory("none", "attacker")]
-        for k, pair in enumerate(self.pairs):
-            pair.set_opponents(pool if k in self.attacked else none, probabilities if k in self.attacked else None)
+        for i in range(self.batch.size):
+            attacked = i % self.followers in self.attacked
+            self.batch.set_opponents(i, pool if attacked else none, probabilities if attacked else None)
 
     def set_defenders(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
         if self.role != "attacker":
             raise ValueError("set_defenders: the defender is this platoon's learner (role 'defender')")
-        for pair in self.pairs:
-            pair.set_opponents(pool, probabilities)
+        for i in range(self.batch.size):
+            self.batch.set_opponents(i, pool, probabilities)
 
-    def reset(self, seed: int | list[int | None] | None = None) -> list[tuple[np.ndarray, dict]]:
-        """Reset every pair (front to back): one seed for the platoon (:func:`pair_seeds`), a seed
-        per pair, or None (each pair continues its own random stream)."""
+    def reset(self, seed: int | list[int | None] | None = None, j: int = 0) -> np.ndarray:
+        """Reset platoon ``j``: one seed for it (:func:`pair_seeds`), a seed per pair, or None (each
+        pair continues its own random stream). Returns its pairs' observations."""
         if seed is None or isinstance(seed, (int, np.integer)):
-            seeds = [None] * self.followers if seed is None else pair_seeds(int(seed), self.followers)
+            seeds = None if seed is None else pair_seeds(int(seed), self.followers)
         else:
             seeds = list(seed)
-        return [pair.reset(seed=s) for pair, s in zip(self.pairs, seeds)]
+        slots = self.slots(j)
+        self.batch.reset(slots, seeds)
+        return self.batch.observe(self.role, idx=np.asarray(slots))
+
+    def step(self, moves):
+        """Every pair's learner move (all platoons): (observations, rewards, terminated, truncated, infos)."""
+        return self.batch.step(moves)
 
     def close(self) -> None:
-        for pair in self.pairs:
-            pair.close()
+        """Nothing to release: the batch holds arrays only."""
 
 
 class PlatoonObservation(ObservationType):
@@ -100,9 +110,8 @@ class PlatoonObservation(ObservationType):
         super().__init__(env)
 
     def space(self) -> spaces.Space:
-        pair = self.env.platoon.pairs[0]
-        row = pair.observation_space
-        return spaces.Box(row.low[0], row.high[0], shape=(self.env.followers, row.shape[0]), dtype=np.float32)
+        size = self.env.platoon.batch.layout["defender"].size
+        return spaces.Box(-OBS_CLIP, OBS_CLIP, shape=(self.env.followers, size), dtype=np.float32)
 
     def observe(self) -> np.ndarray:
         return self.env.observation
@@ -149,8 +158,6 @@ class PlatoonEnv(AbstractEnv):
             p = self.params
             string = (self.followers + 1) * (p.spacing.standstill + p.spacing.headway * p.leader.mean_speed + Vehicle.LENGTH)
             self.config["scaling"] = min(6.0, 0.9 * self.config["screen_width"] / string)
-        if self.platoon is not None:
-            self.platoon.close()
         self.platoon = Platoon(self.params, "defender")
         self.set_opponents(self._pool or [spec_factory(self.params.opponent, "attacker")], self._pool_probs)
 
@@ -171,9 +178,8 @@ class PlatoonEnv(AbstractEnv):
 
     def _reset(self) -> None:
         seed = getattr(self, "_episode_seed", None)
-        results = self.platoon.reset(int(self.np_random.integers(2**31 - 1)) if seed is None else seed)
-        self.observation = np.stack([obs for obs, _ in results])
-        self.pair_infos = [info for _, info in results]
+        self.observation = self.platoon.reset(int(self.np_random.integers(2**31 - 1)) if seed is None else seed)
+        self.pair_infos = [self.platoon.batch.info(i) for i in range(self.followers)]
         self.rewards = [0.0] * self.followers
         self.crashed = False
         self._create_scene()
@@ -199,18 +205,18 @@ class PlatoonEnv(AbstractEnv):
 
     def place_vehicles(self) -> None:
         """Put the picture's vehicles where the chain's state says (the pairs' spacings and speeds)."""
-        pairs = self.platoon.pairs
-        x = self.x_offset + float(pairs[0].leader.position[0])
+        batch = self.platoon.batch
+        x = 200.0 + self.x_offset + float(batch.leader_position[0])  # FollowEnv puts its leader at 200 m
         positions = [x]
-        for pair in pairs:
-            x = x - pair.spacing - Vehicle.LENGTH
+        for spacing in batch.spacing:
+            x = x - spacing - Vehicle.LENGTH
             positions.append(x)
-        speeds = [pairs[0].leader_speed] + [pair.follower_speed for pair in pairs]
+        speeds = [batch.leader_speed[0], *batch.follower_speed]
         for v, x, speed in zip(self.vehicles, positions, speeds):
             v.position = self.lane.position(x, 0)
-            v.speed = speed
-        for k, pair in enumerate(pairs):
-            if pair.crashed:
+            v.speed = float(speed)
+        for k, crashed in enumerate(batch.crashed):
+            if crashed:
                 self.vehicles[k].color = self.vehicles[k + 1].color = CRASH_COLOR
                 self.vehicles[k].crashed = self.vehicles[k + 1].crashed = True
 
@@ -220,15 +226,14 @@ class PlatoonEnv(AbstractEnv):
             if action.shape != (self.followers, game.N_SENSORS):
                 raise ValueError(f"platoon action must have shape ({self.followers}, {game.N_SENSORS}): one row per "
                                  f"follower (or a list of {self.followers} Defence moves)")
-        results = step_pairs(self.platoon.pairs, list(action))
+        obs, rewards, terminated, truncated, self.pair_infos = self.platoon.step(action if isinstance(action, list) else np.asarray(action, dtype=float))
         self.time += self.params.dt
-        self.observation = np.stack([r[0] for r in results])
-        self.pair_infos = [r[4] for r in results]
-        self.crashed = any(r[2] for r in results)
+        self.observation = obs
+        self.crashed = bool(terminated.any())
         self.place_vehicles()
-        self.rewards = [float(r[1]) for r in results]
+        self.rewards = [float(r) for r in rewards]
         reward = float(np.mean(self.rewards))
-        truncated = not self.crashed and any(r[3] for r in results)
+        truncated = not self.crashed and bool(truncated.any())
         info = self._info(self.observation, action)
         if self.render_mode == "human":
             self.render()
@@ -254,7 +259,4 @@ class PlatoonEnv(AbstractEnv):
             headless_sdl()
         return super().render()
 
-    def close(self) -> None:
-        if self.platoon is not None:
-            self.platoon.close()
-        super().close()
+

@@ -1,0 +1,434 @@
+"""Many pairs of the game stepped at once: the platoon's engine.
+
+:class:`BatchedPairs` holds B follow pairs as arrays (speeds (B,), readings (B, 4), histories
+(B, H, 5), ...) and steps them all with one call of each :mod:`hwattack.game` / :mod:`hwattack.theory`
+function, which broadcast. A pair's leader is either the leader's own process (Ornstein-Uhlenbeck,
+braking) or the follower of another pair (``predecessors``): a platoon is a chain of pairs, and
+several platoons are one batch. Per pair it keeps what FollowEnv keeps per env: its random
+generator (seeded as gymnasium seeds an env), its embedded opponent, its pool.
+
+It is FollowEnv's step written for arrays: the same order of play, the same random draws per pair,
+the same observation, rewards and info, so that a pair of the batch plays the FollowEnv episode of
+the same seed step for step (tests/test_platoon.py checks it); FollowEnv stays the env of gym.make,
+the picture and the pair's recordings. Scripted and learned players act on a :class:`PairView`,
+which shows them a pair as they see a FollowEnv. Not batched: the ``idm`` law (it calls highway-env's
+vehicle code per vehicle) and the opt-in spacing feedback through the weights.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from hwattack import game, theory
+from hwattack.config import ConfigError, ScenarioConfig
+from hwattack.envs.follow import OBS_CLIP, finite_vector as _finite, game_constants, observation_layout
+from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
+from hwattack.players import Defence, ModelPlayer, Player, spec_factory
+
+ROLES = ("defender", "attacker")
+
+
+def batchable(params: ScenarioConfig) -> bool:
+    """Whether the batched engine plays ``params`` (see :func:`check_batchable`)."""
+    return params.follower.law != "idm" and params.spacing_feedback.gain == 0
+
+
+def check_batchable(params: ScenarioConfig) -> None:
+    """What the batched engine does not play, as one line."""
+    if params.follower.law == "idm":
+        raise ConfigError("follower.law 'idm' is not batched (it calls highway-env's IDM per vehicle): a platoon "
+                          "drives with gm or gm_feedback")
+    if params.spacing_feedback.gain > 0:
+        raise ConfigError("scenario.spacing_feedback (the opt-in feedback through the weights) is not batched: a "
+                          "platoon plays it off (gain 0)")
+
+
+class BatchedPairs:
+    """B pairs of one scenario and one learner role (``config["player"]``), stepped together.
+
+    ``predecessors[i]`` is the pair whose follower is pair i's leader, or -1 for the leader's own
+    process; predecessors come before the pairs they lead (a platoon's pairs front to back)."""
+
+    def __init__(self, params: ScenarioConfig, predecessors: list[int], role: str = "defender"):
+        check_batchable(params)
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+        self.params, self.role = params, role
+        self.opponent_role = "attacker" if role == "defender" else "defender"
+        self.predecessors = np.asarray(predecessors, dtype=int)
+        if any(p >= i for i, p in enumerate(self.predecessors)):
+            raise ValueError("a pair's predecessor must come before it")
+        self.size = b = len(self.predecessors)
+        self.roots = self.predecessors < 0
+        p = params
+        self.__dict__.update(game_constants(p))
+        self.history_buffer = p.observation.history
+        self.max_steps = p.steps
+        self.layout = {r: self._layout(r) for r in ROLES}
+        self.generators = [seeding.np_random(None)[0] for _ in range(b)]
+        self.pools: list[list[Callable[[], Player]]] = [[spec_factory(p.opponent if role == "defender" else "inverse_variance",
+                                                                      self.opponent_role)] for _ in range(b)]
+        self.pool_probs: list = [None] * b
+        self.opponents: list[Player | None] = [None] * b
+        self.attack_sign = np.full(b, 1.0 if p.attack.sign == "random" else float(p.attack.sign))
+        self.views = [PairView(self, i) for i in range(b)]
+        self._allocate()
+
+    def _layout(self, role: str, steps: int | None = None) -> ObservationLayout:
+        return observation_layout(self.params, role, steps)
+
+    def _allocate(self) -> None:
+        b, n = self.size, game.N_SENSORS
+        zeros = lambda *shape: np.zeros((b, *shape))  # noqa: E731
+        self.step_count = np.zeros(b, dtype=int)
+        self.leader_speed, self.follower_speed, self.spacing = zeros(), zeros(), zeros()
+        self.optimal_spacing, self.deviation, self.estimated_speed, self.measured_leader_speed = zeros(), zeros(), zeros(), zeros()
+        self.weights, self.injection, self.clean_readings, self.readings = zeros(n), zeros(n), zeros(n), zeros(n)
+        self.played_readings, self.played_injection = zeros(n), zeros(n)
+        self.residual_average, self.residual_average_slow = zeros(n), zeros(n)
+        self.braking_left = np.zeros(b, dtype=int)
+        self.leader_position = zeros()  # [m] along the road, from the leader's start
+        self.filtered_error, self.paper_deviation = zeros(), zeros()
+        self.crashed = np.zeros(b, dtype=bool)
+        self.costs: dict[str, np.ndarray] = {"regret": zeros(), "estimation_error": zeros(), "collision": zeros()}
+        if self.track_expected_oracle_gap:
+            self.costs["oracle_gap_expected"] = zeros()
+        if self.track_steady_deviation:
+            self.costs["steady_deviation_expected"] = zeros()
+        self.history = {r: np.zeros((b, self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
+
+    # ------------------------------------------------------------------ opponents and resets
+
+    def set_opponents(self, i: int, pool: list[Callable[[], Player]], probabilities=None) -> None:
+        if not pool:
+            raise ValueError("the opponent pool is empty")
+        self.pools[i] = list(pool)
+        self.pool_probs[i] = None if probabilities is None else np.asarray(probabilities, dtype=float)
+
+    def history_steps(self, role: str, observation_size: int) -> int:
+        steps = self.layout[role].steps_for(observation_size)
+        if steps is None:
+            raise ValueError(f"a {role} model with {observation_size} observation entries does not fit this scenario; "
+                             f"its {role} observes {self.layout[role].size}")
+        if steps > self.history_buffer:
+            grow = steps - self.history_buffer
+            self.history = {r: np.concatenate([np.zeros((self.size, grow, FEATURES_PER_STEP)), h], axis=1) for r, h in self.history.items()}
+            self.history_buffer = steps
+        return steps
+
+    def reset(self, indices, seeds=None) -> None:
+        """Reset the pairs ``indices`` (predecessors first), seeding each one's generator with its
+        seed when given, as FollowEnv.reset(seed=...) does."""
+        p = self.params
+        indices = list(indices)
+        seeds = [None] * len(indices) if seeds is None else list(seeds)
+        idx = np.asarray(indices, dtype=int)
+        speed = p.leader.mean_speed
+        optimal = float(game.time_headway_spacing(speed, p.spacing.standstill, p.spacing.headway))
+        if p.follower.initial_spacing != "optimal" and not self.roots[idx].all():
+            raise ConfigError("a platoon starts at o(v) and speed nu: follower.initial_spacing must be 'optimal'")
+        for i, seed in zip(indices, seeds):
+            if seed is not None:
+                self.generators[i] = seeding.np_random(int(seed))[0]
+            if p.follower.initial_spacing == "optimal":
+                spacing, follower = optimal, speed
+            elif p.follower.initial_spacing == "proposition1":
+                spacing, follower = theory.initial_spacing(optimal, speed, p.lam, p.dt, p.history_eps), 0.0
+            else:
+                spacing, follower = optimal - theory.spacing_gain_from_rest(speed, p.lam, p.dt, p.follower.accel_max), 0.0
+            if spacing <= 0:
+                raise ConfigError(f"follower.initial_spacing={p.follower.initial_spacing!r} gives a spacing of {spacing:.2f} m <= 0")
+            self.spacing[i], self.follower_speed[i] = spacing, follower
+        self.step_count[idx] = 0
+        self.leader_position[idx] = 0.0
+        self.leader_speed[idx] = speed
+        self.optimal_spacing[idx] = optimal
+        self.deviation[idx] = self.spacing[idx] - optimal
+        self.estimated_speed[idx] = self.measured_leader_speed[idx] = speed
+        self.weights[idx] = 1.0 / game.N_SENSORS
+        self.injection[idx] = 0.0
+        self.braking_left[idx] = 0
+        self.filtered_error[idx] = self.paper_deviation[idx] = 0.0
+        self.residual_average[idx] = self.residual_average_slow[idx] = 0.0
+        self.crashed[idx] = False
+        for cost in self.costs.values():
+            cost[idx] = 0.0
+        for h in self.history.values():
+            h[idx] = 0.0
+        self._push_history(idx)
+        for i in indices:
+            rng, pool = self.generators[i], self.pools[i]
+            factory = pool[0] if len(pool) == 1 else pool[int(rng.choice(len(pool), p=self.pool_probs[i]))]
+            self.opponents[i] = factory()
+            if p.attack.sign == "random":  # before the opponent's reset, which reads it
+                self.attack_sign[i] = float(rng.choice([-1.0, 1.0]))
+            self.opponents[i].reset(self.views[i])
+        self._draw_noise(idx)
+        if self.role == "defender":
+            self._apply_attack(idx, self._opponent_moves(idx))
+        self.played_readings[idx], self.played_injection[idx] = self.readings[idx], self.injection[idx]
+
+    # ------------------------------------------------------------------ the step
+
+    def step(self, moves: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """Every pair's learner move (a gym action, or a Defence for the defender), then the embedded
+        opponents', then the outcome: (observations (B, d), rewards, terminated, truncated, infos)."""
+        every = np.arange(self.size)
+        if self.role == "defender":
+            self._play(moves)
+            live = every[~(self.crashed | (self.step_count >= self.max_steps))]
+            if len(live):
+                self._apply_attack(self._rows(live), self._opponent_moves(live))
+        else:
+            injection = game.clip(_finite_rows(np.stack(moves), self.size, "attacker action"), -1.0, 1.0) * self.tau
+            self._apply_attack(slice(None), injection)
+            self._play(self._opponent_moves(every))
+        obs = self.observe(self.role)
+        weights = getattr(self.params.reward, self.role)
+        cost = sum(getattr(weights, k) * v for k, v in self.costs.items())
+        rewards = -cost if self.role == "defender" else cost
+        truncated = self.step_count >= self.max_steps
+        return obs, rewards, self.crashed.copy(), truncated, self.infos()
+
+    def _opponent_moves(self, idx: np.ndarray) -> list:
+        """The embedded opponents' moves for the pairs ``idx``, learned ones of one model batched."""
+        moves: list = [None] * len(idx)
+        groups: dict[tuple, list[int]] = {}
+        for j, i in enumerate(idx):
+            opponent = self.opponents[i]
+            if isinstance(opponent, ModelPlayer):
+                groups.setdefault(opponent.batch_key, []).append(j)
+            else:
+                moves[j] = opponent.act(self.views[i])
+        for js in groups.values():
+            players = [self.opponents[idx[j]] for j in js]
+            rows = idx[js]
+            observations = self.observe(self.opponent_role, players[0].steps, rows)
+            for j, move in zip(js, ModelPlayer.act_batched(players, [self.views[i] for i in rows], observations)):
+                moves[j] = move
+        if self.opponent_role == "attacker":
+            return _finite_rows(np.stack(moves), len(idx), "attacker injection")
+        return moves
+
+    def _draw_noise(self, idx: np.ndarray) -> None:
+        noise = np.stack([self.generators[i].standard_normal(game.N_SENSORS) for i in idx]) * self.noise_std
+        idx = self._rows(idx)
+        self.clean_readings[idx] = game.sensor_readings(self.leader_speed[idx], noise)
+        self.readings[idx] = self.clean_readings[idx]
+
+    def _apply_attack(self, idx: np.ndarray, injection: np.ndarray) -> None:
+        self.injection[idx] = game.bound_injection(injection, self.tau, self.surface, self.max_attacked)
+        self.readings[idx] = game.attacked_readings(self.clean_readings[idx], self.injection[idx])
+        obs = self.params.observation
+        if obs.readings_smoothing > 0:
+            residuals = self._residuals(idx)
+            self.residual_average[idx] = game.exponential_average(self.residual_average[idx], residuals, obs.readings_smoothing)
+            if obs.readings_smoothing_slow > 0:
+                self.residual_average_slow[idx] = game.exponential_average(self.residual_average_slow[idx], residuals, obs.readings_smoothing_slow)
+
+    def _play(self, moves: list) -> None:
+        p, f = self.params, self.params.follower
+        if isinstance(moves, np.ndarray):  # a learner's actions, one row per pair: one softmax for all
+            if moves.shape != (self.size, game.N_SENSORS) or not np.isfinite(moves).all():
+                raise ValueError(f"defender actions must be finite, shape ({self.size}, {game.N_SENSORS}); got {moves.shape}")
+            weights = game.softmax_weights(game.clip(np.asarray(moves, dtype=float), -1.0, 1.0), p.defender_temperature, self.defender_prior)
+            defences = [Defence(w) for w in weights]
+        else:
+            defences = [m if isinstance(m, Defence) else self.game_action("defender", m) for m in moves]
+            weights = _finite_rows(np.stack([d.weights for d in defences]), self.size, "defender weights")
+        if (weights < 0).any() or (np.abs(weights.sum(-1) - 1.0) > 1e-6).any():
+            raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {weights.tolist()}")
+        estimate = game.fuse(weights, self.readings)
+        own = [d.estimate for d in defences]
+        filtered = np.array([e is not None for e in own])
+        if filtered.any():  # a filter's own estimate replaces w^T z
+            given = np.array([e for e in own if e is not None], dtype=float)
+            if not np.isfinite(given).all():
+                raise ValueError(f"defender estimate must be finite, got {given.tolist()}")
+            estimate[filtered] = given
+        self.weights = weights
+        self.estimated_speed = estimate
+        self.measured_leader_speed = self.leader_speed.copy()
+        error = estimate - self.leader_speed
+        self.follower_speed = game.gm_follower_speed(self.follower_speed, estimate, p.lam, p.dt, f.accel_min, f.accel_max,
+                                                     f.feedback_gain, self.deviation)
+        self.leader_speed = self._next_leader_speed()
+        self.leader_position = self.leader_position + p.dt * self.leader_speed  # the picture's (FollowEnv._move_vehicles)
+        self.spacing = game.next_spacing(self.spacing, self.leader_speed, self.follower_speed, p.dt)
+        self.optimal_spacing = game.time_headway_spacing(self.leader_speed, p.spacing.standstill, p.spacing.headway)
+        self.deviation = self.spacing - self.optimal_spacing
+        self.filtered_error = theory.filtered_estimation_error(self.filtered_error, error, p.lam, p.dt)
+        self.paper_deviation = theory.paper_deviation_step(self.paper_deviation, self.filtered_error)
+        self.step_count += 1
+        self.played_readings, self.played_injection = self.readings.copy(), self.injection.copy()
+        self.crashed = self.spacing <= 0.0
+        self.costs["regret"] = (self.deviation / p.reward.deviation_scale) ** 2
+        self.costs["estimation_error"] = error**2
+        self.costs["collision"] = self.crashed.astype(float)
+        self._expected_costs(error, filtered)
+        self._push_history(slice(None))
+        live = np.flatnonzero(~(self.crashed | (self.step_count >= self.max_steps)))
+        if len(live):
+            self._draw_noise(live)
+
+    def _rows(self, idx: np.ndarray):
+        """``idx`` as a slice when it is every pair: basic indexing, no copies."""
+        return slice(None) if len(idx) == self.size else idx
+
+    def _next_leader_speed(self) -> np.ndarray:
+        leader, dt = self.params.leader, self.params.dt
+        nxt = np.empty(self.size)
+        chained = ~self.roots
+        nxt[chained] = self.follower_speed[self.predecessors[chained]]  # already this step's
+        for i in np.flatnonzero(self.roots):  # FollowEnv._next_leader_speed's draws, in its order
+            rng = self.generators[i]
+            xi = rng.standard_normal() if leader.process == "ou" else 0.0
+            if leader.braking_rate > 0.0:
+                if self.braking_left[i] == 0 and rng.random() < leader.braking_rate * dt:
+                    self.braking_left[i] = max(1, int(round(leader.braking_duration / dt)))
+                if self.braking_left[i] > 0:
+                    self.braking_left[i] -= 1
+                    nxt[i] = max(self.leader_speed[i] - leader.braking_decel * dt, 0.0)
+                    continue
+            nxt[i] = self.leader_speed[i] if leader.process == "constant" else float(
+                game.ou_leader_speed(self.leader_speed[i], leader.mean_speed, leader.ou_theta, leader.ou_sigma, dt, xi))
+        return nxt
+
+    def _expected_costs(self, error: np.ndarray, filtered: np.ndarray) -> None:
+        if self.track_expected_oracle_gap:
+            oracle = game.oracle_weights(self.precision, self.injection)
+            gap = game.expected_oracle_gap(self.weights, oracle, self.injection, self.variance)
+            sampled = (error + self.measured_leader_speed - game.fuse(oracle, self.readings)) ** 2
+            self.costs["oracle_gap_expected"] = np.where(filtered, sampled, gap)
+        if self.track_steady_deviation:
+            steady = game.expected_steady_regret(self.weights, self.injection, self.variance, self.steady_bias_gain, self.steady_noise_gain)
+            steady = np.where(filtered, (self.steady_bias_gain * error) ** 2, steady)
+            self.costs["steady_deviation_expected"] = np.sqrt(steady)
+
+    # ------------------------------------------------------------------ observations, info
+
+    def _push_history(self, idx) -> None:
+        """Shift the pairs ``idx`` (an index array, or a slice) one step and append this one."""
+        deviation = self.deviation[idx] / self.params.observation.deviation_scale
+        for role, own in (("defender", self.weights[idx]), ("attacker", self.injection[idx] / self.tau)):
+            buf = self.history[role]
+            buf[idx, :-1] = buf[idx, 1:]
+            buf[idx, -1, :-1] = own
+            buf[idx, -1, -1] = deviation
+
+    def _residuals(self, idx) -> np.ndarray:
+        obs = self.params.observation
+        readings = self.readings[idx]
+        ref = game.median_reading(readings) if obs.readings == "residual_to_median" else self.estimated_speed[idx]
+        scale = self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale
+        return (readings - np.asarray(ref)[..., None]) / scale
+
+    def observe(self, role: str, steps: int | None = None, idx=None) -> np.ndarray:
+        """FollowEnv.observe for the pairs ``idx`` (all by default), one row each."""
+        idx = slice(None) if idx is None else np.asarray(idx)
+        steps = steps or self.params.observation.history
+        history = self.history[role][idx, -steps:]
+        parts = [history.reshape(len(history), -1)]
+        if role == "defender" and self.params.observation.readings != "none":
+            parts.append(self._residuals(idx))
+            if self.params.observation.readings_smoothing > 0:
+                parts.append(self.residual_average[idx])
+            if self.params.observation.readings_smoothing_slow > 0:
+                parts.append(self.residual_average_slow[idx])
+        return game.clip(np.concatenate(parts, axis=1), -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+    def game_action(self, role: str, action) -> np.ndarray | Defence:
+        action = _finite(action, f"{role} action")
+        if role == "defender":
+            return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature, self.defender_prior))
+        return game.clip(action, -1.0, 1.0) * self.tau
+
+    def infos(self) -> list[dict]:
+        """Every pair's :meth:`info`, built from columns (the arrays are fresh copies, never touched again)."""
+        p = self.params
+        columns = {
+            "time": (self.step_count * p.dt).tolist(),
+            "spacing": self.spacing.tolist(),
+            "optimal_spacing": self.optimal_spacing.tolist(),
+            "deviation": self.deviation.tolist(),
+            "regret": theory.regret(self.deviation).tolist(),
+            "regret_paper": theory.paper_regret(self.paper_deviation, p.lam, p.dt).tolist(),
+            "leader_speed": self.measured_leader_speed.tolist(),
+            "follower_speed": self.follower_speed.tolist(),
+            "estimated_speed": self.estimated_speed.tolist(),
+        }
+        readings, attack, weights = self.played_readings.copy(), self.played_injection.copy(), self.weights.copy()
+        policy_weights = weights.copy()
+        crashed = self.crashed.tolist()
+        costs = {k: v.tolist() for k, v in self.costs.items()}
+        out = []
+        for i in range(self.size):
+            info = {k: v[i] for k, v in columns.items()}
+            info.update(readings=readings[i], attack=attack[i], weights=weights[i], policy_weights=policy_weights[i],
+                        crashed=crashed[i], opponent=self.opponents[i].name if self.opponents[i] is not None else None,
+                        rewards={k: v[i] for k, v in costs.items()})
+            out.append(info)
+        return out
+
+    def info(self, i: int) -> dict:
+        p = self.params
+        return {
+            "time": float(self.step_count[i] * p.dt),
+            "spacing": float(self.spacing[i]),
+            "optimal_spacing": float(self.optimal_spacing[i]),
+            "deviation": float(self.deviation[i]),
+            "regret": float(theory.regret(self.deviation[i])),
+            "regret_paper": float(theory.paper_regret(self.paper_deviation[i], p.lam, p.dt)),
+            "leader_speed": float(self.measured_leader_speed[i]),
+            "follower_speed": float(self.follower_speed[i]),
+            "estimated_speed": float(self.estimated_speed[i]),
+            "readings": self.played_readings[i].copy(),
+            "attack": self.played_injection[i].copy(),
+            "weights": self.weights[i].copy(),
+            "policy_weights": self.weights[i].copy(),
+            "crashed": bool(self.crashed[i]),
+            "opponent": self.opponents[i].name if self.opponents[i] is not None else None,
+            "rewards": {k: float(v[i]) for k, v in self.costs.items()},
+        }
+
+
+class PairView:
+    """Pair ``index`` of a batch, as the players see a FollowEnv (the attributes they read)."""
+
+    def __init__(self, batch: BatchedPairs, index: int):
+        self.batch, self.index = batch, index
+        self.params, self.tau, self.noise_std = batch.params, batch.tau, batch.noise_std
+        self.precision, self.surface, self.max_attacked = batch.precision, batch.surface, batch.max_attacked
+
+    np_random = property(lambda self: self.batch.generators[self.index])
+    step_count = property(lambda self: int(self.batch.step_count[self.index]))
+    readings = property(lambda self: self.batch.readings[self.index])
+    injection = property(lambda self: self.batch.injection[self.index])
+    deviation = property(lambda self: float(self.batch.deviation[self.index]))
+    attack_sign = property(lambda self: float(self.batch.attack_sign[self.index]))
+    unwrapped = property(lambda self: self)
+
+    def observe(self, role: str, steps: int | None = None) -> np.ndarray:
+        return self.batch.observe(role, steps, np.array([self.index]))[0]
+
+    def history_steps(self, role: str, observation_size: int) -> int:
+        return self.batch.history_steps(role, observation_size)
+
+    def game_action(self, role: str, action):
+        return self.batch.game_action(role, action)
+
+    def spacing_feedback(self, weights) -> Defence:
+        return Defence(weights)  # off: the batch refuses the opt-in feedback
+
+
+def _finite_rows(arr: np.ndarray, rows: int, what: str) -> np.ndarray:
+    """``arr`` as (rows, 4) floats, all finite, or one line saying what is wrong."""
+    arr = np.asarray(arr, dtype=float)
+    if arr.shape != (rows, game.N_SENSORS):
+        raise ValueError(f"{what} must have shape ({game.N_SENSORS},) per pair for {list(game.SENSORS)}, got {arr.shape[1:]}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what} contains NaN or inf: {arr[~np.isfinite(arr).all(-1)].tolist()}")
+    return arr
