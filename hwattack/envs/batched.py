@@ -29,6 +29,9 @@ from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 from hwattack.players import Defence, ModelPlayer, Player, spec_factory
 
 ROLES = ("defender", "attacker")
+#: FollowEnv._info's keys, in its order.
+INFO_KEYS = ("time", "spacing", "optimal_spacing", "deviation", "regret", "regret_paper", "leader_speed", "follower_speed",
+             "estimated_speed", "readings", "attack", "weights", "policy_weights", "crashed", "opponent", "rewards")
 
 
 def batchable(params: ScenarioConfig) -> bool:
@@ -93,6 +96,8 @@ class BatchedPairs:
         self.leader_position = zeros()  # [m] along the road, from the leader's start
         self.filtered_error, self.paper_deviation = zeros(), zeros()
         self.crashed = np.zeros(b, dtype=bool)
+        self._no_filter = np.zeros(b, dtype=bool)
+        self._residual_cache = None
         self.costs: dict[str, np.ndarray] = {"regret": zeros(), "estimation_error": zeros(), "collision": zeros()}
         if self.track_expected_oracle_gap:
             self.costs["oracle_gap_expected"] = zeros()
@@ -148,6 +153,7 @@ class BatchedPairs:
         self.optimal_spacing[idx] = optimal
         self.deviation[idx] = self.spacing[idx] - optimal
         self.estimated_speed[idx] = self.measured_leader_speed[idx] = speed
+        self._residual_cache = None
         self.weights[idx] = 1.0 / game.N_SENSORS
         self.injection[idx] = 0.0
         self.braking_left[idx] = 0
@@ -183,7 +189,7 @@ class BatchedPairs:
             if len(live):
                 self._apply_attack(self._rows(live), self._opponent_moves(live))
         else:
-            injection = game.clip(_finite_rows(np.stack(moves), self.size, "attacker action"), -1.0, 1.0) * self.tau
+            injection = game.clip(_finite_rows(np.array(moves, dtype=float), self.size, "attacker action"), -1.0, 1.0) * self.tau
             self._apply_attack(slice(None), injection)
             self._play(self._opponent_moves(every))
         obs = self.observe(self.role)
@@ -210,18 +216,20 @@ class BatchedPairs:
             for j, move in zip(js, ModelPlayer.act_batched(players, [self.views[i] for i in rows], observations)):
                 moves[j] = move
         if self.opponent_role == "attacker":
-            return _finite_rows(np.stack(moves), len(idx), "attacker injection")
+            return _finite_rows(np.array(moves, dtype=float), len(idx), "attacker injection")
         return moves
 
     def _draw_noise(self, idx: np.ndarray) -> None:
-        noise = np.stack([self.generators[i].standard_normal(game.N_SENSORS) for i in idx]) * self.noise_std
+        noise = np.array([self.generators[i].standard_normal(game.N_SENSORS) for i in idx]) * self.noise_std
         idx = self._rows(idx)
         self.clean_readings[idx] = game.sensor_readings(self.leader_speed[idx], noise)
         self.readings[idx] = self.clean_readings[idx]
+        self._residual_cache = None
 
     def _apply_attack(self, idx: np.ndarray, injection: np.ndarray) -> None:
         self.injection[idx] = game.bound_injection(injection, self.tau, self.surface, self.max_attacked)
         self.readings[idx] = game.attacked_readings(self.clean_readings[idx], self.injection[idx])
+        self._residual_cache = None
         obs = self.params.observation
         if obs.readings_smoothing > 0:
             residuals = self._residuals(idx)
@@ -235,22 +243,24 @@ class BatchedPairs:
             if moves.shape != (self.size, game.N_SENSORS) or not np.isfinite(moves).all():
                 raise ValueError(f"defender actions must be finite, shape ({self.size}, {game.N_SENSORS}); got {moves.shape}")
             weights = game.softmax_weights(game.clip(np.asarray(moves, dtype=float), -1.0, 1.0), p.defender_temperature, self.defender_prior)
-            defences = [Defence(w) for w in weights]
+            own: list = []
         else:
             defences = [m if isinstance(m, Defence) else self.game_action("defender", m) for m in moves]
-            weights = _finite_rows(np.stack([d.weights for d in defences]), self.size, "defender weights")
-        if (weights < 0).any() or (np.abs(weights.sum(-1) - 1.0) > 1e-6).any():
-            raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {weights.tolist()}")
+            weights = _finite_rows(np.array([d.weights for d in defences], dtype=float), self.size, "defender weights")
+            own = [d.estimate for d in defences if d.estimate is not None]
+            if (weights < 0).any() or (np.abs(weights.sum(-1) - 1.0) > 1e-6).any():
+                raise ValueError(f"defender weights must lie on the simplex (>= 0, sum 1), got {weights.tolist()}")
         estimate = game.fuse(weights, self.readings)
-        own = [d.estimate for d in defences]
-        filtered = np.array([e is not None for e in own])
-        if filtered.any():  # a filter's own estimate replaces w^T z
-            given = np.array([e for e in own if e is not None], dtype=float)
+        filtered = self._no_filter
+        if own:  # a filter's own estimate replaces w^T z
+            filtered = np.array([d.estimate is not None for d in defences])
+            given = np.array(own, dtype=float)
             if not np.isfinite(given).all():
                 raise ValueError(f"defender estimate must be finite, got {given.tolist()}")
             estimate[filtered] = given
         self.weights = weights
         self.estimated_speed = estimate
+        self._residual_cache = None
         self.measured_leader_speed = self.leader_speed.copy()
         error = estimate - self.leader_speed
         self.follower_speed = game.gm_follower_speed(self.follower_speed, estimate, p.lam, p.dt, f.accel_min, f.accel_max,
@@ -320,6 +330,18 @@ class BatchedPairs:
             buf[idx, -1, -1] = deviation
 
     def _residuals(self, idx) -> np.ndarray:
+        """The readings relative to the median reading or to the last estimate, scaled; for every
+        pair (``idx`` a full slice) kept until the readings or the estimates change, since the
+        averages and the observation of one step both need them."""
+        every = isinstance(idx, slice)
+        if every and self._residual_cache is not None:
+            return self._residual_cache
+        value = self._compute_residuals(idx)
+        if every:
+            self._residual_cache = value
+        return value
+
+    def _compute_residuals(self, idx) -> np.ndarray:
         obs = self.params.observation
         readings = self.readings[idx]
         ref = game.median_reading(readings) if obs.readings == "residual_to_median" else self.estimated_speed[idx]
@@ -349,29 +371,17 @@ class BatchedPairs:
     def infos(self) -> list[dict]:
         """Every pair's :meth:`info`, built from columns (the arrays are fresh copies, never touched again)."""
         p = self.params
-        columns = {
-            "time": (self.step_count * p.dt).tolist(),
-            "spacing": self.spacing.tolist(),
-            "optimal_spacing": self.optimal_spacing.tolist(),
-            "deviation": self.deviation.tolist(),
-            "regret": theory.regret(self.deviation).tolist(),
-            "regret_paper": theory.paper_regret(self.paper_deviation, p.lam, p.dt).tolist(),
-            "leader_speed": self.measured_leader_speed.tolist(),
-            "follower_speed": self.follower_speed.tolist(),
-            "estimated_speed": self.estimated_speed.tolist(),
-        }
         readings, attack, weights = self.played_readings.copy(), self.played_injection.copy(), self.weights.copy()
-        policy_weights = weights.copy()
-        crashed = self.crashed.tolist()
-        costs = {k: v.tolist() for k, v in self.costs.items()}
-        out = []
-        for i in range(self.size):
-            info = {k: v[i] for k, v in columns.items()}
-            info.update(readings=readings[i], attack=attack[i], weights=weights[i], policy_weights=policy_weights[i],
-                        crashed=crashed[i], opponent=self.opponents[i].name if self.opponents[i] is not None else None,
-                        rewards={k: v[i] for k, v in costs.items()})
-            out.append(info)
-        return out
+        columns = (
+            (self.step_count * p.dt).tolist(), self.spacing.tolist(), self.optimal_spacing.tolist(),
+            self.deviation.tolist(), theory.regret(self.deviation).tolist(),
+            theory.paper_regret(self.paper_deviation, p.lam, p.dt).tolist(), self.measured_leader_speed.tolist(),
+            self.follower_speed.tolist(), self.estimated_speed.tolist(), list(readings), list(attack), list(weights),
+            list(weights),  # policy_weights: the same weights, there being no feedback through them here
+            self.crashed.tolist(), [o.name if o is not None else None for o in self.opponents],
+            [dict(zip(self.costs, values)) for values in zip(*(v.tolist() for v in self.costs.values()))],
+        )
+        return [dict(zip(INFO_KEYS, values)) for values in zip(*columns)]
 
     def info(self, i: int) -> dict:
         p = self.params
