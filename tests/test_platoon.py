@@ -105,11 +105,18 @@ def test_the_attacker_view_of_a_platoon_of_one_is_the_follow_attackers_env(monke
 
 
 def test_the_batched_platoon_is_the_chain_of_follow_pairs():
-    """The reference: FollowEnv pairs chained by FollowEnv.predecessor, stepped front to back."""
+    """The reference: FollowEnv pairs whose leader speed is the pair ahead's follower speed, stepped
+    front to back."""
     from hwattack.envs.follow import FollowEnv
 
+    class ChainedPair(FollowEnv):
+        predecessor = None
+
+        def _next_leader_speed(self):  # the pair ahead has stepped already: its follower's new speed
+            return super()._next_leader_speed() if self.predecessor is None else self.predecessor.follower_speed
+
     sc = scenario(followers=3, attacked=[2])
-    reference = [FollowEnv(config={**sc.model_dump(), "opponent": "none"}) for _ in range(3)]
+    reference = [ChainedPair(config={**sc.model_dump(), "opponent": "none"}) for _ in range(3)]
     for ahead, behind in zip(reference, reference[1:]):
         behind.predecessor = ahead
     reference[1].set_opponents([spec_factory("switching", "attacker")])

@@ -384,25 +384,8 @@ class BatchedPairs:
         return [dict(zip(INFO_KEYS, values)) for values in zip(*columns)]
 
     def info(self, i: int) -> dict:
-        p = self.params
-        return {
-            "time": float(self.step_count[i] * p.dt),
-            "spacing": float(self.spacing[i]),
-            "optimal_spacing": float(self.optimal_spacing[i]),
-            "deviation": float(self.deviation[i]),
-            "regret": float(theory.regret(self.deviation[i])),
-            "regret_paper": float(theory.paper_regret(self.paper_deviation[i], p.lam, p.dt)),
-            "leader_speed": float(self.measured_leader_speed[i]),
-            "follower_speed": float(self.follower_speed[i]),
-            "estimated_speed": float(self.estimated_speed[i]),
-            "readings": self.played_readings[i].copy(),
-            "attack": self.played_injection[i].copy(),
-            "weights": self.weights[i].copy(),
-            "policy_weights": self.weights[i].copy(),
-            "crashed": bool(self.crashed[i]),
-            "opponent": self.opponents[i].name if self.opponents[i] is not None else None,
-            "rewards": {k: float(v[i]) for k, v in self.costs.items()},
-        }
+        """Pair ``i``'s FollowEnv info."""
+        return self.infos()[i]
 
 
 class PairView:

@@ -86,10 +86,6 @@ class FollowEnv(AbstractEnv):
         self.opponent: Player | None = None
         self.awaiting_opponent = self._step_started = False
         self._opponent_move = None
-        # Pairs chained into a string: the leader of this pair is the follower of the pair ahead, its
-        # speed that env's step instead of the leader's process. The reference the batched platoon
-        # (hwattack.envs.batched) is tested against; the platoon itself does not step FollowEnvs.
-        self.predecessor: FollowEnv | None = None
         super().__init__(config, render_mode)
 
     # ------------------------------------------------------------------ configuration
@@ -401,8 +397,6 @@ class FollowEnv(AbstractEnv):
                                             f.feedback_gain, self.deviation))
 
     def _next_leader_speed(self) -> float:
-        if self.predecessor is not None:  # already stepped: the platoon steps its pairs front to back
-            return self.predecessor.follower_speed
         leader = self.params.leader
         dt = self.params.dt
         xi = self.np_random.standard_normal() if leader.process == "ou" else 0.0

@@ -5,7 +5,7 @@ readings and drives with the scenario's law, so the string is a chain of pairs i
 leader speed is pair k-1's follower speed. Every equation, the sensors, the attack bounds,
 observations and rewards are the pair's: :mod:`hwattack.envs.batched` steps all the pairs as arrays,
 and a platoon of one is the ``follow`` game step for step (tests/test_platoon.py, which also checks
-a longer string against FollowEnv pairs chained by FollowEnv.predecessor). The attacker reaches the
+a longer string against FollowEnv pairs chained front to back). The attacker reaches the
 followers of ``scenario.platoon.attacked``: an attack on vehicle k's beacon transmitter is follower
 k+1's beacon reading.
 
