@@ -91,16 +91,7 @@ class FollowEnv(AbstractEnv):
     # ------------------------------------------------------------------ configuration
 
     def configure(self, config: dict | None) -> None:
-        if config:
-            unknown = sorted(set(config) - set(self.config))
-            if unknown:
-                scenario_keys = sorted(ScenarioConfig.model_fields)
-                raise ConfigError(f"unknown config key(s) {unknown}; scenario keys: {scenario_keys}")
-            self.config = deep_merge(self.config, config)
-        self.params = validate_scenario({k: self.config[k] for k in ScenarioConfig.model_fields})
-        self.config.update(self.params.model_dump())
-        freq = int(round(1.0 / self.params.dt))
-        self.config["policy_frequency"] = self.config["simulation_frequency"] = freq
+        self.config, self.params = configure_scenario(self.config, config)
         super().configure(None)
         self._derive_constants()
         if self._pool_from_config:
@@ -507,6 +498,20 @@ class FollowAttackerEnv(FollowEnv):
         config = super().default_config()
         config.update({"player": "attacker", "opponent": "inverse_variance"})
         return config
+
+
+def configure_scenario(current: dict, config: dict | None) -> tuple[dict, ScenarioConfig]:
+    """An env's config with ``config`` merged in, and its validated scenario: an unknown key is an
+    error naming the scenario keys, and the policy frequency follows dt."""
+    if config:
+        unknown = sorted(set(config) - set(current))
+        if unknown:
+            raise ConfigError(f"unknown config key(s) {unknown}; scenario keys: {sorted(ScenarioConfig.model_fields)}")
+        current = deep_merge(current, config)
+    params = validate_scenario({k: current[k] for k in ScenarioConfig.model_fields})
+    current.update(params.model_dump())
+    current["policy_frequency"] = current["simulation_frequency"] = int(round(1.0 / params.dt))
+    return current, params
 
 
 def game_constants(p: ScenarioConfig) -> dict:

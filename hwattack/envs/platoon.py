@@ -26,9 +26,9 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from hwattack import game
-from hwattack.config import ConfigError, ScenarioConfig, deep_merge, validate_scenario
+from hwattack.config import ConfigError, ScenarioConfig, validate_scenario
 from hwattack.envs.batched import BatchedPairs
-from hwattack.envs.follow import OBS_CLIP, CRASH_COLOR, FOLLOWER_COLOR, LEADER_COLOR, headless_sdl
+from hwattack.envs.follow import OBS_CLIP, CRASH_COLOR, FOLLOWER_COLOR, LEADER_COLOR, configure_scenario, headless_sdl
 from hwattack.players import Player, spec_factory
 
 ATTACKED_COLOR = (200, 40, 200)  # magenta: a follower whose readings the attacker reaches
@@ -141,17 +141,10 @@ class PlatoonEnv(AbstractEnv):
         super().__init__(config, render_mode)
 
     def configure(self, config: dict | None) -> None:
-        if config:
-            unknown = sorted(set(config) - set(self.config))
-            if unknown:
-                raise ConfigError(f"unknown config key(s) {unknown}; scenario keys: {sorted(ScenarioConfig.model_fields)}")
-            self.config = deep_merge(self.config, config)
-        self.params = validate_scenario({k: self.config[k] for k in ScenarioConfig.model_fields})
+        self.config, self.params = configure_scenario(self.config, config)
         if self.params.player != "defender":
             raise ConfigError("platoon-v0 is the defenders' view (player: defender); the attacker's is "
                               "hwattack.vec_env.PlatoonAttackerVecEnv")
-        self.config.update(self.params.model_dump())
-        self.config["policy_frequency"] = self.config["simulation_frequency"] = int(round(1.0 / self.params.dt))
         super().configure(None)
         self.followers = self.params.platoon.followers
         if "scaling" not in (config or {}):  # [px/m] the whole string in the picture
