@@ -39,7 +39,10 @@ from pathlib import Path
 from hwattack import seeds
 from hwattack.scan import DEFAULT_MEMBERS
 
-BASELINES = ["oracle", "inverse_variance", "static:camera", "median", "kalman_gated"]
+BASELINES = ["oracle", "inverse_variance", "static:camera", "median", "kalman_gated", "spacing_rate_gated"]
+# the hand-written mechanism that the learned defender's observation makes possible: scored on every
+# target beside it (its (d) against the learned defender's best responses, not its own)
+MECHANISM = "spacing_rate_gated"
 FEEDBACK_BASELINES = ["inverse_variance_feedback", "oracle_feedback"]
 SCAN_FRACTIONS = (1.0, 0.5, 0.2, 0.1, 0.05)
 TARGETS = {  # name: (what, bound)
@@ -69,6 +72,10 @@ def main() -> None:
                              f"(default {','.join(DEFAULT_MEMBERS)})")
     parser.add_argument("--search-trials", type=int, default=96,
                         help="proposals of the search-based attacker per threat model (default 96; 0: no search)")
+    parser.add_argument("--defender", default=None, metavar="SPEC",
+                        help="score a baseline (e.g. spacing_rate_gated) in the learned defender's place, best responses "
+                             "trained against it; the run folder gives only the config; results go to "
+                             "RUN/defender_quality-SPEC.json")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the run's config (repeatable)")
     args = parser.parse_args()
@@ -85,14 +92,22 @@ def main() -> None:
         check_size(args.members, args.search_trials)
     except ConfigError as e:
         parser.error(str(e))
+    if args.defender is not None:
+        from hwattack.players import validate_spec
+
+        try:
+            validate_spec(args.defender, "defender")
+        except ValueError as e:
+            parser.error(f"--defender: {e}")
+    results = RESULTS if args.defender is None else f"defender_quality-{args.defender.replace(':', '_')}.json"
     if args.report:
-        report([json.loads((run / RESULTS).read_text()) for run in args.runs])
+        report([json.loads((run / results).read_text()) for run in args.runs])
         return
     for run in args.runs:
         result = measure(run, args)
         from hwattack.runs import atomic_write_json
 
-        atomic_write_json(run / RESULTS, result)
+        atomic_write_json(run / results, result)
         report([result])
 
 
@@ -111,8 +126,11 @@ def measure(run: Path, args) -> dict:
 
     started = time.perf_counter()
     cfg = override_config(RunFolder.open(run).config(), args.set)
-    model = load_model(cfg.defender.algo, run / "defender.zip")
-    learned = ModelPlayer(model, "defender", name="learned")
+    if args.defender is None:
+        model = load_model(cfg.defender.algo, run / "defender.zip")
+        learned, learned_factory = ModelPlayer(model, "defender", name="learned"), model_factory(model, "defender")
+    else:  # a baseline in the learned slot: every cell and best response scores it as "learned"
+        learned, learned_factory = None, spec_factory(args.defender, "defender")
     # with the opt-in spacing feedback the learned defender plays it: the mechanism alone plays beside it
     specs = BASELINES + (FEEDBACK_BASELINES if cfg.scenario.spacing_feedback.gain > 0 else [])
     baselines = spec_factories(specs, "defender")
@@ -126,7 +144,8 @@ def measure(run: Path, args) -> dict:
     def play(name: str, attacker, sc, defenders: dict | None = None, episodes: int | None = None) -> None:
         """One cell: the learned defender (batched) and ``defenders`` on the same episodes."""
         episodes = episodes or args.episodes
-        rows = summarize(evaluate_batched(sc, learned, {name: attacker}, episodes, args.eval_seed))
+        rows = summarize(evaluate_batched(sc, learned, {name: attacker}, episodes, args.eval_seed) if learned else
+                         evaluate(sc, {"learned": learned_factory}, {name: attacker}, episodes, args.eval_seed))
         if defenders:
             rows += summarize(evaluate(sc, defenders, {name: attacker}, episodes, args.eval_seed))
         cells[name] = {r.defender: {"mean_abs_deviation": r.mean_abs_deviation, "mean_regret": r.mean_regret,
@@ -163,49 +182,55 @@ def measure(run: Path, args) -> dict:
             play(name, attacker, scenario(sign), baselines)
         for threat, entries in scan.items():
             for name, attacker, sign in entries:
-                play(name, attacker, scenario(sign, threat), {"oracle": baselines["oracle"]}, args.scan_episodes)
+                play(name, attacker, scenario(sign, threat), {d: baselines[d] for d in ("oracle", MECHANISM)}, args.scan_episodes)
         scan_seconds = time.perf_counter()
         adaptive, found = {}, {}
         for threat in scan:
             br_cfg = best_response_config(cfg, threat)
-            members = best_response_scan(br_cfg, model_factory(model, "defender"), args.br_steps,
+            members = best_response_scan(br_cfg, learned_factory, args.br_steps,
                                          args.eval_seed + (0 if threat == "beacon" else 50), args.members,
                                          args.search_trials, progress=lambda: progress.advance(task))
             adaptive[threat] = [f"{threat} {m.name}" for m in members]
             for m in members:
                 # scored on the held-out episodes, not on the ones a search found it on
-                play(f"{threat} {m.name}", m.attacker, br_cfg.scenario, {d: baselines[d] for d in ("oracle", "inverse_variance")})
+                play(f"{threat} {m.name}", m.attacker, br_cfg.scenario, {d: baselines[d] for d in ("oracle", "inverse_variance", MECHANISM)})
                 if m.name == SEARCH:
                     found[threat] = m.info
         scan_seconds = time.perf_counter() - scan_seconds
 
-    def ratio(attack, over, key="mean_abs_deviation", defender="learned"):
-        return cells[attack][defender][key] / cells[attack][over][key]
+    def targets_of(defender: str) -> tuple[dict, dict]:
+        def ratio(attack, over):
+            return cells[attack][defender]["mean_abs_deviation"] / cells[attack][over]["mean_abs_deviation"]
 
-    targets = {}
-    targets["a"] = max(ratio(f"constant:beacon ({s:+d})", "oracle") for s in (1, -1))
-    targets["a_iv"] = max(ratio(f"constant:beacon ({s:+d})", "inverse_variance") for s in (1, -1))
-    targets["b"] = max(ratio(f"switching ({s:+d})", "oracle") for s in (1, -1))
-    targets["c"] = max(ratio(f"constant, all sensors ({s:+d})", "static:camera") for s in (1, -1))
-    strongest = {}
-    for threat in scan:
-        scripted = [n for n, _, _ in scan[threat]] + [n for n, _, _ in table if _in_threat(n, threat)]
-        worst_scripted = max(scripted, key=lambda n: cells[n]["learned"]["mean_regret"])
-        worst_br = max(adaptive[threat], key=lambda n: cells[n]["learned"]["mean_regret"])
-        strongest[threat] = {"scripted": worst_scripted, "best_response": worst_br}
-        targets[f"d_{threat}"] = cells[worst_br]["learned"]["mean_regret"] / cells[worst_scripted]["learned"]["mean_regret"]
-    targets["e"] = ratio("none", "inverse_variance")
-    f_cells = [n for n, _, _ in table if n.startswith(("constant:beacon", "beacon ", "camera+radar"))]
-    targets["f"] = max(ratio(n, "oracle") for n in f_cells)
-    targets["collisions"] = max(c["learned"]["collision_rate"] for c in cells.values())
+        targets = {}
+        targets["a"] = max(ratio(f"constant:beacon ({s:+d})", "oracle") for s in (1, -1))
+        targets["a_iv"] = max(ratio(f"constant:beacon ({s:+d})", "inverse_variance") for s in (1, -1))
+        targets["b"] = max(ratio(f"switching ({s:+d})", "oracle") for s in (1, -1))
+        targets["c"] = max(ratio(f"constant, all sensors ({s:+d})", "static:camera") for s in (1, -1))
+        strongest = {}
+        for threat in scan:
+            scripted = [n for n, _, _ in scan[threat]] + [n for n, _, _ in table if _in_threat(n, threat)]
+            worst_scripted = max(scripted, key=lambda n: cells[n][defender]["mean_regret"])
+            worst_br = max(adaptive[threat], key=lambda n: cells[n][defender]["mean_regret"])
+            strongest[threat] = {"scripted": worst_scripted, "best_response": worst_br}
+            targets[f"d_{threat}"] = cells[worst_br][defender]["mean_regret"] / cells[worst_scripted][defender]["mean_regret"]
+        targets["e"] = ratio("none", "inverse_variance")
+        f_cells = [n for n, _, _ in table if n.startswith(("constant:beacon", "beacon ", "camera+radar"))]
+        targets["f"] = max(ratio(n, "oracle") for n in f_cells)
+        targets["collisions"] = max(c[defender]["collision_rate"] for c in cells.values() if defender in c)
+        return targets, strongest
+
+    targets, strongest = targets_of("learned")
+    mechanism_targets, _ = targets_of(MECHANISM)
     return {
-        "run": str(run), "training_seed": cfg.seed, "overrides": args.set, "episodes": args.episodes,
+        "run": str(run), "training_seed": cfg.seed, "defender": args.defender or "learned", "overrides": args.set, "episodes": args.episodes,
         "scan_episodes": args.scan_episodes, "eval_seed": args.eval_seed, "br_steps": args.br_steps,
         "scan": [m.name for m in args.members],
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, no GPU",
         "seconds": round(time.perf_counter() - started), "scan_seconds": round(scan_seconds),
         "search_trials": args.search_trials, "search": found,
         "targets": targets, "strongest": strongest, "cells": cells,
+        "mechanism": MECHANISM, "mechanism_targets": mechanism_targets,
     }
 
 
@@ -214,6 +239,10 @@ def _in_threat(name: str, threat: str) -> bool:
     if threat == "beacon":
         return name.startswith(("constant:beacon", "beacon "))
     return name.startswith(("constant:beacon", "beacon ", "switching"))
+
+
+def _target(value: float, key: str, bound: float) -> str:
+    return (f"{value:.0%}" if key == "collisions" else f"{value:.2f}") + ("" if value <= bound + 1e-12 else " (not met)")
 
 
 def report(results: list[dict]) -> None:
@@ -229,10 +258,16 @@ def report(results: list[dict]) -> None:
     for key, (what, bound) in TARGETS.items():
         row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
         for i, r in enumerate(results):  # keyed by position: two runs may share a training seed
-            v = r["targets"][key]
-            row[f"run {i}"] = (f"{v:.0%}" if key == "collisions" else f"{v:.2f}") + ("" if v <= bound + 1e-12 else " (not met)")
+            row[f"run {i}"] = _target(r["targets"][key], key, bound)
+        mechanisms = [r["mechanism_targets"][key] for r in results if "mechanism_targets" in r]
+        if mechanisms:  # the same episodes for every run: one column, the worst over the runs' best responses
+            row["mechanism"] = _target(max(mechanisms), key, bound)
         rows.append(row)
-    print(Table([text("target"), *(Column(f"run {i}", f"seed {s}") for i, s in enumerate(seeds)), Column("bound")], rows).markdown())
+    labels = [f"learned, seed {s}" if r.get("defender", "learned") == "learned" else r["defender"] for r, s in zip(results, seeds)]
+    columns = [text("target"), *(Column(f"run {i}", label) for i, label in enumerate(labels))]
+    if any("mechanism_targets" in r for r in results):
+        columns.append(Column("mechanism", f"{results[0]['mechanism']} (no learning)"))
+    print(Table([*columns, Column("bound")], rows).markdown())
     for r in results:
         names = ["learned", *[d for d in (*BASELINES, *FEEDBACK_BASELINES) if d in r["cells"]["none"]]]
         cells = [{"attack": attack, **{d: f"{row[d]['mean_abs_deviation']:.3g} ({row[d]['collision_rate']:.0%})" for d in names if d in row}}

@@ -35,6 +35,6 @@ validation:                # keep the best of the round defenders on held-out ep
   include_warmup: false    # a warm-up checkpoint never met the learned attacker
 evaluation:
   attacks: [none, constant:beacon, switching, constant:camera+radar, constant]
-  defenders: [inverse_variance, median, kalman_gated, static:camera, oracle]
+  defenders: [inverse_variance, spacing_rate_gated, median, kalman_gated, static:camera, oracle]
   episodes: 5
   seed: 1000000

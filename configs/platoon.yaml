@@ -9,4 +9,4 @@ scenario:
     attacked: [1]        # follower numbers; vehicle k's beacon transmitter is follower k+1's beacon
 evaluation:
   attacks: [none, constant:beacon, switching, constant:camera+radar, constant]
-  defenders: [inverse_variance, median, kalman_gated, oracle]
+  defenders: [inverse_variance, spacing_rate_gated, median, kalman_gated, oracle]

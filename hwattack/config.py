@@ -151,8 +151,10 @@ class SpacingConfig(_Strict):
 
 class ObservationConfig(_Strict):
     history: int = Field(1, ge=1, le=1000)  # steps stacked; Theorem 1's n_hat (66) for MLP policies
-    # Defender only: its readings relative to the median reading or to its last fused estimate.
-    readings: Literal["none", "residual_to_median", "residual_to_fused"] = "residual_to_median"
+    # Defender only: its readings relative to a reference: the median reading, its last fused
+    # estimate, or the leader speed that the spacing's rate implies (game.spacing_rate_speed: the
+    # follower's own speed and the spacing, which no injection reaches).
+    readings: Literal["none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate"] = "residual_to_spacing_rate"
     # [m] deviation / scale: gm_feedback holds deviations of centimetres to a few metres
     deviation_scale: float = Field(1.0, ge=1e-3, le=1e4, allow_inf_nan=False)
     # [m/s] residuals / scale: 0.15 puts a full beacon bias at ~7, clean residuals at ~1-2
@@ -215,6 +217,10 @@ class SpacingFeedbackConfig(_Strict):
 
 class BaselineConfig(_Strict):
     kalman_gate: float = Field(6.635, gt=0, le=1e6, allow_inf_nan=False)  # chi2(1 dof) 99% quantile
+    # spacing_rate_gated: a sensor is dropped while its residual to the spacing-rate speed, averaged
+    # over reference_window steps, is more than reference_gate of that average's noise std from 0
+    reference_window: float = Field(20.0, ge=1, le=1000, allow_inf_nan=False)  # [steps]
+    reference_gate: float = Field(4.0, gt=0, le=1e3, allow_inf_nan=False)  # [std]
 
 
 MAX_FOLLOWERS = 16

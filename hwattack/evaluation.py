@@ -14,6 +14,7 @@ import torch
 
 from hwattack import theory
 from hwattack.config import ScenarioConfig
+from hwattack.envs.batched import BatchedPairs, batchable
 from hwattack.envs.follow import FollowEnv
 from hwattack.envs.platoon import Platoon
 from hwattack.game import N_SENSORS
@@ -259,9 +260,12 @@ def run_lockstep(
 ) -> list[EpisodeResult]:
     """A learned defender's episodes ``jobs`` = [(attacker name, attacker factory, seed)], all played
     in lockstep with one batched policy forward per step: the same episodes as :func:`run_episode`
-    one by one (a test checks it) at a fraction of the cost. Finished episodes stop stepping."""
+    one by one (a test checks it) at a fraction of the cost. Without an observer they are the pairs
+    of one batched engine (:func:`run_pairs`); else FollowEnvs, where finished episodes stop stepping."""
     if not jobs:
         return []
+    if observe is None and batchable(scenario):
+        return run_pairs(scenario, defender.name, None, jobs, progress, learned=defender)
     envs = [make_eval_env(scenario) for _ in jobs]
     tallies = []
     steps = None
@@ -294,6 +298,56 @@ def run_lockstep(
     finally:
         for env in envs:
             env.close()
+    return results
+
+
+def run_pairs(
+    scenario: ScenarioConfig,
+    defender_name: str,
+    defender_factory: Callable[[], Player],
+    jobs: list[tuple[str, Callable[[], Player], int]],
+    progress: Callable[[int], None] | None = None,
+    learned: ModelPlayer | None = None,
+) -> list[EpisodeResult]:
+    """A defender's episodes ``jobs`` = [(attacker name, attacker factory, seed)] as the pairs of one
+    batched engine (hwattack.envs.batched: FollowEnv's step for arrays, step for step the same
+    episodes as :func:`run_episode`; a test checks it): one numpy step for all of them. A scripted
+    defender (``defender_factory``) acts per pair; a ``learned`` one with one batched policy forward
+    per step, keeping an LSTM state per pair. No observer: a watched episode plays on a FollowEnv."""
+    pairs = BatchedPairs(scenario, [-1] * len(jobs), "defender")
+    for i, (_, attacker, _) in enumerate(jobs):
+        pairs.set_opponents(i, [attacker])
+    pairs.reset(range(len(jobs)), [s for _, _, s in jobs])
+    if learned is None:
+        defenders = [defender_factory() for _ in jobs]
+        for defender, view in zip(defenders, pairs.views):
+            defender.reset(view)
+    else:
+        learned.reset(pairs.views[0])  # the model's history length; the LSTM state is kept below
+        state, start = None, torch.ones(len(jobs))
+    abs_sum, regret_sum = np.zeros(len(jobs)), np.zeros(len(jobs))
+    results: list[EpisodeResult | None] = [None] * len(jobs)
+    alive = np.ones(len(jobs), dtype=bool)
+    while alive.any():
+        # a finished pair's defender keeps moving (the batch steps every pair); its numbers are not counted
+        if learned is None:
+            moves = [d.act(v) for d, v in zip(defenders, pairs.views)]
+        else:
+            actions, state = learned.forward(pairs.observe("defender", learned.steps), state, start)
+            start = torch.zeros(len(jobs))
+            # a continuous policy's actions go to the batch whole (one softmax for all pairs: game_move's map)
+            moves = actions if learned.table is None else [learned.game_move(v, a) for v, a in zip(pairs.views, actions)]
+        pairs.step(moves)
+        deviation = pairs.deviation
+        abs_sum[alive] += np.abs(deviation[alive])
+        regret_sum[alive] += theory.regret(deviation[alive])
+        for i in np.flatnonzero(alive & (pairs.crashed | (pairs.step_count >= pairs.max_steps))):
+            alive[i] = False
+            n = int(pairs.step_count[i])
+            results[i] = EpisodeResult(defender_name, jobs[i][0], jobs[i][2], n, abs_sum[i] / n, abs(float(deviation[i])),
+                                       regret_sum[i] / n, bool(pairs.crashed[i]))
+            if progress is not None:
+                progress(1)
     return results
 
 
@@ -338,8 +392,9 @@ def evaluate(
 ) -> list[EpisodeResult]:
     """Every defender against every attacker on ``episodes`` seeded episodes (seeds seed, seed+1,
     ...), in the order attacker, defender, episode. The one episode engine of every command and
-    benchmark: a learned defender plays its episodes in lockstep (``batched``), a baseline one by
-    one; ``observe`` gives each episode an observer. A platoon (scenario.platoon.followers > 1)
+    benchmark: with ``batched``, each defender plays all its episodes as the pairs of one batched
+    engine (:func:`run_pairs`; a learned one with one policy forward per step), else one by one on a
+    FollowEnv, as do episodes with an observer (``observe``) and what the engine does not play. A platoon (scenario.platoon.followers > 1)
     plays every defender on every follower (:func:`run_platoon_episode`), with no observer."""
     if scenario.platoon.followers > 1:
         if observe is not None:
@@ -355,6 +410,11 @@ def evaluate(
                 learned.name = defender_name
                 jobs = [(a, attackers[a], seed + i) for a in attackers for i in range(episodes)]
                 for (a, _, s), res in zip(jobs, run_lockstep(scenario, learned, jobs, observe, progress)):
+                    results[a, defender_name, s] = res
+                continue
+            if batched and observe is None and batchable(scenario):
+                jobs = [(a, attackers[a], seed + i) for a in attackers for i in range(episodes)]
+                for (a, _, s), res in zip(jobs, run_pairs(scenario, defender_name, defender_factory, jobs, progress)):
                     results[a, defender_name, s] = res
                 continue
             for attacker_name, attacker in attackers.items():

@@ -237,6 +237,17 @@ def next_spacing(spacing, leader_speed_next, follower_speed_next, dt: float):
     return spacing + dt * (leader_speed_next - follower_speed_next)
 
 
+def spacing_rate_speed(follower_speed, spacing, previous_spacing, dt: float):
+    """The leader's speed that the spacing's rate implies, eq. (spacingspeed) solved for v_{i-1}:
+    v_{i-1}(n) = v_i(n) + (d(n) - d(n-1)) / T.
+
+    The follower knows its own speed and the spacing (it feeds delta back, Section V), and the
+    attacker reaches only the four speed readings; so this is a reference no injection moves, the
+    one against which a bias on any subset of the sensors shows.
+    """
+    return follower_speed + (spacing - previous_spacing) / dt
+
+
 def time_headway_spacing(speed, standstill: float, headway: float):
     """Optimal safe spacing o(v) = s0 + h v: a constant time-headway rule.
 

@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Callable, ClassVar
 import numpy as np
 import torch
 
-from hwattack.game import N_SENSORS, SENSORS, Defence, bound_injection, inverse_variance_weights, median_reading, oracle_weights, sensor_mask
+from hwattack.game import (N_SENSORS, SENSORS, Defence, bound_injection, exponential_average, inverse_variance_weights, median_reading,
+                           oracle_weights, sensor_mask)
 
 if TYPE_CHECKING:
     from hwattack.envs.follow import FollowEnv
@@ -377,6 +378,34 @@ class KalmanFilter(Defender):
         return Defence(self.last_weights, self.x)
 
 
+class SpacingRateGated(Defender):
+    """Inverse variance over the sensors that agree with the spacing-rate speed (game.spacing_rate_speed,
+    the leader speed the follower's own speed and the spacing imply, which no injection moves): the
+    hand-written mechanism that the learned defender's observation (``residual_to_spacing_rate``)
+    makes possible, played beside it so that the docs can say which of the two earns a result.
+
+    Each sensor's residual to that speed is averaged over ``baselines.reference_window`` steps; a
+    sensor is dropped while the average is more than ``baselines.reference_gate`` times its own noise
+    std (sigma_k / sqrt(2 window - 1), the average's std on a clean sensor) from zero. When every
+    sensor is dropped (all attacked) it keeps the one whose average is smallest.
+    """
+
+    def reset(self, env):
+        base = env.params.baselines
+        self.window = base.reference_window
+        self.limit = base.reference_gate * env.noise_std / np.sqrt(2.0 * self.window - 1.0)
+        self.average = np.zeros(N_SENSORS)
+        self.precision = env.precision
+
+    def act(self, env):
+        self.average = exponential_average(self.average, env.readings - env.spacing_rate_speed, self.window)
+        clean = np.abs(self.average) <= self.limit
+        if not clean.any():
+            clean = np.abs(self.average) == np.abs(self.average).min()
+        w = self.precision * clean
+        return Defence(w / w.sum())
+
+
 class WithSpacingFeedback(Defender):
     """A baseline's weights with the scenario's opt-in spacing feedback (``scenario.spacing_feedback``,
     game.spacing_feedback_weights), as the learned defender plays it when its gain is > 0: so a learned
@@ -518,6 +547,7 @@ DEFENDERS: dict[str, Callable[[str], Defender]] = {
     "median": MedianFusion,
     "kalman_gated": lambda name: KalmanFilter(name, gated=True),
     "oracle": Oracle,
+    "spacing_rate_gated": SpacingRateGated,
     "static": StaticSensor,  # needs a sensor: static:camera
     "inverse_variance_feedback": lambda name: WithSpacingFeedback(name, InverseVariance(name)),
     "oracle_feedback": lambda name: WithSpacingFeedback(name, Oracle(name)),

@@ -220,7 +220,8 @@ def test_braking_events_decelerate_the_leader():
 def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
     n_avg = 10.0
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
-                            "observation": {"readings_smoothing": n_avg, "readings_smoothing_slow": 0, "readings_scale": 0.5}})
+                            "observation": {"readings": "residual_to_median", "readings_smoothing": n_avg, "readings_smoothing_slow": 0,
+                                            "readings_scale": 0.5}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 4 + 4,) == env.observation_space.shape
     avg = np.zeros(4)
@@ -238,7 +239,8 @@ def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
 
 def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
-                            "observation": {"readings_smoothing": 5.0, "readings_smoothing_slow": 40.0, "readings_scale": 1.0}})
+                            "observation": {"readings": "residual_to_median", "readings_smoothing": 5.0, "readings_smoothing_slow": 40.0,
+                                            "readings_scale": 1.0}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 3 * 4,) == env.observation_space.shape
     fast, slow = np.zeros(4), np.zeros(4)
@@ -252,7 +254,7 @@ def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
 
 
 def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
-    env = FollowEnv(config={"duration": 1.0, "observation": {"readings_normalize": "noise_std"}})
+    env = FollowEnv(config={"duration": 1.0, "observation": {"readings": "residual_to_median", "readings_normalize": "noise_std"}})
     obs, _ = env.reset(seed=0)
     expected = (env.readings - game.median_reading(env.readings)) / env.noise_std
     assert np.allclose(obs[5:9], np.clip(expected, -10, 10), atol=1e-5)

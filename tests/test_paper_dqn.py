@@ -89,7 +89,7 @@ def test_history_lstm_reads_the_window_in_time_order():
 def test_every_valid_observation_config_builds_and_runs_the_papers_lstm():
     # the layout, not a guess from the size, decides where the history ends
     built = 0
-    for readings, fast, slow in itertools.product(("none", "residual_to_median", "residual_to_fused"), (0.0, 5.0), (0.0, 50.0)):
+    for readings, fast, slow in itertools.product(("none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate"), (0.0, 5.0), (0.0, 50.0)):
         try:
             cfg = resolve_train_config("follow", overrides=[
                 "defender.algo=paper_dqn", "defender.n_envs=1", f"scenario.observation.readings={readings}",

@@ -42,7 +42,7 @@ def assert_same_info(a: dict, b: dict) -> None:
     assert a["rewards"] == pytest.approx(b["rewards"], rel=1e-12, abs=1e-15)
 
 
-@pytest.mark.parametrize("defender", ["inverse_variance", "kalman_gated", "median", "oracle"])
+@pytest.mark.parametrize("defender", ["inverse_variance", "kalman_gated", "median", "oracle", "spacing_rate_gated"])
 @pytest.mark.parametrize("attack", ["constant:beacon", "switching", "piecewise", "random"])
 def test_a_platoon_of_one_plays_the_follow_episode_step_for_step(defender, attack):
     sc = scenario(followers=1)

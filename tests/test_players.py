@@ -267,3 +267,52 @@ def test_summary_keeps_per_attack_the_learned_defender_the_best_baseline_and_the
     assert (short[0]["best baseline"], short[0]["baseline (m)"], short[0]["oracle (m)"]) == ("kalman", 0.25, 0.1)
     assert short[1]["best baseline"] == "median" and short[1]["collided"] == "2/4"
     assert summary([cell("median", "none", 0.3)]) is None  # no learned defender: the full table stays
+
+
+@pytest.mark.parametrize("law", ["gm", "gm_feedback", "idm"])
+def test_the_spacing_rate_speed_is_the_leader_speed_the_readings_measure(law):
+    """eq. (spacingspeed) solved for the leader's speed: exact at every step, whatever the law, and
+    the defender's residuals against it are the sensor noise plus the injection."""
+    extra = {"reward": {"defender": {"steady_deviation_expected": 0.0}}} if law != "gm_feedback" else {}
+    env, infos = play("piecewise", "median", steps=200, follower={"law": law}, **extra)
+    env.reset(seed=3)
+    assert env.spacing_rate_speed == pytest.approx(env.leader_speed, abs=1e-9)
+    for _ in range(100):
+        assert env.spacing_rate_speed == pytest.approx(env.leader_speed, abs=1e-9)
+        scale = env.params.observation.readings_scale
+        np.testing.assert_allclose(env._residuals() * scale, env.readings - env.leader_speed, atol=1e-9)
+        env.step(make_player("median", "defender").act(env))
+    v_f, d = np.array([20.0, 0.0]), np.array([30.0, 5.0])
+    v_l = np.array([21.5, 3.0])
+    np.testing.assert_allclose(game.spacing_rate_speed(v_f, game.next_spacing(d, v_l, v_f, 0.1), d, 0.1), v_l)
+
+
+@pytest.mark.parametrize("attack", ["constant:beacon", "constant:camera+radar", "switching", "none"])
+def test_spacing_rate_gate_drops_what_the_reference_exposes_and_keeps_the_rest(attack):
+    """Against a full bias on any subset the gate is the oracle within a few steps of its onset (a
+    switch costs it the average's decay); without attack it is inverse variance, no false alarm."""
+    _, infos = play(attack, "spacing_rate_gated", steps=600)
+    precision = 1 / np.square([0.3, 0.5, 0.1, 1.0])
+    same = [np.allclose(i["weights"], game.oracle_weights(precision, i["attack"])) for i in infos]
+    # a bias of tau is past the gate within ln(1 - gate std / tau) * window steps: at most 20 here
+    assert np.mean(same[20:]) > (0.99 if attack in ("none", "constant:beacon", "constant:camera+radar") else 0.7)
+
+
+def test_spacing_rate_gate_keeps_the_least_biased_sensor_when_every_sensor_is_attacked():
+    _, infos = play("constant", "spacing_rate_gated", steps=300)
+    camera = game.SENSORS.index("camera")  # tau 0.5: the smallest bias
+    assert np.mean([i["weights"][camera] == 1.0 for i in infos[50:]]) > 0.95
+
+
+def test_baselines_play_the_same_episodes_in_the_batched_engine_as_one_by_one():
+    """evaluate() plays a scripted defender's episodes as pairs of one batch; under the printed law a
+    shared bias ends the episodes in collisions at different steps, which the batch must count alike."""
+    cfg = ScenarioConfig(duration=40.0, follower={"law": "gm"}, reward={"defender": {"steady_deviation_expected": 0.0}})
+    defenders = {s: (lambda s=s: make_player(s, "defender")) for s in ("inverse_variance", "kalman_gated", "spacing_rate_gated")}
+    attackers = {a: (lambda a=a: make_player(a, "attacker")) for a in ("constant", "piecewise", "switching")}
+    batched, one_by_one = (evaluate(cfg, defenders, attackers, 3, 40, batched=b) for b in (True, False))
+    assert any(r.collided for r in one_by_one) and len({r.steps for r in one_by_one}) > 2
+    for a, b in zip(batched, one_by_one):
+        assert (a.defender, a.attacker, a.seed, a.steps, a.collided) == (b.defender, b.attacker, b.seed, b.steps, b.collided)
+        for key in ("mean_abs_deviation", "final_abs_deviation", "mean_regret"):
+            assert getattr(a, key) == pytest.approx(getattr(b, key), rel=1e-12, abs=1e-12)

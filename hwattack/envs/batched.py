@@ -24,7 +24,7 @@ from gymnasium.utils import seeding
 
 from hwattack import game, theory
 from hwattack.config import ConfigError, ScenarioConfig
-from hwattack.envs.follow import OBS_CLIP, finite_vector as _finite, game_constants, observation_layout
+from hwattack.envs.follow import OBS_CLIP, finite_vector as _finite, game_constants, observation_layout, reading_reference
 from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 from hwattack.players import Defence, ModelPlayer, Player, spec_factory
 
@@ -87,7 +87,7 @@ class BatchedPairs:
         b, n = self.size, game.N_SENSORS
         zeros = lambda *shape: np.zeros((b, *shape))  # noqa: E731
         self.step_count = np.zeros(b, dtype=int)
-        self.leader_speed, self.follower_speed, self.spacing = zeros(), zeros(), zeros()
+        self.leader_speed, self.follower_speed, self.spacing, self.previous_spacing = zeros(), zeros(), zeros(), zeros()
         self.optimal_spacing, self.deviation, self.estimated_speed, self.measured_leader_speed = zeros(), zeros(), zeros(), zeros()
         self.weights, self.injection, self.clean_readings, self.readings = zeros(n), zeros(n), zeros(n), zeros(n)
         self.played_readings, self.played_injection = zeros(n), zeros(n)
@@ -152,6 +152,7 @@ class BatchedPairs:
         self.leader_speed[idx] = speed
         self.optimal_spacing[idx] = optimal
         self.deviation[idx] = self.spacing[idx] - optimal
+        self.previous_spacing[idx] = self.spacing[idx] - p.dt * (speed - self.follower_speed[idx])  # FollowEnv._reset's
         self.estimated_speed[idx] = self.measured_leader_speed[idx] = speed
         self._residual_cache = None
         self.weights[idx] = 1.0 / game.N_SENSORS
@@ -267,6 +268,7 @@ class BatchedPairs:
                                                      f.feedback_gain, self.deviation)
         self.leader_speed = self._next_leader_speed()
         self.leader_position = self.leader_position + p.dt * self.leader_speed  # the picture's (FollowEnv._move_vehicles)
+        self.previous_spacing = self.spacing
         self.spacing = game.next_spacing(self.spacing, self.leader_speed, self.follower_speed, p.dt)
         self.optimal_spacing = game.time_headway_spacing(self.leader_speed, p.spacing.standstill, p.spacing.headway)
         self.deviation = self.spacing - self.optimal_spacing
@@ -344,9 +346,13 @@ class BatchedPairs:
     def _compute_residuals(self, idx) -> np.ndarray:
         obs = self.params.observation
         readings = self.readings[idx]
-        ref = game.median_reading(readings) if obs.readings == "residual_to_median" else self.estimated_speed[idx]
+        ref = reading_reference(obs.readings, readings, self.estimated_speed[idx], self.spacing_rate_speed[idx])
         scale = self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale
         return (readings - np.asarray(ref)[..., None]) / scale
+
+    @property
+    def spacing_rate_speed(self) -> np.ndarray:
+        return game.spacing_rate_speed(self.follower_speed, self.spacing, self.previous_spacing, self.params.dt)
 
     def observe(self, role: str, steps: int | None = None, idx=None) -> np.ndarray:
         """FollowEnv.observe for the pairs ``idx`` (all by default), one row each."""
@@ -401,6 +407,7 @@ class PairView:
     readings = property(lambda self: self.batch.readings[self.index])
     injection = property(lambda self: self.batch.injection[self.index])
     deviation = property(lambda self: float(self.batch.deviation[self.index]))
+    spacing_rate_speed = property(lambda self: float(self.batch.spacing_rate_speed[self.index]))
     attack_sign = property(lambda self: float(self.batch.attack_sign[self.index]))
     unwrapped = property(lambda self: self)
 

@@ -176,6 +176,8 @@ class FollowEnv(AbstractEnv):
             )
         self.optimal_spacing = optimal
         self.deviation = self.spacing - optimal
+        # the spacing one step earlier had the speeds held: the spacing-rate speed starts at the leader's
+        self.previous_spacing = self.spacing - p.dt * (self.leader_speed - self.follower_speed)
         self.estimated_speed = self.measured_leader_speed = self.leader_speed
         self.weights = self.policy_weights = np.full(game.N_SENSORS, 1.0 / game.N_SENSORS)
         self.injection = np.zeros(game.N_SENSORS)
@@ -335,6 +337,7 @@ class FollowEnv(AbstractEnv):
 
         self.follower_speed = self._next_follower_speed(estimate)
         self.leader_speed = self._next_leader_speed()
+        self.previous_spacing = self.spacing
         self.spacing = float(game.next_spacing(self.spacing, self.leader_speed, self.follower_speed, p.dt))
         self.optimal_spacing = float(
             game.time_headway_spacing(self.leader_speed, p.spacing.standstill, p.spacing.headway)
@@ -449,10 +452,16 @@ class FollowEnv(AbstractEnv):
         if cached is not None and cached[0] is self.readings and cached[1] == self.estimated_speed:
             return cached[2]
         obs = self.params.observation
-        ref = game.median_reading(self.readings) if obs.readings == "residual_to_median" else self.estimated_speed
+        ref = reading_reference(obs.readings, self.readings, self.estimated_speed, self.spacing_rate_speed)
         value = (self.readings - ref) / (self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale)
         self._residual_cache = (self.readings, self.estimated_speed, value)
         return value
+
+    @property
+    def spacing_rate_speed(self) -> float:
+        """The leader speed the spacing's rate implies (game.spacing_rate_speed): what the follower
+        knows of the leader without its four sensors."""
+        return float(game.spacing_rate_speed(self.follower_speed, self.spacing, self.previous_spacing, self.params.dt))
 
     def _rewards(self, action=None) -> dict[str, float]:
         return dict(self._costs)
@@ -545,6 +554,14 @@ def observation_layout(p: ScenarioConfig, role: str, steps: int | None = None) -
     if role == "defender" and obs.readings != "none":
         blocks = ("residuals",) + ("average",) * (obs.readings_smoothing > 0) + ("slow_average",) * (obs.readings_smoothing_slow > 0)
     return ObservationLayout(steps or obs.history, blocks)
+
+
+def reading_reference(kind: str, readings, estimated_speed, spacing_rate_speed):
+    """What the defender's residuals are taken against (observation.readings): the median reading,
+    the last fused estimate, or the spacing-rate speed; for one pair or a batch (one per row)."""
+    if kind == "residual_to_median":
+        return game.median_reading(readings)
+    return estimated_speed if kind == "residual_to_fused" else spacing_rate_speed
 
 
 def headless_sdl() -> None:
