@@ -259,13 +259,13 @@ def report(results: list[dict]) -> None:
         row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
         for i, r in enumerate(results):  # keyed by position: two runs may share a training seed
             row[f"run {i}"] = _target(r["targets"][key], key, bound)
-        mechanisms = [r["mechanism_targets"][key] for r in results if "mechanism_targets" in r]
+        mechanisms = [r["mechanism_targets"][key] for r in results if "mechanism_targets" in r and r.get("defender") != r["mechanism"]]
         if mechanisms:  # the same episodes for every run: one column, the worst over the runs' best responses
             row["mechanism"] = _target(max(mechanisms), key, bound)
         rows.append(row)
     labels = [f"learned, seed {s}" if r.get("defender", "learned") == "learned" else r["defender"] for r, s in zip(results, seeds)]
     columns = [text("target"), *(Column(f"run {i}", label) for i, label in enumerate(labels))]
-    if any("mechanism_targets" in r for r in results):
+    if any("mechanism_targets" in r and r.get("defender") != r["mechanism"] for r in results):
         columns.append(Column("mechanism", f"{results[0]['mechanism']} (no learning)"))
     print(Table([*columns, Column("bound")], rows).markdown())
     for r in results:
