@@ -314,6 +314,8 @@ def run_pairs(
     episodes as :func:`run_episode`; a test checks it): one numpy step for all of them. A scripted
     defender (``defender_factory``) acts per pair; a ``learned`` one with one batched policy forward
     per step, keeping an LSTM state per pair. No observer: a watched episode plays on a FollowEnv."""
+    if not jobs:
+        return []
     pairs = BatchedPairs(scenario, [-1] * len(jobs), "defender")
     for i, (_, attacker, _) in enumerate(jobs):
         pairs.set_opponents(i, [attacker])

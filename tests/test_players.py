@@ -310,6 +310,7 @@ def test_baselines_play_the_same_episodes_in_the_batched_engine_as_one_by_one():
     cfg = ScenarioConfig(duration=40.0, follower={"law": "gm"}, reward={"defender": {"steady_deviation_expected": 0.0}})
     defenders = {s: (lambda s=s: make_player(s, "defender")) for s in ("inverse_variance", "kalman_gated", "spacing_rate_gated")}
     attackers = {a: (lambda a=a: make_player(a, "attacker")) for a in ("constant", "piecewise", "switching")}
+    assert evaluate(cfg, defenders, {}, 3, 40) == []  # no attack to play: no episode, as one by one
     batched, one_by_one = (evaluate(cfg, defenders, attackers, 3, 40, batched=b) for b in (True, False))
     assert any(r.collided for r in one_by_one) and len({r.steps for r in one_by_one}) > 2
     for a, b in zip(batched, one_by_one):
