@@ -396,8 +396,9 @@ def evaluate(
     ...), in the order attacker, defender, episode. The one episode engine of every command and
     benchmark: with ``batched``, each defender plays all its episodes as the pairs of one batched
     engine (:func:`run_pairs`; a learned one with one policy forward per step), else one by one on a
-    FollowEnv, as do episodes with an observer (``observe``) and what the engine does not play. A platoon (scenario.platoon.followers > 1)
-    plays every defender on every follower (:func:`run_platoon_episode`), with no observer."""
+    FollowEnv, as do episodes with an observer (``observe``) and what the engine does not play. A
+    platoon (scenario.platoon.followers > 1) plays every defender on every follower
+    (:func:`run_platoon_episode`), with no observer."""
     if scenario.platoon.followers > 1:
         if observe is not None:
             raise ValueError("evaluate: episode observers (recordings, traces) watch one pair, not a platoon")
