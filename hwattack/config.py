@@ -157,11 +157,16 @@ class ObservationConfig(_Strict):
     readings: Literal["none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate"] = "residual_to_spacing_rate"
     # [m] deviation / scale: gm_feedback holds deviations of centimetres to a few metres
     deviation_scale: float = Field(1.0, ge=1e-3, le=1e4, allow_inf_nan=False)
-    # [m/s] residuals / scale: 0.15 puts a full beacon bias at ~7, clean residuals at ~1-2
+    # [m/s] residuals / scale with readings_normalize: scale; 0.15 puts a full beacon bias at ~7
     readings_scale: float = Field(0.15, ge=1e-3, le=1e3, allow_inf_nan=False)
     # scale: every residual / readings_scale. noise_std: sensor k's residual / its own noise std
     # (a z-score, so that a noisy sensor's residuals do not sit at the clip); readings_scale unused.
-    readings_normalize: Literal["scale", "noise_std"] = "scale"
+    # standard_error: noise_std, and each average also / its own noise factor (1 / sqrt(2 W - 1),
+    # game.exponential_average): every block of a clean sensor is ~N(0, 1), so a bias of any size on
+    # any sensor reads as how many standard errors it is, the statistic spacing_rate_gated thresholds.
+    # The default: with scale the learned defender trusted a beacon biased by one noise std (0.98
+    # of the weight; docs/benchmarks.md, "Defender quality").
+    readings_normalize: Literal["scale", "noise_std", "standard_error"] = "standard_error"
     # Defender only: also its residuals averaged over this many steps (exponential average), the
     # statistic that exposes a bias smaller than one reading's noise; short, so that it follows a
     # switch within a few steps. 0: off.

@@ -94,6 +94,12 @@ def exponential_average(previous, value, steps: float):
     return previous + (value - previous) / steps  # floats stay Python floats: this runs every step
 
 
+def exponential_average_std(steps: float) -> float:
+    """The stationary std of exponential_average over unit white noise: 1 / sqrt(2 steps - 1)
+    (the average's variance a^2 / (1 - (1 - a)^2) with a = 1 / steps)."""
+    return 1.0 / np.sqrt(2.0 * steps - 1.0)
+
+
 def softmax_weights(action: np.ndarray, temperature: float, prior_logits: np.ndarray | float = 0.0) -> np.ndarray:
     """Map an unconstrained action in [-1, 1]^4 onto the simplex: w = softmax(prior + temperature * a).
 

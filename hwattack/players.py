@@ -177,7 +177,7 @@ class PiecewiseAttack(Attacker):
     MIN_DWELL = 2.0  # [s] about the gm_feedback loop's settling time, so that most pieces settle
     P_QUIET = 0.15
     P_COORDINATED = 0.75
-    P_FULL = 0.5
+    P_FULL = 0.25  # 0.5 left a bias of one noise std on the beacon rare in training; the defender trusted it
     LOW = 0.03
 
     @classmethod

@@ -62,7 +62,7 @@ def test_algo_flag_pulls_that_algorithms_hyperparameters():
         ("schedule.rounds=-1", r"schedule.rounds: Input should be greater than or equal to 0 \(got -1\)"),
         ("scenario.leader.mean_speed=.nan", r"scenario.leader.mean_speed"),
         ("schedule.attacker_surface=[lidar]", r"schedule.attacker_surface: .*unknown sensor\(s\) \['lidar'\]; valid sensors"),
-        ("scenario.observation.readings_normalize=max", r"readings_normalize: Input should be 'scale' or 'noise_std'"),
+        ("scenario.observation.readings_normalize=max", r"readings_normalize: Input should be 'scale', 'noise_std' or 'standard_error'"),
         ("scenario.defender_prior=kalman", r"defender_prior: Input should be 'none' or 'inverse_variance'"),
         ("scenario.observation.readings_smoothing=-1", r"readings_smoothing: Input should be greater than or equal to 0"),
     ],

@@ -221,7 +221,7 @@ def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
     n_avg = 10.0
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
                             "observation": {"readings": "residual_to_median", "readings_smoothing": n_avg, "readings_smoothing_slow": 0,
-                                            "readings_scale": 0.5}})
+                                            "readings_scale": 0.5, "readings_normalize": "scale"}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 4 + 4,) == env.observation_space.shape
     avg = np.zeros(4)
@@ -240,7 +240,7 @@ def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
 def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
                             "observation": {"readings": "residual_to_median", "readings_smoothing": 5.0, "readings_smoothing_slow": 40.0,
-                                            "readings_scale": 1.0}})
+                                            "readings_scale": 1.0, "readings_normalize": "scale"}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 3 * 4,) == env.observation_space.shape
     fast, slow = np.zeros(4), np.zeros(4)
@@ -258,6 +258,33 @@ def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
     obs, _ = env.reset(seed=0)
     expected = (env.readings - game.median_reading(env.readings)) / env.noise_std
     assert np.allclose(obs[5:9], np.clip(expected, -10, 10), atol=1e-5)
+
+def test_exponential_average_std_is_the_averages_noise():
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal((200, 20_000))
+    average = np.zeros(20_000)
+    for row in noise:
+        average = game.exponential_average(average, row, 20.0)
+    assert np.std(average) == pytest.approx(game.exponential_average_std(20.0), rel=0.03)
+    assert game.exponential_average_std(1.0) == 1.0
+
+
+def test_standard_error_normalisation_puts_every_clean_block_at_unit_std():
+    """With readings_normalize: standard_error each block of a clean sensor is ~N(0, 1) (the
+    spacing-rate reference is exact), and a bias of 1 noise std on the beacon reads, in the slow
+    block, as sqrt(2 W - 1) standard errors."""
+    config = {"duration": 400.0, "observation": {"readings_normalize": "standard_error", "readings_smoothing": 5.0,
+                                                 "readings_smoothing_slow": 50.0}}
+    env = FollowEnv(config={**config, "opponent": "none"})
+    env.reset(seed=0)
+    rows = np.array([env.step(np.zeros(4))[0][5:] for _ in range(4000)])[200:]  # the averages settled
+    assert np.allclose(rows.std(axis=0), 1.0, atol=0.2)
+    assert np.allclose(rows.mean(axis=0), 0.0, atol=0.4)
+    beacon_std = env.noise_std[game.SENSORS.index("beacon")]
+    env = FollowEnv(config={**config, "opponent": "constant:beacon", "attack": {"sign": 1, "tau": {"beacon": beacon_std}}})
+    env.reset(seed=0)
+    slow_beacon = np.array([env.step(np.zeros(4))[0][5 + 8 + 2] for _ in range(1000)])[300:]
+    assert np.mean(slow_beacon) == pytest.approx(np.sqrt(2 * 50.0 - 1), rel=0.1)
 
 
 def test_inverse_variance_prior_makes_the_zero_action_the_static_baseline():

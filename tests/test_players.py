@@ -279,8 +279,7 @@ def test_the_spacing_rate_speed_is_the_leader_speed_the_readings_measure(law):
     assert env.spacing_rate_speed == pytest.approx(env.leader_speed, abs=1e-9)
     for _ in range(100):
         assert env.spacing_rate_speed == pytest.approx(env.leader_speed, abs=1e-9)
-        scale = env.params.observation.readings_scale
-        np.testing.assert_allclose(env._residuals() * scale, env.readings - env.leader_speed, atol=1e-9)
+        np.testing.assert_allclose(env._residuals() * env.noise_std, env.readings - env.leader_speed, atol=1e-9)  # standard errors
         env.step(make_player("median", "defender").act(env))
     v_f, d = np.array([20.0, 0.0]), np.array([30.0, 5.0])
     v_l = np.array([21.5, 3.0])

@@ -24,7 +24,8 @@ from gymnasium.utils import seeding
 
 from hwattack import game, theory
 from hwattack.config import ConfigError, ScenarioConfig
-from hwattack.envs.follow import OBS_CLIP, finite_vector as _finite, game_constants, observation_layout, reading_reference
+from hwattack.envs.follow import (OBS_CLIP, averages_observed, finite_vector as _finite, game_constants, observation_layout,
+                                  reading_reference, residual_scale)
 from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 from hwattack.players import Defence, ModelPlayer, Player, spec_factory
 
@@ -347,8 +348,7 @@ class BatchedPairs:
         obs = self.params.observation
         readings = self.readings[idx]
         ref = reading_reference(obs.readings, readings, self.estimated_speed[idx], self.spacing_rate_speed[idx])
-        scale = self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale
-        return (readings - np.asarray(ref)[..., None]) / scale
+        return (readings - np.asarray(ref)[..., None]) / residual_scale(obs, self.noise_std)
 
     @property
     def spacing_rate_speed(self) -> np.ndarray:
@@ -362,10 +362,7 @@ class BatchedPairs:
         parts = [history.reshape(len(history), -1)]
         if role == "defender" and self.params.observation.readings != "none":
             parts.append(self._residuals(idx))
-            if self.params.observation.readings_smoothing > 0:
-                parts.append(self.residual_average[idx])
-            if self.params.observation.readings_smoothing_slow > 0:
-                parts.append(self.residual_average_slow[idx])
+            parts += averages_observed(self.params.observation, self.residual_average[idx], self.residual_average_slow[idx])
         return game.clip(np.concatenate(parts, axis=1), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:

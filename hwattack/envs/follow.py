@@ -436,10 +436,7 @@ class FollowEnv(AbstractEnv):
         parts = [self._history[role][-steps:].ravel()]
         if role == "defender" and self.params.observation.readings != "none":
             parts.append(self._residuals())
-            if self.params.observation.readings_smoothing > 0:
-                parts.append(self.residual_average)
-            if self.params.observation.readings_smoothing_slow > 0:
-                parts.append(self.residual_average_slow)
+            parts += averages_observed(self.params.observation, self.residual_average, self.residual_average_slow)
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
@@ -453,7 +450,7 @@ class FollowEnv(AbstractEnv):
             return cached[2]
         obs = self.params.observation
         ref = reading_reference(obs.readings, self.readings, self.estimated_speed, self.spacing_rate_speed)
-        value = (self.readings - ref) / (self.noise_std if obs.readings_normalize == "noise_std" else obs.readings_scale)
+        value = (self.readings - ref) / residual_scale(obs, self.noise_std)
         self._residual_cache = (self.readings, self.estimated_speed, value)
         return value
 
@@ -554,6 +551,20 @@ def observation_layout(p: ScenarioConfig, role: str, steps: int | None = None) -
     if role == "defender" and obs.readings != "none":
         blocks = ("residuals",) + ("average",) * (obs.readings_smoothing > 0) + ("slow_average",) * (obs.readings_smoothing_slow > 0)
     return ObservationLayout(steps or obs.history, blocks)
+
+
+def residual_scale(obs, noise_std):
+    """What the defender's residuals are divided by (observation.readings_normalize)."""
+    return obs.readings_scale if obs.readings_normalize == "scale" else noise_std
+
+
+def averages_observed(obs, fast, slow) -> list:
+    """The averaged readings blocks the defender sees, in standard errors with ``standard_error``."""
+    parts = []
+    for steps, average in ((obs.readings_smoothing, fast), (obs.readings_smoothing_slow, slow)):
+        if steps > 0:
+            parts.append(average / game.exponential_average_std(steps) if obs.readings_normalize == "standard_error" else average)
+    return parts
 
 
 def reading_reference(kind: str, readings, estimated_speed, spacing_rate_speed):
