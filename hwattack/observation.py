@@ -4,7 +4,8 @@ every policy that looks inside one (the paper's HistoryLSTM, an embedded model) 
     [ steps x (own last action (4), last deviation) | defender only: 4 per readings block ]
 
 The readings blocks, in order, are the current residuals and, when their smoothing is on, the
-fast and the slow exponential averages of them.
+fast and the slow exponential averages of them, each in the units observation.readings_normalize
+gives (by default standard errors: ~N(0, 1) for a clean sensor in every block).
 """
 
 from __future__ import annotations
