@@ -92,7 +92,8 @@ def main() -> None:
             return sum(v for (f, n), v in cumulative.items() if n == func and f in files)
 
         rows = [
-            ("env step, embedded opponents included", seconds(("follow.py",), "step")
+            # FollowEnv.step (--no-batched-pairs) or BatchedPairs.step, which plays the opponents itself
+            ("env step, embedded opponents included", seconds(("follow.py", "batched.py"), "step")
              + seconds(("vec_env.py",), "play_opponents_batched")),
             ("  of which players acting (learned ones dominate)", seconds(("players.py",), "act")
              + seconds(("players.py",), "act_batched")),
