@@ -162,7 +162,7 @@ class ObservationConfig(_Strict):
     # scale: every residual / readings_scale. noise_std: sensor k's residual / its own noise std
     # (a z-score, so that a noisy sensor's residuals do not sit at the clip); readings_scale unused.
     # standard_error: noise_std, and each average also / its own noise factor (1 / sqrt(2 W - 1),
-    # game.exponential_average): every block of a clean sensor is ~N(0, 1), so a bias of any size on
+    # game.exponential_average_std): every block of a clean sensor is ~N(0, 1), so a bias of any size on
     # any sensor reads as how many standard errors it is, the statistic spacing_rate_gated thresholds.
     # The default: with scale the learned defender trusted a beacon biased by one noise std (0.98
     # of the weight; docs/benchmarks.md, "Defender quality").

@@ -259,6 +259,7 @@ def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
     expected = (env.readings - game.median_reading(env.readings)) / env.noise_std
     assert np.allclose(obs[5:9], np.clip(expected, -10, 10), atol=1e-5)
 
+
 def test_exponential_average_std_is_the_averages_noise():
     rng = np.random.default_rng(0)
     noise = rng.standard_normal((200, 20_000))
