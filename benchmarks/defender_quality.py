@@ -3,6 +3,7 @@ held-out episodes, with the targets of the project's defender-quality issue.
 
     python benchmarks/defender_quality.py RUN_DIR [RUN_DIR ...]     # run folders of `hwattack train`
     python benchmarks/defender_quality.py --report RUN_DIR [...]     # the saved results, side by side
+    python benchmarks/defender_quality.py RUN_DIR --no-scan          # (a)-(c), (e), (f) only: minutes, not an hour
 
 Every cell plays --episodes (default 20) seeded episodes from seed 2,000,000 (used neither in
 training nor in a run's own evaluation); every defender of a cell plays the same episodes. A full
@@ -78,6 +79,8 @@ def main() -> None:
                              "RUN/defender_quality-SPEC.json")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the run's config (repeatable)")
+    parser.add_argument("--no-scan", action="store_true",
+                        help="the main cells only, no (d) scan; results go to RUN/defender_quality-no-scan.json")
     args = parser.parse_args()
     if args.search_trials < 0:
         parser.error("--search-trials must be >= 0")
@@ -100,6 +103,8 @@ def main() -> None:
         except ValueError as e:
             parser.error(f"--defender: {e}")
     results = RESULTS if args.defender is None else f"defender_quality-{args.defender.replace(':', '_')}.json"
+    if args.no_scan:
+        results = results.replace(".json", "-no-scan.json")
     if args.report:
         report([json.loads((run / results).read_text()) for run in args.runs])
         return
@@ -166,8 +171,10 @@ def measure(run: Path, args) -> dict:
                   (f"beacon {0.5 * sign:+g} tau", bias(0.5 * sign, "beacon"), sign),
                   (f"beacon {0.1 * sign:+g} tau", bias(0.1 * sign, "beacon"), sign),
                   (f"camera+radar {sign:+d} tau", bias(sign, "camera", "radar"), sign)]
-    scan = {"beacon": [], "switching": []}
+    scan = {} if args.no_scan else {"beacon": [], "switching": []}
     for threat, sensors in (("beacon", ["beacon"]), ("switching", list(cfg.scenario.attack.surface))):
+        if threat not in scan:
+            continue
         for sign in (1, -1):
             scan[threat] += [(f"{threat} scan: {s} {f * sign:+g} tau", bias(f * sign, s), sign)
                              for s in sensors for f in SCAN_FRACTIONS if not (f == 1.0 and s == "beacon")]
@@ -177,7 +184,7 @@ def measure(run: Path, args) -> dict:
                              for sign in (1, -1)]
     n_adaptive = len(args.members) + (1 if args.search_trials else 0)
     with progress:
-        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * 2 * n_adaptive)
+        task = progress.add_task("defender quality", total=len(table) + sum(map(len, scan.values())) + 2 * len(scan) * n_adaptive)
         for name, attacker, sign in table:
             play(name, attacker, scenario(sign), baselines)
         for threat, entries in scan.items():
@@ -228,7 +235,7 @@ def measure(run: Path, args) -> dict:
         "scan": [m.name for m in args.members],
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, no GPU",
         "seconds": round(time.perf_counter() - started), "scan_seconds": round(scan_seconds),
-        "search_trials": args.search_trials, "search": found,
+        "search_trials": args.search_trials, "search": found, "no_scan": args.no_scan,
         "targets": targets, "strongest": strongest, "cells": cells,
         "mechanism": MECHANISM, "mechanism_targets": mechanism_targets,
     }
@@ -251,15 +258,18 @@ def report(results: list[dict]) -> None:
     seeds = [str(r["training_seed"]) for r in results]
     first = results[0]
     scan = ", ".join(first["scan"]) if "scan" in first else f"{first['br_seeds']} x {first['attacker_algo']}"
-    print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({first['scan_episodes']} per scan "
-          f"attack); best-response scan per threat model: {scan}, {first['br_steps']} steps each, and a search of "
-          f"{first['search_trials']} proposals; {first['machine']}; {', '.join(str(r['seconds']) + ' s' for r in results)}\n")
+    scanned = ("no (d) scan" if first.get("no_scan") else
+               f"{first['scan_episodes']} per scan attack; best-response scan per threat model: {scan}, {first['br_steps']} "
+               f"steps each, and a search of {first['search_trials']} proposals")
+    print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({scanned}); {first['machine']}; "
+          f"{', '.join(str(r['seconds']) + ' s' for r in results)}\n")
     rows = []
     for key, (what, bound) in TARGETS.items():
         row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
         for i, r in enumerate(results):  # keyed by position: two runs may share a training seed
-            row[f"run {i}"] = _target(r["targets"][key], key, bound)
-        mechanisms = [r["mechanism_targets"][key] for r in results if "mechanism_targets" in r and r.get("defender") != r["mechanism"]]
+            row[f"run {i}"] = _target(r["targets"][key], key, bound) if key in r["targets"] else "not run"
+        mechanisms = [r["mechanism_targets"][key] for r in results
+                      if "mechanism_targets" in r and r.get("defender") != r["mechanism"] and key in r["mechanism_targets"]]
         if mechanisms:  # the same episodes for every run: one column, the worst over the runs' best responses
             row["mechanism"] = _target(max(mechanisms), key, bound)
         rows.append(row)
