@@ -164,8 +164,8 @@ class ObservationConfig(_Strict):
     # standard_error: noise_std, and each average also / its own noise factor (1 / sqrt(2 W - 1),
     # game.exponential_average_std): every block of a clean sensor is ~N(0, 1), so a bias of any size on
     # any sensor reads as how many standard errors it is, the statistic spacing_rate_gated thresholds.
-    # The default: with scale the learned defender trusted a beacon biased by one noise std (0.98
-    # of the weight; docs/benchmarks.md, "Defender quality").
+    # The default: with scale a beacon bias of one noise std cost the learned defender 2.2x the
+    # oracle on two seeds, with this and the pool 1.4 and 1.8 (docs/benchmarks.md, "Defender quality").
     readings_normalize: Literal["scale", "noise_std", "standard_error"] = "standard_error"
     # Defender only: also its residuals averaged over this many steps (exponential average), the
     # statistic that exposes a bias smaller than one reading's noise; short, so that it follows a
