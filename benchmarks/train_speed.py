@@ -1,7 +1,7 @@
 """Training speed of the default configuration, end to end, and where the time goes.
 
     python benchmarks/train_speed.py [--timesteps 40000] [--scenario follow] [--seed 0] [--profile]
-                                     [--no-batch-opponents] [--no-batched-pairs]
+                                     [--no-batch-opponents] [--no-batched-pairs] [--set KEY=VALUE ...]
     python benchmarks/train_speed.py --ceiling recurrent-ppo,ppo,sac [--timesteps 20000] [--repeats 2]
 
 Runs the default schedule of `hwattack train --scenario follow` scaled to --timesteps (warm-up,
@@ -40,6 +40,8 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="run under cProfile and say where the time goes")
     parser.add_argument("--ceiling", metavar="ALGOS", help="comma-separated algorithms: game / zero-cost env throughput")
     parser.add_argument("--repeats", type=int, default=2, help="with --ceiling: runs per env, the best kept")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config override, as `hwattack train --set` takes it (repeatable)")
     parser.add_argument("--no-batched-pairs", action="store_true",
                         help="train on FollowEnvs in a GameVecEnv instead of the batched engine (the code before it)")
     parser.add_argument("--no-batch-opponents", action="store_true",
@@ -59,7 +61,7 @@ def main() -> None:
 
     GameVecEnv.batch_opponents = not args.no_batch_opponents
 
-    cfg = scale_schedule(resolve_train_config(args.scenario, extra={"recording": {"enabled": False}}), args.timesteps)
+    cfg = scale_schedule(resolve_train_config(args.scenario, overrides=args.overrides, extra={"recording": {"enabled": False}}), args.timesteps)
     profiler = cProfile.Profile() if args.profile else None
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
@@ -74,7 +76,8 @@ def main() -> None:
     note = " (under cProfile)" if profiler else ""
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; seed {args.seed}; "
           f"scenario {args.scenario}, schedule scaled to {args.timesteps} steps; "
-          f"embedded opponents {'one call per env' if args.no_batch_opponents else 'batched'}")
+          f"embedded opponents {'one call per env' if args.no_batch_opponents else 'batched'}"
+          + (f"; --set {' '.join(args.overrides)}" if args.overrides else ""))
     if profiler:
         stats = pstats.Stats(profiler)
         stats.sort_stats("tottime").print_stats(args.top)

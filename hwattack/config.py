@@ -169,7 +169,9 @@ class ObservationConfig(_Strict):
     readings_normalize: Literal["scale", "noise_std", "standard_error"] = "standard_error"
     # Defender only: also its residuals averaged over this many steps (exponential average), the
     # statistic that exposes a bias smaller than one reading's noise; short, so that it follows a
-    # switch within a few steps. 0: off.
+    # switch within a few steps. One 20-step average alone took the worst (f) cell to 1.06 and 1.73x
+    # the oracle on seeds 1 and 2 (1.69, 1.80 with these two), but best responses that move biases
+    # between sensors then cost the learned defender 0.43 and 0.93 m (0.23, 0.20 m with these). 0: off.
     readings_smoothing: float = Field(5.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
     # Defender only, with readings_smoothing: a second, slower average over this many steps (a
     # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.

@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING, Callable, ClassVar
 import numpy as np
 import torch
 
-from hwattack.game import (N_SENSORS, SENSORS, Defence, bound_injection, exponential_average, inverse_variance_weights, median_reading,
-                           oracle_weights, sensor_mask)
+from hwattack.game import (N_SENSORS, SENSORS, Defence, bound_injection, clip, exponential_average, inverse_variance_weights,
+                           median_reading, oracle_weights, sensor_mask)
 
 if TYPE_CHECKING:
     from hwattack.envs.follow import FollowEnv
@@ -454,6 +454,24 @@ class ModelPlayer(Player):
 
             self.table = action_table(role, n_actions=int(model.action_space.n))
             self.discrete_env_action = discrete_env_action
+        #: Players with equal keys map actions to moves alike (:meth:`game_moves`); None: a table's, one by one.
+        self.move_key = None if self.table is not None else (role, None if self.mask is None else self.mask.tobytes(), self.max_attacked)
+        self._state, self._group, self._column = None, None, 0
+
+    # The LSTM state, (h, c) of shape (layers, 1, hidden), or None before the first move. After a
+    # batched move it lives in column ``_column`` of the batch's output (``_group``), so that the
+    # next forward of the same players can take that output as it is (act_batched, no torch.cat).
+    @property
+    def state(self):
+        if self._group is None:
+            return self._state
+        h, c = self._group.state
+        j = self._column
+        return h[:, j : j + 1], c[:, j : j + 1]
+
+    @state.setter
+    def state(self, value) -> None:
+        self._state, self._group = value, None
 
     def reset(self, env):
         self.model.policy.set_training_mode(False)
@@ -478,23 +496,35 @@ class ModelPlayer(Player):
         them: the players share a model (equal :attr:`batch_key`), each keeps its own LSTM state.
         Equal to the one-by-one moves up to the float rounding of batched matrix products.
         ``observations``: the players' observations, one row each, when the caller has them."""
-        lead = players[0]
         if observations is None:
             observations = np.stack([e.observe(p.role, p.steps) for p, e in zip(players, envs)])
-        state, starts = None, None
-        if lead.recurrent:
-            shape = list(lead.model.policy.lstm_hidden_state_shape)  # (layers, 1, hidden)
-            fresh = torch.zeros(shape)
-            state = tuple(torch.cat([fresh if p.state is None else p.state[i] for p in players], dim=1) for i in (0, 1))
-            starts = torch.cat([p.episode_start for p in players])
-        actions, state = lead.forward(observations, state, starts)
-        moves = []
-        for j, (player, env) in enumerate(zip(players, envs)):
-            if state is not None:
-                player.state = (state[0][:, j : j + 1], state[1][:, j : j + 1])
+        actions = ModelPlayer.forward_batched(players, observations)
+        return [player.game_move(env, action) for player, env, action in zip(players, envs, actions)]
+
+    @staticmethod
+    def forward_batched(players: list[ModelPlayer], observations: np.ndarray) -> np.ndarray:
+        """The actions of players that share a model (equal :attr:`batch_key`), one row each, from
+        one forward pass on their observations (one row each); each keeps its own LSTM state."""
+        lead = players[0]
+        if not lead.recurrent:
+            actions, _ = lead.forward(observations)
+            for player in players:
+                player.episode_start = torch.zeros(1)
+            return actions
+        group = lead._group
+        if group is not None and group.players == players and all(p._group is group for p in players):
+            # The same players as in the last batched forward, in the same order: its output is their state.
+            actions, group.state = lead.forward(observations, group.state, group.starts)
+            return actions
+        fresh = torch.zeros(lead.model.policy.lstm_hidden_state_shape)  # (layers, 1, hidden)
+        states = [p.state for p in players]
+        state = tuple(torch.cat([fresh if s is None else s[i] for s in states], dim=1) for i in (0, 1))
+        actions, state = lead.forward(observations, state, torch.cat([p.episode_start for p in players]))
+        group = _Group(list(players), state)
+        for j, player in enumerate(players):
+            player._state, player._group, player._column = None, group, j
             player.episode_start = torch.zeros(1)
-            moves.append(player.game_move(env, actions[j]))
-        return moves
+        return actions
 
     def forward(self, observations: np.ndarray, state=None, episode_start: torch.Tensor | None = None):
         """One deterministic (by default) policy forward on a batch of observations, one row per env.
@@ -520,11 +550,43 @@ class ModelPlayer(Player):
         # Our action spaces are [-1, 1]^4: clipping equals SB3's clip, and its unscale when squashed.
         return self._masked(env, env.game_action(self.role, np.clip(action, -1.0, 1.0)))
 
+    def game_moves(self, batch, actions: np.ndarray) -> np.ndarray:
+        """:meth:`game_move` for rows of actions at once, of players with this one's :attr:`move_key`
+        (not None) in the pairs of ``batch``, a BatchedPairs (its ``game_actions`` maps rows as its
+        ``game_action`` maps one): (k, 4) injections, or the defender's (k, 4) weights. Row for row
+        the floats of game_move: the maps are elementwise, or a max or a sum within a row."""
+        moves = batch.game_actions(self.role, np.clip(actions, -1.0, 1.0))
+        if self.role != "attacker" or (self.mask is None and self.max_attacked >= N_SENSORS):
+            return moves
+        return _bound_rows(moves, batch.tau, np.ones(N_SENSORS) if self.mask is None else self.mask, self.max_attacked)
+
     def _masked(self, env, action):
         if self.role != "attacker" or (self.mask is None and self.max_attacked >= N_SENSORS):
             return action
         surface = np.ones(N_SENSORS) if self.mask is None else self.mask
         return bound_injection(action, env.tau, surface, self.max_attacked)
+
+
+class _Group:
+    """The LSTM state of the players of one batched forward (ModelPlayer.forward_batched), column j
+    player j's, and their episode starts (none: they have all moved)."""
+
+    __slots__ = ("players", "state", "starts")
+
+    def __init__(self, players: list[ModelPlayer], state: tuple):
+        self.players, self.state, self.starts = players, state, torch.zeros(len(players))
+
+
+def _bound_rows(injection: np.ndarray, tau: np.ndarray, surface: np.ndarray, max_attacked: int) -> np.ndarray:
+    """bound_injection for each row of ``injection``. On the whole array it would drop entries of
+    every row once any row is over the cardinality limit (zeros already, but -0.0 would become 0.0):
+    the limit goes to the rows over it only (clip and surface leave their bounded values as they are)."""
+    out = clip(injection, -tau, tau) * surface
+    if max_attacked < out.shape[-1]:
+        over = np.count_nonzero(out, axis=-1) > max_attacked
+        if over.any():
+            out[over] = bound_injection(out[over], tau, surface, max_attacked)
+    return out
 
 
 # ------------------------------------------------------------------ specs

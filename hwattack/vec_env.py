@@ -123,15 +123,12 @@ class _PlatoonViews(VecEnv):
         self._actions = actions
 
     def _step_platoons(self, moves):
-        """Step every pair; per platoon (done, crashed); done platoons are reset (their final
-        observations are returned first)."""
+        """Step every pair; per platoon (done, crashed), boolean arrays (platoon j's pairs are the
+        j-th row of the (count, followers) view). The caller resets the done platoons."""
         obs, rewards, terminated, truncated, infos = self.platoon.step(moves)
-        ends = []
-        for j in range(self.platoon.count):
-            slots = self.platoon.slots(j)
-            crashed = bool(terminated[slots.start:slots.stop].any())
-            ends.append((crashed or bool(truncated[slots.start:slots.stop].any()), crashed))
-        return obs, rewards, infos, ends
+        shape = (self.platoon.count, self.platoon.followers)
+        crashed = terminated.reshape(shape).any(axis=1)
+        return obs, rewards, infos, crashed | truncated.reshape(shape).any(axis=1), crashed
 
     def close(self) -> None:
         self.platoon.close()
@@ -169,16 +166,13 @@ class PlatoonVecEnv(_PlatoonViews):
         return obs
 
     def step_wait(self):
-        obs, rewards, infos, ends = self._step_platoons(np.asarray(self._actions, dtype=float))
-        dones = np.zeros(self.num_envs, dtype=bool)
-        for j, (done, crashed) in enumerate(ends):
-            if not done:
-                continue
+        obs, rewards, infos, done, crashed = self._step_platoons(np.asarray(self._actions, dtype=float))
+        dones = np.repeat(done, self.platoon.followers)
+        for j in np.flatnonzero(done).tolist():
             slots = self.platoon.slots(j)
             for i in slots:
                 infos[i]["terminal_observation"] = obs[i].copy()
-                infos[i]["TimeLimit.truncated"] = not crashed
-            dones[slots.start:slots.stop] = True
+                infos[i]["TimeLimit.truncated"] = not crashed[j]
             obs[slots.start:slots.stop] = self.platoon.reset(None, j)
         for info in infos:
             info.setdefault("TimeLimit.truncated", False)
@@ -194,6 +188,7 @@ class PlatoonAttackerVecEnv(_PlatoonViews):
     def __init__(self, platoon: Platoon):
         super().__init__(platoon, platoon.count)
         self.first = [self.platoon.slots(j).start + platoon.attacked[0] for j in range(platoon.count)]
+        self._attacked = sorted(set(platoon.attacked))
 
     def set_pool(self, pool, probabilities=None) -> None:
         self.platoon.set_defenders(pool, probabilities)
@@ -204,20 +199,26 @@ class PlatoonAttackerVecEnv(_PlatoonViews):
         return np.stack(out)
 
     def step_wait(self):
-        n, zero = self.platoon.followers, np.zeros(game.N_SENSORS)
-        moves = [action if k in self.platoon.attacked else zero for action in self._actions for k in range(n)]
-        obs, rewards, infos, ends = self._step_platoons(moves)
-        out_obs = obs[self.first].copy()
-        out_rewards = np.array([rewards[self.platoon.slots(j).start:self.platoon.slots(j).stop].mean()
-                                for j in range(self.num_envs)], dtype=np.float32)
+        n, actions = self.platoon.followers, np.asarray(self._actions)
+        if actions.shape == (self.num_envs, game.N_SENSORS):  # the injection on the attacked pairs, zeros elsewhere
+            moves = np.zeros((self.num_envs, n, game.N_SENSORS))
+            moves[:, self._attacked] = actions[:, None]
+            moves = moves.reshape(-1, game.N_SENSORS)
+        else:  # let the batch say what is wrong with them
+            zero = np.zeros(game.N_SENSORS)
+            moves = [action if k in self.platoon.attacked else zero for action in self._actions for k in range(n)]
+        obs, rewards, infos, done, crashed = self._step_platoons(moves)
+        out_obs = obs[self.first]
+        # the mean of each platoon's rewards, row by row as the mean of its slice
+        out_rewards = rewards.reshape(self.num_envs, n).mean(axis=1).astype(np.float32)
         out_infos = []
-        for j, (done, crashed) in enumerate(ends):
-            slots = self.platoon.slots(j)
+        for j, (done_j, crashed_j) in enumerate(zip(done.tolist(), crashed.tolist())):
             info = dict(infos[self.first[j]])
-            info["TimeLimit.truncated"] = done and not crashed
-            info["platoon"] = {"deviation": [infos[i]["deviation"] for i in slots], "crashed": [infos[i]["crashed"] for i in slots]}
-            if done:
+            info["TimeLimit.truncated"] = done_j and not crashed_j
+            slot_infos = infos[j * n:(j + 1) * n]
+            info["platoon"] = {"deviation": [i["deviation"] for i in slot_infos], "crashed": [i["crashed"] for i in slot_infos]}
+            if done_j:
                 info["terminal_observation"] = out_obs[j].copy()
                 out_obs[j] = self.platoon.reset(None, j)[self.platoon.attacked[0]]
             out_infos.append(info)
-        return out_obs, out_rewards, np.array([d for d, _ in ends]), out_infos
+        return out_obs, out_rewards, done, out_infos

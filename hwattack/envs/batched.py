@@ -67,6 +67,9 @@ class BatchedPairs:
             raise ValueError("a pair's predecessor must come before it")
         self.size = b = len(self.predecessors)
         self.roots = self.predecessors < 0
+        self._every = np.arange(b)
+        self._root_list = np.flatnonzero(self.roots).tolist()  # Python ints: the per-pair loops index lists
+        self._chained, self._chained_leaders = ~self.roots, self.predecessors[~self.roots]
         p = params
         self.__dict__.update(game_constants(p))
         self.history_buffer = p.observation.history
@@ -184,7 +187,7 @@ class BatchedPairs:
     def step(self, moves: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         """Every pair's learner move (a gym action, or a Defence for the defender), then the embedded
         opponents', then the outcome: (observations (B, d), rewards, terminated, truncated, infos)."""
-        every = np.arange(self.size)
+        every = self._every
         if self.role == "defender":
             self._play(moves)
             live = every[~(self.crashed | (self.step_count >= self.max_steps))]
@@ -201,8 +204,10 @@ class BatchedPairs:
         truncated = self.step_count >= self.max_steps
         return obs, rewards, self.crashed.copy(), truncated, self.infos()
 
-    def _opponent_moves(self, idx: np.ndarray) -> list:
-        """The embedded opponents' moves for the pairs ``idx``, learned ones of one model batched."""
+    def _opponent_moves(self, idx: np.ndarray) -> np.ndarray | list | Defence:
+        """The embedded opponents' moves for the pairs ``idx``: the attacker's injections, one row
+        per pair, or the defender's Defences (a list, or one Defence of every pair's weights when one
+        learned model plays them all). Learned ones of one model move in one batched forward."""
         moves: list = [None] * len(idx)
         groups: dict[tuple, list[int]] = {}
         for j, i in enumerate(idx):
@@ -212,17 +217,33 @@ class BatchedPairs:
             else:
                 moves[j] = opponent.act(self.views[i])
         for js in groups.values():
-            players = [self.opponents[idx[j]] for j in js]
             rows = idx[js]
-            observations = self.observe(self.opponent_role, players[0].steps, rows)
-            for j, move in zip(js, ModelPlayer.act_batched(players, [self.views[i] for i in rows], observations)):
+            learned = self._learned_moves([self.opponents[i] for i in rows], rows)
+            if len(js) == len(idx) and isinstance(learned, np.ndarray):  # one model at every pair: its moves as they come
+                return learned if self.opponent_role == "attacker" else Defence(learned)
+            if self.opponent_role == "defender" and isinstance(learned, np.ndarray):
+                learned = [Defence(w) for w in learned]
+            for j, move in zip(js, learned):
                 moves[j] = move
         if self.opponent_role == "attacker":
             return _finite_rows(np.array(moves, dtype=float), len(idx), "attacker injection")
         return moves
 
+    def _learned_moves(self, players: list[ModelPlayer], rows: np.ndarray) -> np.ndarray | list:
+        """The moves of learned players of one model (equal batch_key) at the pairs ``rows``, from one
+        forward pass: an array, one row per pair (injections, or defender weights), when they all map
+        actions alike (ModelPlayer.game_moves); a list of their own game_move otherwise."""
+        lead = players[0]
+        actions = ModelPlayer.forward_batched(players, self.observe(self.opponent_role, lead.steps, rows))
+        if lead.move_key is not None and all(p.move_key == lead.move_key for p in players):
+            return lead.game_moves(self, actions)
+        return [p.game_move(self.views[i], a) for p, i, a in zip(players, rows, actions)]
+
     def _draw_noise(self, idx: np.ndarray) -> None:
-        noise = np.array([self.generators[i].standard_normal(game.N_SENSORS) for i in idx]) * self.noise_std
+        noise = np.empty((len(idx), game.N_SENSORS))
+        for row, i in enumerate(idx.tolist()):  # each pair's own stream; out= saves an array per pair
+            self.generators[i].standard_normal(out=noise[row])
+        noise *= self.noise_std
         idx = self._rows(idx)
         self.clean_readings[idx] = game.sensor_readings(self.leader_speed[idx], noise)
         self.readings[idx] = self.clean_readings[idx]
@@ -241,7 +262,9 @@ class BatchedPairs:
 
     def _play(self, moves: list) -> None:
         p, f = self.params, self.params.follower
-        if isinstance(moves, np.ndarray):  # a learner's actions, one row per pair: one softmax for all
+        if isinstance(moves, Defence):  # every pair's weights, a learned opponent's softmax (_opponent_moves)
+            weights, own = moves.weights, []
+        elif isinstance(moves, np.ndarray):  # a learner's actions, one row per pair: one softmax for all
             if moves.shape != (self.size, game.N_SENSORS) or not np.isfinite(moves).all():
                 raise ValueError(f"defender actions must be finite, shape ({self.size}, {game.N_SENSORS}); got {moves.shape}")
             weights = game.softmax_weights(game.clip(np.asarray(moves, dtype=float), -1.0, 1.0), p.defender_temperature, self.defender_prior)
@@ -294,20 +317,27 @@ class BatchedPairs:
     def _next_leader_speed(self) -> np.ndarray:
         leader, dt = self.params.leader, self.params.dt
         nxt = np.empty(self.size)
-        chained = ~self.roots
-        nxt[chained] = self.follower_speed[self.predecessors[chained]]  # already this step's
-        for i in np.flatnonzero(self.roots):  # FollowEnv._next_leader_speed's draws, in its order
+        nxt[self._chained] = self.follower_speed[self._chained_leaders]  # already this step's
+        # The roots' draws, per pair in FollowEnv._next_leader_speed's order; then one OU step for
+        # all the roots not braking (elementwise the same float operations as one root at a time).
+        draw, braking = leader.process == "ou", leader.braking_rate > 0.0
+        rows, xi = [], []
+        for i in self._root_list:
             rng = self.generators[i]
-            xi = rng.standard_normal() if leader.process == "ou" else 0.0
-            if leader.braking_rate > 0.0:
+            x = rng.standard_normal() if draw else 0.0
+            if braking:
                 if self.braking_left[i] == 0 and rng.random() < leader.braking_rate * dt:
                     self.braking_left[i] = max(1, int(round(leader.braking_duration / dt)))
                 if self.braking_left[i] > 0:
                     self.braking_left[i] -= 1
                     nxt[i] = max(self.leader_speed[i] - leader.braking_decel * dt, 0.0)
                     continue
-            nxt[i] = self.leader_speed[i] if leader.process == "constant" else float(
-                game.ou_leader_speed(self.leader_speed[i], leader.mean_speed, leader.ou_theta, leader.ou_sigma, dt, xi))
+            rows.append(i)
+            xi.append(x)
+        if rows:
+            speed = self.leader_speed[rows]
+            nxt[rows] = speed if leader.process == "constant" else game.ou_leader_speed(
+                speed, leader.mean_speed, leader.ou_theta, leader.ou_sigma, dt, np.array(xi))
         return nxt
 
     def _expected_costs(self, error: np.ndarray, filtered: np.ndarray) -> None:
@@ -370,6 +400,14 @@ class BatchedPairs:
         if role == "defender":
             return Defence(game.softmax_weights(game.clip(action, -1.0, 1.0), self.params.defender_temperature, self.defender_prior))
         return game.clip(action, -1.0, 1.0) * self.tau
+
+    def game_actions(self, role: str, actions: np.ndarray) -> np.ndarray:
+        """:meth:`game_action` for rows of actions (k, 4): the defender's weights (not Defences), or
+        the attacker's injections, one row each."""
+        actions = _finite_rows(actions, len(actions), f"{role} action")
+        if role == "defender":
+            return game.softmax_weights(game.clip(actions, -1.0, 1.0), self.params.defender_temperature, self.defender_prior)
+        return game.clip(actions, -1.0, 1.0) * self.tau
 
     def infos(self) -> list[dict]:
         """Every pair's :meth:`info`, built from columns (the arrays are fresh copies, never touched again)."""
