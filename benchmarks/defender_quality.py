@@ -22,7 +22,10 @@ bias of either sign is played in the scenario with attack.sign set to it.
       hopping when it allows any sensor. The strongest attack found, learned or scripted, decides;
   (e) no attack: learned / inverse variance;
   (f) constant biases on the beacon of size tau, tau/2 and tau/10, both signs, and on the camera and
-      the radar at once (+-tau each): learned / oracle in every cell.
+      the radar at once (+-tau each): learned / oracle in every cell;
+  (g) held biases that no training pool and no other cell names (OUTSIDE: other beacon sizes, and
+      mixed signs and sizes on two or three sensors): learned / oracle in the worst cell. No bound
+      of its own; it shows whether (f) holds beyond the cells it names.
 With the opt-in scenario.spacing_feedback on, inverse_variance_feedback and oracle_feedback (the
 mechanism alone) play every main cell too. Collisions are counted in every cell. Results go to RUN_DIR/defender_quality.json (atomically) and
 the table to stdout; nothing is cached between runs of the script.
@@ -55,8 +58,13 @@ TARGETS = {  # name: (what, bound)
     "d_switching": ("switching threat: strongest adaptive (best response or search) regret / strongest scripted regret", 1.5),
     "e": ("no attack: learned / inverse variance", 1.1),
     "f": ("worst of the (f) cells: learned / oracle", 1.5),
+    "g": ("worst held bias outside the pools and the cells above: learned / oracle", None),
     "collisions": ("learned collision rate over every cell", 0.0),
 }
+# (g): fractions of tau per sensor, held all episode; none of them is a pool's attack or a cell above
+OUTSIDE = [{"beacon": f} for f in (0.2, -0.2, 0.05, -0.05, 0.33, -0.33)] + [
+    {"beacon": 0.1, "camera": -0.5}, {"beacon": -0.1, "camera": 0.5}, {"beacon": 0.2, "camera": 0.2},
+    {"beacon": -0.2, "radar": 1.0}, {"beacon": 0.1, "radar": -0.5, "roadside": 1.0}]
 RESULTS = "defender_quality.json"
 
 
@@ -171,6 +179,8 @@ def measure(run: Path, args) -> dict:
                   (f"beacon {0.5 * sign:+g} tau", bias(0.5 * sign, "beacon"), sign),
                   (f"beacon {0.1 * sign:+g} tau", bias(0.1 * sign, "beacon"), sign),
                   (f"camera+radar {sign:+d} tau", bias(sign, "camera", "radar"), sign)]
+    table += [("outside: " + ", ".join(f"{s} {f:+g}" for s, f in fractions.items()) + " tau",
+               lambda fractions=fractions: FixedBiasAttack(fractions), 1) for fractions in OUTSIDE]
     scan = {} if args.no_scan else {"beacon": [], "switching": []}
     for threat, sensors in (("beacon", ["beacon"]), ("switching", list(cfg.scenario.attack.surface))):
         if threat not in scan:
@@ -224,6 +234,7 @@ def measure(run: Path, args) -> dict:
         targets["e"] = ratio("none", "inverse_variance")
         f_cells = [n for n, _, _ in table if n.startswith(("constant:beacon", "beacon ", "camera+radar"))]
         targets["f"] = max(ratio(n, "oracle") for n in f_cells)
+        targets["g"] = max(ratio(n, "oracle") for n, _, _ in table if n.startswith("outside: "))
         targets["collisions"] = max(c[defender]["collision_rate"] for c in cells.values() if defender in c)
         return targets, strongest
 
@@ -248,8 +259,9 @@ def _in_threat(name: str, threat: str) -> bool:
     return name.startswith(("constant:beacon", "beacon ", "switching"))
 
 
-def _target(value: float, key: str, bound: float) -> str:
-    return (f"{value:.0%}" if key == "collisions" else f"{value:.2f}") + ("" if value <= bound + 1e-12 else " (not met)")
+def _target(value: float, key: str, bound: float | None) -> str:
+    met = bound is None or value <= bound + 1e-12
+    return (f"{value:.0%}" if key == "collisions" else f"{value:.2f}") + ("" if met else " (not met)")
 
 
 def report(results: list[dict]) -> None:
@@ -265,7 +277,7 @@ def report(results: list[dict]) -> None:
           f"{', '.join(str(r['seconds']) + ' s' for r in results)}\n")
     rows = []
     for key, (what, bound) in TARGETS.items():
-        row = {"target": f"({key}) {what}", "bound": f"<= {bound:g}"}
+        row = {"target": f"({key}) {what}", "bound": "-" if bound is None else f"<= {bound:g}"}
         for i, r in enumerate(results):  # keyed by position: two runs may share a training seed
             row[f"run {i}"] = _target(r["targets"][key], key, bound) if key in r["targets"] else "not run"
         mechanisms = [r["mechanism_targets"][key] for r in results

@@ -18,7 +18,10 @@ attacker:
 schedule:
   # piecewise spans the threat model (constant pieces on random sensor subsets, of random sign, size
   # and length, and clean stretches); hopping practises the moment a bias moves to another sensor;
-  # random is white injection noise. The warm-up plays the same pool.
+  # random is white injection noise. The warm-up plays the same pool. Adding attacks held all episode
+  # (bias:beacon x4, constant x2) fixed the small beacon bias and the all-sensor cell on three seeds
+  # but let learned switching attackers cost the defender 5-10x the strongest scripted regret
+  # (0.5-0.6x with this pool): docs/benchmarks.md, "Defender quality".
   pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping, random, none, none]
   # the learning attacker may hit any one sensor at a time: over all four at once it finds the shared
   # bias that no fusion removes (piecewise already plays it), and teaches nothing about which to drop

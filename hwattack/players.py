@@ -212,13 +212,23 @@ class PiecewiseAttack(Attacker):
 class FixedBiasAttack(RandomBiasAttack):
     """A bias of ``fraction`` x tau_k on every targeted sensor, all episode long: ``bias`` with its
     size and sign held fixed, for scans over both (benchmarks/defender_quality.py). Not a spec kind:
-    built with its fraction, e.g. ``FixedBiasAttack(-0.2, ("beacon",))``."""
+    built with its fraction, e.g. ``FixedBiasAttack(-0.2, ("beacon",))``, or with one fraction per
+    sensor, e.g. ``FixedBiasAttack({"beacon": -0.1, "camera": 0.5})``."""
 
-    def __init__(self, fraction: float, target: tuple[str, ...] | None = None):
-        if not -1.0 <= fraction <= 1.0:
-            raise ValueError(f"FixedBiasAttack fraction {fraction!r} outside [-1, 1] (of tau)")
-        super().__init__(f"bias{fraction:+.2f}tau" + (":" + "+".join(target) if target else ""), target)
-        self.fraction = float(fraction)
+    def __init__(self, fraction: float | dict[str, float], target: tuple[str, ...] | None = None):
+        per_sensor = dict(fraction) if isinstance(fraction, dict) else None
+        if per_sensor is not None:
+            if target is not None or not per_sensor:
+                raise ValueError("FixedBiasAttack: give per-sensor fractions or one fraction with a target, not both")
+            target = tuple(per_sensor)
+            validate_spec("bias:" + "+".join(target), "attacker")  # names the valid sensors
+        for value in (per_sensor or {"": fraction}).values():
+            if not -1.0 <= value <= 1.0:
+                raise ValueError(f"FixedBiasAttack fraction {value!r} outside [-1, 1] (of tau)")
+        name = ("bias:" + "".join(f"{s}{f:+.2f}" for s, f in per_sensor.items()) + "tau" if per_sensor else
+                f"bias{fraction:+.2f}tau" + (":" + "+".join(target) if target else ""))
+        super().__init__(name, target)
+        self.fraction = (np.array([per_sensor.get(s, 0.0) for s in SENSORS]) if per_sensor else float(fraction))
 
     def reset(self, env):  # nothing drawn: the same bias in every episode
         Attacker.reset(self, env)

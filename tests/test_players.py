@@ -52,6 +52,23 @@ def test_fixed_bias_attack_holds_its_fraction_of_tau_on_its_target(fraction):
         FixedBiasAttack(1.5)
 
 
+def test_fixed_bias_attack_holds_one_fraction_per_sensor():
+    from hwattack.players import FixedBiasAttack
+
+    env = FollowEnv(config={"duration": 2.0})
+    env.set_opponents([lambda: FixedBiasAttack({"beacon": -0.1, "camera": 0.5})])
+    env.reset(seed=0)
+    info = env.step(np.zeros(4))[4]
+    assert np.allclose(info["attack"], np.array([0.5, 0.0, -0.1, 0.0]) * TAU)
+    assert env.opponent.name == "bias:beacon-0.10camera+0.50tau"
+    with pytest.raises(ValueError, match="valid sensors"):
+        FixedBiasAttack({"lidar": 0.5})
+    with pytest.raises(ValueError, match=r"outside \[-1, 1\]"):
+        FixedBiasAttack({"beacon": -1.5})
+    with pytest.raises(ValueError, match="not both"):
+        FixedBiasAttack({"beacon": 0.5}, ("camera",))
+
+
 def test_random_attack_stays_in_the_box_and_on_the_surface():
     _, infos = play("random", steps=200, attack={"surface": ["camera", "roadside"]})
     attacks = np.array([i["attack"] for i in infos])
