@@ -94,8 +94,22 @@ def atomic_save_model(model, path: str | Path) -> Path:
     return Path(path)
 
 
+def cpu() -> str:
+    """The CPU model and the instruction set torch's kernels use: the same seed trains other
+    policies on another CPU (float sums in other orders), so a run's bundle names it."""
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            model = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"{model}, torch {torch.backends.cpu.get_cpu_capability()}"
+
+
 def versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "platform": platform.platform()}
+    out = {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu()}
     for name in PACKAGES:
         try:
             out[name] = metadata.version(name)

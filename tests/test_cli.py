@@ -64,6 +64,7 @@ def test_train_writes_every_artefact(trained_run):
     assert "--seed 3" in (run / "command.txt").read_text()
     bundle = json.loads((run / "run.json").read_text())
     assert bundle["seed"] == 3 and bundle["versions"]["stable-baselines3"] != "not installed"
+    assert "torch" in bundle["versions"]["cpu"]  # the same seed trains other policies on another CPU
     assert "learned" in proc.stdout and "oracle" in proc.stdout  # the printed table
 
 
