@@ -218,8 +218,10 @@ class FixedBiasAttack(RandomBiasAttack):
     def __init__(self, fraction: float | dict[str, float], target: tuple[str, ...] | None = None):
         per_sensor = dict(fraction) if isinstance(fraction, dict) else None
         if per_sensor is not None:
-            if target is not None or not per_sensor:
+            if target is not None:
                 raise ValueError("FixedBiasAttack: give per-sensor fractions or one fraction with a target, not both")
+            if not per_sensor:
+                raise ValueError("FixedBiasAttack: per-sensor fractions name at least one sensor")
             target = tuple(per_sensor)
             validate_spec("bias:" + "+".join(target), "attacker")  # names the valid sensors
         for value in (per_sensor or {"": fraction}).values():
