@@ -6,7 +6,7 @@ scenario:
     surface: [beacon]
     max_attacked: 1
 schedule:
-  pool_scripted: [piecewise, piecewise, piecewise, piecewise, ramp, random, none, none]
+  pool_scripted: [piecewise, ramp, random, none]
   attacker_max_attacked: null
 validation:
   attacks: [none, constant, piecewise]

@@ -16,13 +16,17 @@ defender:
 attacker:
   algo: recurrent_ppo
 schedule:
+  # Each episode draws one entry uniformly: a repeated entry is met as often as it is listed.
   # piecewise spans the threat model (constant pieces on random sensor subsets, of random sign, size
   # and length, and clean stretches); hopping practises the moment a bias moves to another sensor;
-  # random is white injection noise. The warm-up plays the same pool. Adding attacks held all episode
-  # (bias:beacon x4, constant x2) fixed the small beacon bias and the all-sensor cell on three seeds
-  # but let learned switching attackers cost the defender 5-10x the strongest scripted regret
-  # (0.5-0.6x with this pool): docs/benchmarks.md, "Defender quality".
-  pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping, random, none, none]
+  # multiplex switches every step between 2-4 sensors with held biases (how a one-at-a-time attacker
+  # reaches several: switching best responses found it); constant is the all-sensor bias; random is
+  # white injection noise. The warm-up plays the same pool. Without multiplex, PPO best responses
+  # alternating camera and beacon cost the defender 0.6-0.9 m; biases held all episode on the beacon
+  # (bias:beacon) fix the tau/10 beacon bias but open it to them again: docs/benchmarks.md,
+  # "Defender quality".
+  pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping,
+                  random, none, none, multiplex, multiplex, constant]
   # the learning attacker may hit any one sensor at a time: over all four at once it finds the shared
   # bias that no fusion removes (piecewise already plays it), and teaches nothing about which to drop
   attacker_max_attacked: 1

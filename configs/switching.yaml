@@ -8,7 +8,7 @@ scenario:
     max_attacked: 1
     switch_period: 25.0    # [s]
 schedule:
-  pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping, none, none]
+  pool_scripted: [piecewise, hopping, none]
 validation:
   attacks: [none, switching, piecewise]
 evaluation:

@@ -161,6 +161,40 @@ class RandomBiasAttack(Attacker):
         return self.bias
 
 
+class MultiplexedAttack(Attacker):
+    """One sensor at a time, a different one every step: at each reset it draws a subset of 2 or more
+    targeted sensors and, for each, a sign, a size (the full tau_k with probability ``P_FULL``,
+    otherwise log-uniform in [``LOW``, 1] tau_k) and a share of the steps (Dirichlet(1) over the
+    subset); every step it injects on one sensor of the subset, drawn with those shares. All
+    episode long.
+
+    A threat model that allows one sensor at a time still lets an attacker reach several: switching
+    every step, it biases each sensor by its size times its share on average. Best responses under
+    the switching threat model found exactly this (camera and beacon at +tau, alternating; radar
+    -tau 70 % and beacon +tau 30 % of the steps), which slow switching (``switching``, ``hopping``)
+    never plays."""
+
+    one_at_a_time = True
+    P_FULL = 0.5
+    LOW = 0.1
+
+    def reset(self, env):
+        super().reset(env)
+        rng, targets = env.np_random, np.flatnonzero(self.mask)
+        count = int(rng.integers(min(2, len(targets)), len(targets) + 1))
+        self.subset = rng.choice(targets, size=count, replace=False)
+        size = np.where(rng.random(count) < self.P_FULL, 1.0, np.exp(rng.uniform(np.log(self.LOW), 0.0, count)))
+        self.bias = np.zeros(N_SENSORS)
+        self.bias[self.subset] = rng.choice([-1.0, 1.0], count) * size * env.tau[self.subset]
+        self.shares = rng.dirichlet(np.ones(count))
+
+    def act(self, env):
+        out = np.zeros(N_SENSORS)
+        k = int(env.np_random.choice(self.subset, p=self.shares))
+        out[k] = self.bias[k]
+        return out
+
+
 class PiecewiseAttack(Attacker):
     """Constant pieces that span the threat model: each piece attacks a random non-empty subset of the
     targeted sensors (its size uniform in 1..scenario.attack.max_attacked), and holds for a log-uniform
@@ -176,7 +210,7 @@ class PiecewiseAttack(Attacker):
 
     MIN_DWELL = 2.0  # [s] about the gm_feedback loop's settling time, so that most pieces settle
     P_QUIET = 0.15
-    P_COORDINATED = 0.75
+    P_COORDINATED = 0.25  # 0.75: learned attackers that mix signs on two sensors cost the defender 0.6-0.9 m
     P_FULL = 0.25  # 0.5 left a bias of one noise std on the beacon rare in training; the defender trusted it
     LOW = 0.03
 
@@ -612,6 +646,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "ramp": RampAttack,
     "bias": RandomBiasAttack,
     "piecewise": PiecewiseAttack,
+    "multiplex": MultiplexedAttack,
 }
 
 DEFENDERS: dict[str, Callable[[str], Defender]] = {

@@ -256,7 +256,8 @@ def set_pool(vec_env, pool: list[Callable[[], Player]], probabilities=None) -> N
 
 
 def scripted(specs: list[str], role: str = "attacker") -> list[Callable[[], Player]]:
-    return list(spec_factories(specs, role).values())
+    """One factory per entry, repeats kept: a spec listed twice is drawn twice as often."""
+    return [spec_factory(spec, role) for spec in specs]
 
 
 def frozen_player(model, role: str, name: str, surface: list[str] | None = None,

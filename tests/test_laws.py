@@ -224,3 +224,28 @@ def test_bias_deviation_with_feedback_is_the_env_path_and_tends_to_the_steady_st
     assert theory.bias_deviation(b, 2000, 1.0, 0.1, kappa) == pytest.approx(theory.feedback_steady_deviation(b, 1.0, kappa))
     assert theory.collision_time(b, 24.5, 1.0, 0.1, 10_000, kappa) is None  # settles at -1.6 m
     assert theory.collision_time(b, 24.5, 1.0, 0.1, 10_000) is not None  # the printed model drifts into the leader
+
+
+def test_multiplex_attacks_one_sensor_per_step_and_averages_to_a_mixed_bias():
+    env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": 1}}))
+    subsets, signs = set(), set()
+    for seed in range(20):
+        env.reset(seed=seed)
+        attacker = make_player("multiplex", "attacker")
+        attacker.reset(env)
+        injected = np.array([attacker.act(env) for _ in range(2000)])
+        assert (np.count_nonzero(injected, axis=1) == 1).all()  # within a one-at-a-time threat model
+        hit = np.sort(attacker.subset)
+        assert len(hit) >= 2 and set(np.flatnonzero(np.abs(injected).sum(axis=0))) <= set(hit)
+        # each sensor of the subset carries its held bias, on its share of the steps
+        on = (injected[:, hit] != 0).sum(axis=0)
+        np.testing.assert_allclose(injected[:, hit].sum(axis=0)[on > 0] / on[on > 0], attacker.bias[hit][on > 0])
+        np.testing.assert_allclose((injected[:, hit] != 0).mean(axis=0), attacker.shares[np.argsort(attacker.subset)], atol=0.05)
+        assert (np.abs(attacker.bias) <= TAU + 1e-12).all()
+        subsets.add(len(hit))
+        signs.update(np.sign(attacker.bias[hit]))
+    assert subsets == {2, 3, 4} and signs == {-1.0, 1.0}
+    with pytest.raises(ValueError, match="outside the attack surface"):
+        beacon_only = make_eval_env(ScenarioConfig.model_validate({"attack": {"surface": ["beacon"], "max_attacked": 1}}))
+        beacon_only.reset(seed=0)
+        make_player("multiplex:camera+radar", "attacker").reset(beacon_only)

@@ -333,3 +333,18 @@ def test_baselines_play_the_same_episodes_in_the_batched_engine_as_one_by_one():
         assert (a.defender, a.attacker, a.seed, a.steps, a.collided) == (b.defender, b.attacker, b.seed, b.steps, b.collided)
         for key in ("mean_abs_deviation", "final_abs_deviation", "mean_regret"):
             assert getattr(a, key) == pytest.approx(getattr(b, key), rel=1e-12, abs=1e-12)
+
+
+def test_a_spec_repeated_in_the_training_pool_is_drawn_as_often_as_it_is_listed():
+    from hwattack.config import TrainConfig
+    from hwattack.training import make_role_env, scripted, set_pool
+
+    env = make_role_env(TrainConfig(recording={"enabled": False}), "defender", 8, seed=0)
+    set_pool(env, scripted(["constant:beacon", "constant:beacon", "constant:beacon", "none"]))
+    engine = env.venv.platoon.batch  # the batched engine that training steps
+    names = []
+    for _ in range(60):
+        env.reset()
+        names += [o.name for o in engine.opponents]
+    share = names.count("constant:beacon") / len(names)
+    assert 0.68 <= share <= 0.82, share  # 3/4 of the draws; uniform over the distinct specs would be 1/2
