@@ -21,10 +21,10 @@ schedule:
   # and length, and clean stretches); hopping practises the moment a bias moves to another sensor;
   # multiplex switches every step between 2-4 sensors with held biases (how a one-at-a-time attacker
   # reaches several: switching best responses found it); constant is the all-sensor bias; random is
-  # white injection noise. The warm-up plays the same pool. Without multiplex, PPO best responses
-  # alternating camera and beacon cost the defender 0.6-0.9 m; biases held all episode on the beacon
-  # (bias:beacon) fix the tau/10 beacon bias but open it to them again: docs/benchmarks.md,
-  # "Defender quality".
+  # white injection noise. The warm-up plays the same pool. Without multiplex (and the mixed-sign
+  # pieces of PiecewiseAttack.P_COORDINATED), PPO best responses that alternate two sensors every
+  # step cost the defender 0.7-0.9 m; biases held all episode on the beacon (bias:beacon) fix the
+  # tau/10 beacon bias but open it to them again: docs/benchmarks.md, "The training pool".
   pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping,
                   random, none, none, multiplex, multiplex, constant]
   # the learning attacker may hit any one sensor at a time: over all four at once it finds the shared

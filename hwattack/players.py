@@ -210,7 +210,7 @@ class PiecewiseAttack(Attacker):
 
     MIN_DWELL = 2.0  # [s] about the gm_feedback loop's settling time, so that most pieces settle
     P_QUIET = 0.15
-    P_COORDINATED = 0.25  # 0.75: learned attackers that mix signs on two sensors cost the defender 0.6-0.9 m
+    P_COORDINATED = 0.25  # at 0.75, best responses alternating two sensors of opposite signs cost the defender 0.7-0.9 m
     P_FULL = 0.25  # 0.5 left a bias of one noise std on the beacon rare in training; the defender trusted it
     LOW = 0.03
 
