@@ -39,7 +39,9 @@ validation:                # keep the best of the round defenders on held-out ep
   every: 30000
   episodes: 2
   attacks: [none, constant:beacon, switching, piecewise]
-  include_warmup: false    # a warm-up checkpoint never met the learned attacker
+  # only the last round's checkpoints, which have met every attacker snapshot: an early round-1
+  # checkpoint scored best on these scripted attacks on 2 of 4 seeds and lost 0.55 m to a best response
+  candidates: last_round
 evaluation:
   attacks: [none, constant:beacon, switching, constant:camera+radar, constant]
   defenders: [inverse_variance, spacing_rate_gated, median, kalman_gated, static:camera, oracle]

@@ -446,9 +446,19 @@ class ValidationConfig(_Strict):
     seed: int = Field(seeds.VALIDATION, ge=0, le=MAX_SEED - MAX_EPISODES)
     # whole-surface attacks by default, valid on any surface; follow.yaml targets the beacon
     attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
-    # false: validate (and keep) only defenders of the rounds, which have met a learned attacker;
-    # with no rounds nothing is validated and the last defender is kept
-    include_warmup: bool = True
+    # The checkpoints that may be kept: all (the warm-up's too), rounds (only those that have met a
+    # learned attacker; with no rounds nothing is validated and the last defender is kept), or
+    # last_round (only the last defender phase's, which have met every attacker snapshot)
+    candidates: Literal["all", "rounds", "last_round"] = "all"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_include_warmup(cls, data):
+        """Run folders written before ``candidates`` say ``include_warmup: true | false``."""
+        if isinstance(data, dict) and "include_warmup" in data and "candidates" not in data:
+            data = dict(data)
+            data["candidates"] = "all" if data.pop("include_warmup") in (True, "true") else "rounds"
+        return data
 
     @model_validator(mode="after")
     def _attacks_to_score(self):

@@ -613,7 +613,9 @@ def train(
         model.set_random_seed(phase_seed(seed, phase.index))
         model._last_obs = None  # start the phase from fresh, seeded env resets
         metrics = GameMetricsCallback(prefix="game" if phase.role == "defender" else "attack")
-        validate = selector is not None and phase.role == "defender" and (phase.round > 0 or cfg.validation.include_warmup)
+        validate = selector is not None and phase.role == "defender" and {
+            "all": True, "rounds": phase.round > 0, "last_round": phase.round == cfg.schedule.rounds,
+        }[cfg.validation.candidates]
         callbacks = [progress, metrics] + ([selector] if validate else [])
         start, before = time.perf_counter(), model.num_timesteps
         model.learn(phase.steps, callback=callbacks, reset_num_timesteps=False, tb_log_name=phase.role)

@@ -69,7 +69,7 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     cfg = resolve_train_config("follow", overrides=[
         "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
         "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
-        "validation.include_warmup=true", "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
+        "validation.candidates=all", "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
         "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
     ])
     # a score that is best at the second validation: the run must return that defender, not the last
@@ -96,7 +96,7 @@ def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeyp
     cfg = resolve_train_config("follow", overrides=[
         "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
         "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
-        "validation.include_warmup=false", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
+        "validation.candidates=rounds", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
         "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64",
         "attacker.hyperparams.batch_size=64",
     ])
@@ -109,6 +109,31 @@ def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeyp
     cfg = cfg.model_copy(update={"schedule": cfg.schedule.model_copy(update={"rounds": 0})})
     (tmp_path / "warmup_only").mkdir()
     assert train(cfg, tmp_path / "warmup_only", seed=0, log=lambda s: None).validation is None
+
+
+def test_last_round_validates_only_the_last_defender_phase(tmp_path, monkeypatch):
+    from hwattack import training
+
+    cfg = resolve_train_config("follow", overrides=[
+        "schedule.warmup_steps=1024", "schedule.rounds=2", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
+        "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
+        "validation.candidates=last_round", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
+        "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64",
+        "attacker.hyperparams.batch_size=64",
+    ])
+    monkeypatch.setattr(training, "validation_score", lambda cfg, model: float(model.num_timesteps))  # best: the first
+    v = train(cfg, tmp_path, seed=0, log=lambda s: None).validation
+    steps = [h[0] for h in v["history"]]
+    assert steps[0] > 1024 + 1024 and v["kept_step"] == steps[0]  # past round 1's defender phase
+
+
+def test_run_folders_that_say_include_warmup_still_load():
+    from hwattack.config import ValidationConfig
+
+    assert ValidationConfig.model_validate({"include_warmup": False}).candidates == "rounds"
+    assert ValidationConfig.model_validate({"include_warmup": True}).candidates == "all"
+    with pytest.raises(ValueError, match="candidates"):
+        ValidationConfig.model_validate({"candidates": "best"})
 
 
 @pytest.mark.parametrize("algo", ["recurrent_ppo", "ppo"])
