@@ -90,41 +90,35 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     assert state["validation"]["best_score"] == 1.0
 
 
-def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeypatch):
+def _validated_steps(tmp_path, monkeypatch, candidates: str, rounds: int):
+    """A tiny schedule whose validation score is the defender's step count (the first validation
+    is best): the steps validated, and the one kept."""
     from hwattack import training
 
     cfg = resolve_train_config("follow", overrides=[
-        "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
-        "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
-        "validation.candidates=rounds", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
-        "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64",
-        "attacker.hyperparams.batch_size=64",
+        "schedule.warmup_steps=1024", f"schedule.rounds={rounds}", "schedule.attacker_steps=256",
+        "schedule.defender_steps=1024", "scenario.duration=5", "validation.every=512", "validation.episodes=1",
+        "recording.enabled=false", f"validation.candidates={candidates}", "defender.n_envs=2",
+        "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128", "attacker.n_envs=2",
+        "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
     ])
-    monkeypatch.setattr(training, "validation_score", lambda cfg, model: float(model.num_timesteps))  # best: the first
+    monkeypatch.setattr(training, "validation_score", lambda cfg, model: float(model.num_timesteps))
     v = train(cfg, tmp_path, seed=0, log=lambda s: None).validation
-    steps = [h[0] for h in v["history"]]
+    return (None, None) if v is None else ([h[0] for h in v["history"]], v["kept_step"])
+
+
+def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeypatch):
+    steps, kept = _validated_steps(tmp_path, monkeypatch, "rounds", rounds=1)
     # the first validation comes 512 steps into round 1, not at the first rollout after the warm-up
-    assert steps[0] >= 1024 + 512 and steps == sorted(steps) and v["kept_step"] == steps[0]
+    assert steps[0] >= 1024 + 512 and steps == sorted(steps) and kept == steps[0]
     # with no rounds nothing is validated and the last defender is kept
-    cfg = cfg.model_copy(update={"schedule": cfg.schedule.model_copy(update={"rounds": 0})})
     (tmp_path / "warmup_only").mkdir()
-    assert train(cfg, tmp_path / "warmup_only", seed=0, log=lambda s: None).validation is None
+    assert _validated_steps(tmp_path / "warmup_only", monkeypatch, "rounds", rounds=0) == (None, None)
 
 
 def test_last_round_validates_only_the_last_defender_phase(tmp_path, monkeypatch):
-    from hwattack import training
-
-    cfg = resolve_train_config("follow", overrides=[
-        "schedule.warmup_steps=1024", "schedule.rounds=2", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
-        "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
-        "validation.candidates=last_round", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
-        "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64",
-        "attacker.hyperparams.batch_size=64",
-    ])
-    monkeypatch.setattr(training, "validation_score", lambda cfg, model: float(model.num_timesteps))  # best: the first
-    v = train(cfg, tmp_path, seed=0, log=lambda s: None).validation
-    steps = [h[0] for h in v["history"]]
-    assert steps[0] > 1024 + 1024 and v["kept_step"] == steps[0]  # past round 1's defender phase
+    steps, kept = _validated_steps(tmp_path, monkeypatch, "last_round", rounds=2)
+    assert steps[0] > 1024 + 1024 and kept == steps[0]  # past the warm-up and round 1's defender phase
 
 
 def test_run_folders_that_say_include_warmup_still_load():
