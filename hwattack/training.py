@@ -41,6 +41,7 @@ from hwattack.envs.platoon import Platoon
 from hwattack.vec_env import GameVecEnv, PlatoonAttackerVecEnv, PlatoonVecEnv
 from hwattack.players import ModelPlayer, Player, model_factory, spec_factories, spec_factory
 from hwattack import seeds
+from hwattack.symmetry import FEATURES_EXTRACTORS
 from hwattack.compute import DEVICE, use_one_thread
 from hwattack.interrupt import StopFlag
 from hwattack.runs import atomic_save_model, atomic_write_bytes, naming, read_json
@@ -177,7 +178,13 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
     if "learning_rate" in hp:
         hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
-    if policy == "LstmHistoryPolicy":  # the paper's LSTM decodes the observation by the env's own layout
+    policy_kwargs = hp.get("policy_kwargs") or {}
+    extractor = policy_kwargs.get("features_extractor_class")
+    if isinstance(extractor, str):  # YAML names a class: resolve it, as the zoo does for activation_fn
+        if extractor not in FEATURES_EXTRACTORS:
+            raise ConfigError(f"policy_kwargs.features_extractor_class = {extractor!r}; valid: {sorted(FEATURES_EXTRACTORS)}")
+        policy_kwargs["features_extractor_class"] = FEATURES_EXTRACTORS[extractor]
+    if policy == "LstmHistoryPolicy" or isinstance(extractor, str):  # these decode the observation by the env's own layout
         kwargs = hp.setdefault("policy_kwargs", {}).setdefault("features_extractor_kwargs", {})
         kwargs["layout"] = env.env_method("observation_layout")[0]
     try:

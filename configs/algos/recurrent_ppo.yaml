@@ -11,7 +11,9 @@ defender:
     gamma: 0.5             # the defender's reward is dense and immediate
     gae_lambda: 0.95
     ent_coef: 0.0
-    policy_kwargs: {lstm_hidden_size: 64, net_arch: [64], enable_critic_lstm: false}
+    # SignInvariantExtractor (hwattack/symmetry.py): the same weights for an attack and its mirror
+    policy_kwargs: {features_extractor_class: SignInvariantExtractor, lstm_hidden_size: 64, net_arch: [64],
+                    enable_critic_lstm: false}
 attacker:
   n_envs: 8
   hyperparams:
