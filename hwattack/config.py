@@ -164,18 +164,17 @@ class ObservationConfig(_Strict):
     # standard_error: noise_std, and each average also / its own noise factor (1 / sqrt(2 W - 1),
     # game.exponential_average_std): every block of a clean sensor is ~N(0, 1), so a bias of any size on
     # any sensor reads as how many standard errors it is, the statistic spacing_rate_gated thresholds.
-    # The default: with scale a beacon bias of one noise std cost the learned defender 2.2x the
-    # oracle on two seeds, with this and the pool 1.4 and 1.8 (docs/benchmarks.md, "Defender quality").
     readings_normalize: Literal["scale", "noise_std", "standard_error"] = "standard_error"
     # Defender only: also its residuals averaged over this many steps (exponential average), the
     # statistic that exposes a bias smaller than one reading's noise; short, so that it follows a
-    # switch within a few steps. One 20-step average alone took the worst (f) cell to 1.06 and 1.73x
-    # the oracle on seeds 1 and 2 (1.69, 1.80 with these two), but best responses that move biases
-    # between sensors then cost the learned defender 0.43 and 0.93 m (0.23, 0.20 m with these). 0: off.
+    # switch within a few steps. 0: off.
     readings_smoothing: float = Field(5.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
     # Defender only, with readings_smoothing: a second, slower average over this many steps (a
     # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.
-    readings_smoothing_slow: float = Field(50.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+    # 20, not 50: a beacon bias of one noise std reads 6.2 in it, under the clip at 10, where a full
+    # bias that has just left reads 10 for 3.6 s, not for 11.4 s as in a 50-step average, which
+    # could not tell the two apart (docs/benchmarks.md, "The defender's observation and policy").
+    readings_smoothing_slow: float = Field(20.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
