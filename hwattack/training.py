@@ -178,14 +178,16 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
     if "learning_rate" in hp:
         hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
-    policy_kwargs = hp.get("policy_kwargs") or {}
-    extractor = policy_kwargs.get("features_extractor_class")
+    policy_kwargs = hp.get("policy_kwargs")
+    extractor = policy_kwargs.get("features_extractor_class") if isinstance(policy_kwargs, dict) else None
     if isinstance(extractor, str):  # YAML names a class: resolve it, as the zoo does for activation_fn
         if extractor not in FEATURES_EXTRACTORS:
             raise ConfigError(f"policy_kwargs.features_extractor_class = {extractor!r}; valid: {sorted(FEATURES_EXTRACTORS)}")
         policy_kwargs["features_extractor_class"] = FEATURES_EXTRACTORS[extractor]
     if policy == "LstmHistoryPolicy" or isinstance(extractor, str):  # these decode the observation by the env's own layout
         kwargs = hp.setdefault("policy_kwargs", {}).setdefault("features_extractor_kwargs", {})
+        if not isinstance(kwargs, dict):
+            raise ConfigError(f"policy_kwargs.features_extractor_kwargs = {quote(kwargs)}; give a mapping, e.g. {{features_dim: 64}}")
         kwargs["layout"] = env.env_method("observation_layout")[0]
     try:
         model = cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, device=DEVICE, verbose=0, **hp)

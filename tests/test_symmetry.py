@@ -57,3 +57,11 @@ def test_an_unknown_features_extractor_names_the_valid_ones():
     with pytest.raises(ConfigError, match="features_extractor_class = 'Nope'; valid: \\['SignInvariantExtractor'\\]"):
         build_model(cfg.defender.algo, cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
     env.close()
+
+
+def test_features_extractor_kwargs_that_are_not_a_mapping_are_a_config_error():
+    cfg = resolve_train_config("follow", overrides=SYMMETRIC + ["defender.hyperparams.policy_kwargs.features_extractor_kwargs=3"])
+    env = make_role_env(cfg, "defender", 1, 0)
+    with pytest.raises(ConfigError, match="features_extractor_kwargs = 3; give a mapping"):
+        build_model(cfg.defender.algo, cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
+    env.close()
