@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 
 from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 
@@ -48,5 +48,6 @@ class SignInvariantExtractor(BaseFeaturesExtractor):
         return self.layer(observations) + self.layer(observations * self.flip)
 
 
-# the features extractors YAML may name in policy_kwargs.features_extractor_class
-FEATURES_EXTRACTORS = {"SignInvariantExtractor": SignInvariantExtractor}
+# the features extractors YAML may name in policy_kwargs.features_extractor_class (FlattenExtractor:
+# SB3's default, the observation as it is)
+FEATURES_EXTRACTORS = {"FlattenExtractor": FlattenExtractor, "SignInvariantExtractor": SignInvariantExtractor}

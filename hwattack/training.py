@@ -184,7 +184,8 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
         if extractor not in FEATURES_EXTRACTORS:
             raise ConfigError(f"policy_kwargs.features_extractor_class = {extractor!r}; valid: {sorted(FEATURES_EXTRACTORS)}")
         policy_kwargs["features_extractor_class"] = FEATURES_EXTRACTORS[extractor]
-    if policy == "LstmHistoryPolicy" or isinstance(extractor, str):  # these decode the observation by the env's own layout
+    # these decode the observation by the env's own layout
+    if policy == "LstmHistoryPolicy" or (isinstance(extractor, str) and "layout" in inspect.signature(FEATURES_EXTRACTORS[extractor]).parameters):
         kwargs = hp.setdefault("policy_kwargs", {}).setdefault("features_extractor_kwargs", {})
         if not isinstance(kwargs, dict):
             raise ConfigError(f"policy_kwargs.features_extractor_kwargs = {quote(kwargs)}; give a mapping, e.g. {{features_dim: 64}}")

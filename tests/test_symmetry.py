@@ -22,8 +22,10 @@ def test_the_mirror_negates_deviations_and_readings_and_keeps_own_actions():
     assert (flip[layout.history_size:] == -1).all() and flip.size == layout.size
 
 
-def test_a_sign_invariant_defender_plays_the_same_weights_on_the_mirrored_episode():
-    cfg = resolve_train_config("follow", overrides=SYMMETRIC)
+@pytest.mark.parametrize("extractor", ["SignInvariantExtractor", "FlattenExtractor"])
+def test_a_sign_invariant_defender_plays_the_same_weights_on_the_mirrored_episode(extractor):
+    cfg = resolve_train_config("follow", overrides=[
+        "defender.n_envs=1", f"defender.hyperparams.policy_kwargs.features_extractor_class={extractor}"])
     env = make_role_env(cfg, "defender", 1, 0)
     model = build_model(cfg.defender.algo, cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
     flip = sign_flip(env.env_method("observation_layout")[0]).numpy()
@@ -44,9 +46,12 @@ def test_a_sign_invariant_defender_plays_the_same_weights_on_the_mirrored_episod
         return np.array(actions), np.array(values)
 
     (actions, values), (mirrored, mirrored_values) = play(episode), play(episode * flip)
+    assert np.ptp(actions) > 0  # not a constant policy, which would pass any symmetry test
+    if extractor == "FlattenExtractor":  # SB3's default sees the sign, so the test can tell them apart
+        assert not np.allclose(actions, mirrored, atol=1e-3)
+        return
     np.testing.assert_allclose(actions, mirrored, atol=1e-6)
     np.testing.assert_allclose(values, mirrored_values, atol=1e-6)
-    assert np.ptp(actions) > 0  # not a constant policy, which would pass any symmetry test
     env.close()
 
 
@@ -54,7 +59,7 @@ def test_an_unknown_features_extractor_names_the_valid_ones():
     cfg = resolve_train_config("follow", overrides=["defender.n_envs=1",
                                                     "defender.hyperparams.policy_kwargs.features_extractor_class=Nope"])
     env = make_role_env(cfg, "defender", 1, 0)
-    with pytest.raises(ConfigError, match="features_extractor_class = 'Nope'; valid: \\['SignInvariantExtractor'\\]"):
+    with pytest.raises(ConfigError, match="features_extractor_class = 'Nope'; valid: \\['FlattenExtractor', 'SignInvariantExtractor'\\]"):
         build_model(cfg.defender.algo, cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
     env.close()
 
