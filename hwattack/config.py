@@ -173,7 +173,7 @@ class ObservationConfig(_Strict):
     # bias too small for the first one's window shows in it, a switch still shows in the first). 0: off.
     # 20, not 50: a beacon bias of one noise std reads 6.2 in it, under the clip at 10, where a full
     # bias that has just left reads 10 for 3.6 s, not for 11.4 s as in a 50-step average, which
-    # could not tell the two apart (docs/benchmarks.md, "The defender's observation and policy").
+    # could not tell the two apart (docs/benchmarks.md, "How the defaults were chosen").
     readings_smoothing_slow: float = Field(20.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
 
     @model_validator(mode="after")
