@@ -46,13 +46,13 @@ def test_a_sign_invariant_defender_plays_the_same_weights_on_the_mirrored_episod
         return np.array(actions), np.array(values)
 
     (actions, values), (mirrored, mirrored_values) = play(episode), play(episode * flip)
+    env.close()
     assert np.ptp(actions) > 0  # not a constant policy, which would pass any symmetry test
     if extractor == "FlattenExtractor":  # SB3's default sees the sign, so the test can tell them apart
         assert not np.allclose(actions, mirrored, atol=1e-3)
         return
     np.testing.assert_allclose(actions, mirrored, atol=1e-6)
     np.testing.assert_allclose(values, mirrored_values, atol=1e-6)
-    env.close()
 
 
 def test_an_unknown_features_extractor_names_the_valid_ones():
