@@ -42,7 +42,9 @@ comparison: $(STAMP)
 	$(BIN)/hwattack $(COMPARISON)
 	mkdir -p docs/img/comparison
 	cp $(COMPARISON_OUT)/*.png docs/img/comparison/
-	sed 's#](\([a-z]*-[A-Za-z0-9_.-]*\.png\))#](img/comparison/\1)#' $(COMPARISON_OUT)/compare.md > docs/comparison.md
+	# the command as documented writes to the default folder, whichever COMPARISON_OUT ran it
+	sed -e 's#](\([a-z]*-[A-Za-z0-9_.-]*\.png\))#](img/comparison/\1)#' \
+		-e 's#--out $(COMPARISON_OUT)`#--out runs/comparison`#' $(COMPARISON_OUT)/compare.md > docs/comparison.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info
