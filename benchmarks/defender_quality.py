@@ -269,11 +269,17 @@ def report(results: list[dict]) -> None:
 
     seeds = [str(r["training_seed"]) for r in results]
     first = results[0]
-    scan = ", ".join(first["scan"]) if "scan" in first else f"{first['br_seeds']} x {first['attacker_algo']}"
-    scanned = ("no (d) scan" if first.get("no_scan") else
-               f"{first['scan_episodes']} per scan attack; best-response scan per threat model: {scan}, {first['br_steps']} "
-               f"steps each, and a search of {first['search_trials']} proposals")
-    print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({scanned}); {first['machine']}; "
+
+    def scanned(r: dict) -> str:
+        if r.get("no_scan"):
+            return "no (d) scan"
+        scan = ", ".join(r["scan"]) if "scan" in r else f"{r['br_seeds']} x {r['attacker_algo']}"
+        return (f"{r['scan_episodes']} per scan attack; best-response scan per threat model: {scan}, {r['br_steps']} "
+                f"steps each, and a search of {r['search_trials']} proposals")
+
+    scans = [scanned(r) for r in results]
+    scan_text = scans[0] if len(set(scans)) == 1 else "; ".join(f"seed {r['training_seed']}: {t}" for r, t in zip(results, scans))
+    print(f"\n{first['episodes']} episodes per cell from seed {first['eval_seed']} ({scan_text}); {first['machine']}; "
           f"{', '.join(str(r['seconds']) + ' s' for r in results)}\n")
     rows = []
     for key, (what, bound) in TARGETS.items():
@@ -290,6 +296,8 @@ def report(results: list[dict]) -> None:
     if any("mechanism_targets" in r and r.get("defender") != r["mechanism"] for r in results):
         columns.append(Column("mechanism", f"{results[0]['mechanism']} (no learning)"))
     print(Table([*columns, Column("bound")], rows).markdown())
+    if len(results) > 1:
+        print(side_by_side(results, labels))
     for r in results:
         names = ["learned", *[d for d in (*BASELINES, *FEEDBACK_BASELINES) if d in r["cells"]["none"]]]
         cells = [{"attack": attack, **{d: f"{row[d]['mean_abs_deviation']:.3g} ({row[d]['collision_rate']:.0%})" for d in names if d in row}}
@@ -305,6 +313,31 @@ def report(results: list[dict]) -> None:
             print(f"{threat} threat: strongest scripted {which['scripted']!r} (regret {sc['mean_regret']:.3g} m^2, "
                   f"{sc['mean_abs_deviation']:.3g} m), strongest adaptive attack {which['best_response']!r} "
                   f"(regret {br['mean_regret']:.3g} m^2, {br['mean_abs_deviation']:.3g} m)")
+
+
+def side_by_side(results: list[dict], labels: list[str]) -> str:
+    """Mean |deviation| per cell: the learned defender of every run, then the baselines of the first
+    (they play the same episodes for every run); the scan rows give each run's strongest adaptive
+    attack, with the mechanism against that same attacker in brackets."""
+    from hwattack.tables import Column, Table, text
+
+    first = results[0]["cells"]
+    shared = [a for a in first if " scan: " not in a and " best response " not in a and not a.endswith(" search")
+              and all(a in r["cells"] for r in results)]
+    baselines = [d for d in (*BASELINES, *FEEDBACK_BASELINES) if d in first["none"]]
+    rows = [{"attack": a, **{f"run {i}": f"{r['cells'][a]['learned']['mean_abs_deviation']:.3g}" for i, r in enumerate(results)},
+             **{d: f"{first[a][d]['mean_abs_deviation']:.3g}" for d in baselines if d in first[a]}} for a in shared]
+    for threat in [t for t in results[0].get("strongest", {}) if all(t in r.get("strongest", {}) for r in results)]:
+        row = {"attack": f"{threat} threat, strongest adaptive attack"}
+        for i, r in enumerate(results):
+            cell = r["cells"][r["strongest"][threat]["best_response"]]
+            mechanism = r.get("mechanism", "spacing_rate_gated")
+            row[f"run {i}"] = f"{cell['learned']['mean_abs_deviation']:.3g}" + (
+                f" ({cell[mechanism]['mean_abs_deviation']:.3g})" if mechanism in cell else "")
+        rows.append(row)
+    columns = [text("attack"), *(Column(f"run {i}", label) for i, label in enumerate(labels)), *(Column(d) for d in baselines)]
+    return Table(columns, rows, title="mean |deviation| in m; scan rows: the run's strongest adaptive attack "
+                 "(the mechanism against the same attacker)").markdown()
 
 
 if __name__ == "__main__":

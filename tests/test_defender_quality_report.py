@@ -1,0 +1,38 @@
+"""benchmarks/defender_quality.py --report: the side-by-side table of several runs."""
+
+import importlib.util
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "defender_quality.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("defender_quality", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _result(seed: int, learned: float, br: float, mechanism_br: float) -> dict:
+    cell = lambda d: {"mean_abs_deviation": d, "collision_rate": 0.0, "mean_regret": d * d}  # noqa: E731
+    return {
+        "training_seed": seed,
+        "cells": {
+            "none": {"learned": cell(0.14), "oracle": cell(0.14), "inverse_variance": cell(0.14)},
+            "beacon +0.1 tau": {"learned": cell(learned), "oracle": cell(0.17), "inverse_variance": cell(0.34)},
+            "switching best response ppo": {"learned": cell(br), "spacing_rate_gated": cell(mechanism_br)},
+        },
+        "strongest": {"switching": {"best_response": "switching best response ppo", "scripted": "beacon +0.1 tau"}},
+    }
+
+
+def test_side_by_side_has_every_runs_learned_column_and_the_first_runs_baselines():
+    table = _script().side_by_side([_result(0, 0.16, 0.18, 0.2), _result(7, 0.21, 0.83, 0.21)], ["seed 0", "seed 7"])
+    lines = table.splitlines()
+    header = next(line for line in lines if line.startswith("| attack"))
+    assert header.split("|")[2:4] == [" seed 0 ", " seed 7 "] and "oracle" in header and "inverse_variance" in header
+    small = next(line for line in lines if line.startswith("| beacon +0.1 tau"))
+    assert [c.strip() for c in small.split("|")[1:6]] == ["beacon +0.1 tau", "0.16", "0.21", "0.17", "0.34"]
+    assert not any(line.startswith("| switching best response") for line in lines)  # scan cells: in the scan row only
+    scan = next(line for line in lines if line.startswith("| switching threat, strongest adaptive attack"))
+    assert [c.strip() for c in scan.split("|")[2:4]] == ["0.18 (0.2)", "0.83 (0.21)"]
