@@ -38,7 +38,12 @@ schedule:
 validation:                # keep the best of the round defenders on held-out episodes
   every: 30000
   episodes: 2
-  attacks: [none, constant:beacon, switching, piecewise]
+  # the worst cell decides (its mean |deviation| over the oracle's or one sensor's, whichever is
+  # lower): the mean over a few attacks kept, on the make-train seed, a checkpoint that had stopped
+  # dropping a beacon biased by one noise std (2.2x the oracle) over one that still did (1.08x)
+  aggregate: worst
+  attacks: [none, switching, multiplex, piecewise, constant]
+  held_biases: [1.0, 0.5, 0.2, 0.1, 0.05]   # [tau_k] on each sensor, both signs
   # the rounds' checkpoints, which have met a learned attacker. last_round (only those that have met
   # every snapshot) kept a later checkpoint on seed 2: its worst best response fell from 0.55 to
   # 0.45 m, but a held two-sensor bias rose from 0.53 to 0.72 m (docs/benchmarks.md)

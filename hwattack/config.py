@@ -435,9 +435,14 @@ class EvaluationConfig(_Strict):
 class ValidationConfig(_Strict):
     """Keep the defender checkpoint that plays best on held-out validation episodes.
 
-    Score: the mean over ``attacks`` of the mean |deviation| over ``episodes`` episodes (seeds
-    seed, seed+1, ...: apart from training, evaluation and the benchmarks). ``every = 0`` keeps the
-    last defender instead.
+    Score (``aggregate``), on ``episodes`` episodes per cell (seeds seed, seed+1, ...: apart from
+    training, evaluation and the benchmarks): ``mean``, the mean over ``attacks`` of the mean
+    |deviation|; ``worst``, the largest over the cells of the defender's mean |deviation| over the
+    best reference's on the same episodes (the oracle, or one sensor alone: whichever is lower). The
+    cells of ``worst`` are ``attacks`` in both signs and a constant bias of each size in
+    ``held_biases`` [tau_k] on each sensor of the surface, both signs: the threat model's scripted
+    scan, whose strongest attack decides (as ATLA keeps the strongest attack of a scan).
+    ``every = 0`` keeps the last defender instead.
     """
 
     every: int = Field(30_000, ge=0, le=MAX_STEPS)  # defender env steps between validations (and at each phase end)
@@ -445,6 +450,8 @@ class ValidationConfig(_Strict):
     seed: int = Field(seeds.VALIDATION, ge=0, le=MAX_SEED - MAX_EPISODES)
     # whole-surface attacks by default, valid on any surface; follow.yaml targets the beacon
     attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
+    aggregate: Literal["mean", "worst"] = "mean"
+    held_biases: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list)  # with worst
     # The checkpoints that may be kept: all (the warm-up's too), rounds (only those that have met a
     # learned attacker; with no rounds nothing is validated and the last defender is kept), or
     # last_round (only the last defender phase's, which have met every attacker snapshot)
@@ -461,6 +468,8 @@ class ValidationConfig(_Strict):
 
     @model_validator(mode="after")
     def _attacks_to_score(self):
+        if self.held_biases and self.aggregate != "worst":
+            raise ValueError("held_biases are cells of aggregate: worst; with aggregate: mean they are not played")
         if self.every and not self.attacks:
             raise ValueError("attacks is empty; validation scores the defender against at least one attacker "
                              "spec (or set every = 0 to keep the last defender)")

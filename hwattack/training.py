@@ -12,6 +12,7 @@ inside the env (the RARL / ATLA pattern):
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import inspect
 import json
@@ -33,7 +34,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 from hwattack.callbacks import BestDefenderCallback, GameMetricsCallback, ScheduleProgressCallback
 from pydantic import ValidationError
 
-from hwattack.config import (ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, TrainConfig, deep_merge,
+from hwattack.config import (ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, ScenarioConfig, TrainConfig, deep_merge,
                              format_validation_error, one_line, quote)
 from hwattack.envs.follow import FollowEnv
 from hwattack.envs.batched import batchable
@@ -687,8 +688,9 @@ def train(
     validation = None
     if selector is not None and selector.best_step is not None:
         validation = selector.state_dict() | {"kept_step": selector.best_step, "final_step": int(defender.num_timesteps)}
-        log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f} m; "
-            f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f} m)")
+        unit = " m" if cfg.validation.aggregate == "mean" else "x the best reference"
+        log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f}{unit}; "
+            f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f}{unit})")
         defender = algo_class(cfg.defender.algo).load(best_path, device=DEVICE)
     return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation)
 
@@ -721,13 +723,58 @@ def train_best_response(cfg: TrainConfig, defender: Callable[[], Player], steps:
 
 
 def validation_score(cfg: TrainConfig, model) -> float:
-    """Mean over ``validation.attacks`` of the defender's mean |deviation| [m] on the validation seeds."""
+    """The defender's validation score (``validation.aggregate``): the mean over ``validation.attacks``
+    of its mean |deviation| [m] on the validation seeds, or its worst ratio to the best reference."""
     from hwattack.evaluation import mean_abs_deviation_batched
 
     v = cfg.validation
-    attackers = spec_factories(v.attacks, "attacker")
-    scores = mean_abs_deviation_batched(cfg.scenario, ModelPlayer(model, "defender"), attackers, v.episodes, v.seed)
-    return float(np.mean(list(scores.values())))
+    if v.aggregate == "mean":
+        attackers = spec_factories(v.attacks, "attacker")
+        scores = mean_abs_deviation_batched(cfg.scenario, ModelPlayer(model, "defender"), attackers, v.episodes, v.seed)
+        return float(np.mean(list(scores.values())))
+    learned = ModelPlayer(model, "defender")
+    scores = {name: value for scenario, attackers in validation_cells(cfg)
+              for name, value in mean_abs_deviation_batched(scenario, learned, attackers, v.episodes, v.seed).items()}
+    reference = _validation_reference(cfg)
+    return max(scores[name] / reference[name] for name in scores)
+
+
+def validation_cells(cfg: TrainConfig) -> list[tuple[ScenarioConfig, dict[str, Callable[[], Player]]]]:
+    """The cells of ``validation.aggregate: worst``, grouped by the scenario they play in: the
+    attacks in both signs (an attack without a sign once) and the held biases on every sensor of the
+    surface, both signs."""
+    from hwattack.players import ATTACKERS, FixedBiasAttack, validate_spec
+
+    v, scenario = cfg.validation, cfg.scenario
+    groups = []
+    for sign in (1, -1):
+        signed = scenario.model_copy(update={"attack": scenario.attack.model_copy(update={"sign": sign})})
+        attackers = {f"{spec} ({sign:+d})": spec_factory(spec, "attacker") for spec in v.attacks
+                     if sign == 1 or ATTACKERS[validate_spec(spec, "attacker")[0]].signed}
+        attackers |= {f"{sensor} {sign * size:+g} tau": functools.partial(FixedBiasAttack, sign * size, (sensor,))
+                      for sensor in scenario.attack.surface for size in v.held_biases}
+        groups.append((signed, attackers))
+    return groups
+
+
+_VALIDATION_REFERENCE: dict[str, dict[str, float]] = {}
+
+
+def _validation_reference(cfg: TrainConfig) -> dict[str, float]:
+    """Per validation cell, the lower mean |deviation| of the oracle and of the best single sensor,
+    computed once per game and validation set (every validation of a run plays the same episodes)."""
+    from hwattack.evaluation import evaluate, summarize
+
+    v = cfg.validation
+    key = json.dumps([cfg.scenario.model_dump(mode="json"), v.model_dump(mode="json")], sort_keys=True)
+    if key not in _VALIDATION_REFERENCE:
+        references = spec_factories(["oracle", *(f"static:{s}" for s in cfg.scenario.attack.surface)], "defender")
+        best: dict[str, float] = {}
+        for scenario, attackers in validation_cells(cfg):
+            for r in summarize(evaluate(scenario, references, attackers, v.episodes, v.seed)):
+                best[r.attacker] = min(best.get(r.attacker, math.inf), r.mean_abs_deviation)
+        _VALIDATION_REFERENCE[key] = best
+    return _VALIDATION_REFERENCE[key]
 
 
 def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float, surface=None,

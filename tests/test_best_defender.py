@@ -5,7 +5,7 @@ import json
 import pytest
 
 from hwattack.callbacks import BestDefenderCallback
-from hwattack.config import resolve_train_config
+from hwattack.config import ConfigError, resolve_train_config
 from hwattack.training import train
 
 
@@ -156,3 +156,55 @@ def test_batched_validation_plays_the_same_episodes_as_evaluate(algo):
         assert batched[r.attacker] == pytest.approx(r.mean_abs_deviation, rel=1e-6)
         for key in ("mean_abs_deviation", "final_abs_deviation", "mean_regret", "collision_rate"):
             assert getattr(cells[r.attacker], key) == pytest.approx(getattr(r, key), rel=1e-6, abs=1e-12)
+
+
+def _worst_config(*extra: str):
+    return resolve_train_config("follow", overrides=[
+        "scenario.duration=20", "validation.episodes=1", "validation.aggregate=worst",
+        "validation.attacks=[none, constant, piecewise]", "validation.held_biases=[1.0, 0.1]", *extra])
+
+
+def test_worst_validation_plays_signed_attacks_both_ways_and_held_biases_on_every_sensor():
+    from hwattack.training import validation_cells
+
+    groups = validation_cells(_worst_config())
+    assert [scenario.attack.sign for scenario, _ in groups] == [1, -1]
+    names = [set(attackers) for _, attackers in groups]
+    sensors = ("camera", "radar", "beacon", "roadside")
+    assert names[0] == {"none (+1)", "constant (+1)", "piecewise (+1)", *(f"{s} +{f:g} tau" for s in sensors for f in (1, 0.1))}
+    assert names[1] == {"constant (-1)", *(f"{s} -{f:g} tau" for s in sensors for f in (1, 0.1))}  # none and piecewise draw no sign
+
+
+def test_the_worst_validation_reference_is_the_lowest_of_the_oracle_and_each_sensor_alone():
+    from hwattack.evaluation import evaluate, summarize
+    from hwattack.players import spec_factories
+    from hwattack.training import _validation_reference, validation_cells
+
+    cfg = _worst_config()
+    reference = _validation_reference(cfg)
+    scenario, attackers = validation_cells(cfg)[0]
+    defenders = ["oracle", "static:camera", "static:radar", "static:beacon", "static:roadside"]
+    cells = ("constant (+1)", "beacon +1 tau")
+    rows = summarize(evaluate(scenario, spec_factories(defenders, "defender"), {k: attackers[k] for k in cells}, 1, cfg.validation.seed))
+    by = {(r.attacker, r.defender): r.mean_abs_deviation for r in rows}
+    assert by["constant (+1)", "static:camera"] < by["constant (+1)", "oracle"]  # every sensor biased: no clean one
+    for cell in cells:
+        assert reference[cell] == pytest.approx(min(by[cell, d] for d in defenders))
+
+
+def test_the_worst_validation_score_is_the_largest_ratio_to_the_reference(monkeypatch):
+    from hwattack import evaluation, training
+
+    cfg = _worst_config()
+    names = [name for _, attackers in training.validation_cells(cfg) for name in attackers]
+    reference = {name: 0.2 for name in names}
+    monkeypatch.setattr(training, "_validation_reference", lambda cfg: reference)
+    monkeypatch.setattr(training, "ModelPlayer", lambda model, role: None)
+    monkeypatch.setattr(evaluation, "mean_abs_deviation_batched", lambda scenario, learned, attackers, episodes, seed:
+                        {name: 0.5 if name == "radar -0.1 tau" else 0.2 for name in attackers})
+    assert training.validation_score(cfg, model=None) == pytest.approx(2.5)
+
+
+def test_held_biases_need_the_worst_aggregate():
+    with pytest.raises(ConfigError, match="held_biases"):
+        resolve_train_config("follow", overrides=["validation.held_biases=[0.1]"])
