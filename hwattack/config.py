@@ -469,7 +469,7 @@ class ValidationConfig(_Strict):
     @model_validator(mode="after")
     def _attacks_to_score(self):
         if self.held_biases and self.aggregate != "worst":
-            raise ValueError("held_biases are cells of aggregate: worst; with aggregate: mean they are not played")
+            raise ValueError("held_biases are cells of aggregate: worst, which mean does not play; with aggregate: mean set held_biases: []")
         if self.every and not self.attacks:
             raise ValueError("attacks is empty; validation scores the defender against at least one attacker "
                              "spec (or set every = 0 to keep the last defender)")

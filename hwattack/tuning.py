@@ -5,7 +5,7 @@ an interrupted study continues and a second process (or a machine sharing the fi
 
 Each trial trains the scenario's schedule scaled to ``timesteps`` env steps with the proposed
 defender hyperparameters (the attacker keeps its own) and scores the defender it keeps on the
-validation episodes (mean |deviation| [m], lower is better).
+validation episodes (``validation.aggregate``: the worst cell over the best reference, by default; lower is better).
 """
 
 from __future__ import annotations
@@ -148,14 +148,14 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
             # at different steps, and the median pruner compares trials at equal step keys
             trial.report(score, next(reports))
             if trial.should_prune():
-                raise optuna.TrialPruned(f"validation {score:.3f} m at step {step}")
+                raise optuna.TrialPruned(f"validation {score:.3f} at step {step}")
 
         started = time.perf_counter()
         trial_dir = out / f"trial_{trial.number}"  # numbers never repeat within a study
         trial_dir.mkdir(parents=True, exist_ok=True)
         result = train(trial_cfg, trial_dir, seed + trial.number, log=lambda m: None, on_validation=report)
         score = validation_score(trial_cfg, result.defender)
-        log(f"trial {trial.number}: validation {score:.3f} m in {time.perf_counter() - started:.0f} s, {params}")
+        log(f"trial {trial.number}: validation {score:.3f} in {time.perf_counter() - started:.0f} s, {params}")
         return score
 
     study.optimize(objective, n_trials=trials, catch=())

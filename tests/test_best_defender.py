@@ -207,4 +207,4 @@ def test_the_worst_validation_score_is_the_largest_ratio_to_the_reference(monkey
 
 def test_held_biases_need_the_worst_aggregate():
     with pytest.raises(ConfigError, match="held_biases"):
-        resolve_train_config("follow", overrides=["validation.held_biases=[0.1]"])
+        resolve_train_config("follow", overrides=["validation.aggregate=mean"])  # follow's held biases, unplayed
