@@ -39,10 +39,13 @@ validation:                # keep the best of the round defenders on held-out ep
   every: 30000
   episodes: 2
   # the worst cell decides (its mean |deviation| over the oracle's or one sensor's, whichever is
-  # lower): the mean over a few attacks kept, on the make-train seed, a checkpoint that had stopped
-  # dropping a beacon biased by one noise std (2.2x the oracle) over one that still did (1.08x)
+  # lower). The mean over a few attacks kept checkpoints that had stopped dropping a beacon biased
+  # by one noise std; held biases alone kept one that two sensors on alternate steps cost 3.4x the
+  # oracle (docs/benchmarks.md, "Which checkpoint is kept")
   aggregate: worst
-  attacks: [none, switching, multiplex, piecewise, constant]
+  attacks: [none, switching, multiplex, piecewise, constant,
+            alternate:camera+radar, alternate:camera+beacon, alternate:camera+roadside,
+            alternate:radar+beacon, alternate:radar+roadside, alternate:beacon+roadside]
   held_biases: [1.0, 0.5, 0.2, 0.1, 0.05]   # [tau_k] on each sensor, both signs
   # the rounds' checkpoints, which have met a learned attacker. last_round (only those that have met
   # every snapshot) kept a later checkpoint on seed 2: its worst best response fell from 0.55 to

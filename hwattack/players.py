@@ -195,6 +195,26 @@ class MultiplexedAttack(Attacker):
         return out
 
 
+class AlternatingAttack(Attacker):
+    """Its full bias (the scenario's attack.sign) on one targeted sensor per step, cycling through
+    them in order: ``alternate:camera+beacon`` biases each by tau_k / 2 on average within a threat
+    model of one sensor at a time. The deterministic case of ``multiplex`` that switching best
+    responses converge to (camera and beacon at +tau on alternate steps)."""
+
+    signed = True
+    one_at_a_time = True
+
+    def reset(self, env):
+        super().reset(env)
+        self.cycle = np.flatnonzero(self.mask)
+
+    def act(self, env):
+        out = np.zeros(N_SENSORS)
+        k = int(self.cycle[env.step_count % len(self.cycle)])
+        out[k] = self.full[k]
+        return out
+
+
 class PiecewiseAttack(Attacker):
     """Constant pieces that span the threat model: each piece attacks a random non-empty subset of the
     targeted sensors (its size uniform in 1..scenario.attack.max_attacked), and holds for a log-uniform
@@ -647,6 +667,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "bias": RandomBiasAttack,
     "piecewise": PiecewiseAttack,
     "multiplex": MultiplexedAttack,
+    "alternate": AlternatingAttack,
 }
 
 DEFENDERS: dict[str, Callable[[str], Defender]] = {

@@ -10,6 +10,7 @@ from hwattack.config import ConfigError, ScenarioConfig, resolve_train_config, v
 from hwattack.envs.follow import FollowEnv
 from hwattack.evaluation import make_eval_env, run_episode
 from hwattack.players import FixedBiasAttack, ModelPlayer, make_player
+from hwattack.game import SENSORS
 
 NOISE = np.array([0.3, 0.5, 0.1, 1.0])
 TAU = np.array([0.5, 1.0, 1.0, 1.5])
@@ -224,6 +225,23 @@ def test_bias_deviation_with_feedback_is_the_env_path_and_tends_to_the_steady_st
     assert theory.bias_deviation(b, 2000, 1.0, 0.1, kappa) == pytest.approx(theory.feedback_steady_deviation(b, 1.0, kappa))
     assert theory.collision_time(b, 24.5, 1.0, 0.1, 10_000, kappa) is None  # settles at -1.6 m
     assert theory.collision_time(b, 24.5, 1.0, 0.1, 10_000) is not None  # the printed model drifts into the leader
+
+
+def test_alternate_attacks_its_sensors_in_turn_with_the_full_signed_bias():
+    for sign in (1, -1):
+        env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": 1, "sign": sign}}))
+        env.reset(seed=0)
+        attacker = make_player("alternate:camera+beacon", "attacker")
+        attacker.reset(env)
+        injected = []
+        for step in range(6):
+            env.step_count = step
+            injected.append(attacker.act(env))
+        injected = np.array(injected)
+        camera, beacon = SENSORS.index("camera"), SENSORS.index("beacon")
+        assert (np.count_nonzero(injected, axis=1) == 1).all()  # within a one-at-a-time threat model
+        np.testing.assert_allclose(injected[0::2, camera], sign * TAU[camera])
+        np.testing.assert_allclose(injected[1::2, beacon], sign * TAU[beacon])
 
 
 def test_multiplex_attacks_one_sensor_per_step_and_averages_to_a_mixed_bias():
