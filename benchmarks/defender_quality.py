@@ -331,7 +331,7 @@ def side_by_side(results: list[dict], labels: list[str]) -> str:
         row = {"attack": f"{threat} threat, strongest adaptive attack"}
         for i, r in enumerate(results):
             cell = r["cells"][r["strongest"][threat]["best_response"]]
-            mechanism = r.get("mechanism", "spacing_rate_gated")
+            mechanism = r.get("mechanism", MECHANISM)
             row[f"run {i}"] = f"{cell['learned']['mean_abs_deviation']:.3g}" + (
                 f" ({cell[mechanism]['mean_abs_deviation']:.3g})" if mechanism in cell else "")
         rows.append(row)
