@@ -4,6 +4,8 @@ held-out episodes, with the targets of the project's defender-quality issue.
     python benchmarks/defender_quality.py RUN_DIR [RUN_DIR ...]     # run folders of `hwattack train`
     python benchmarks/defender_quality.py --report RUN_DIR [...]     # the saved results, side by side
     python benchmarks/defender_quality.py RUN_DIR --no-scan          # (a)-(c), (e), (f) only: minutes, not an hour
+    python benchmarks/defender_quality.py RUN_DIR --candidates       # every validated defender of a run trained with
+                                                                     # validation.keep_candidates: which one a score keeps
 
 Every cell plays --episodes (default 20) seeded episodes from seed 2,000,000 (used neither in
 training nor in a run's own evaluation); every defender of a cell plays the same episodes. A full
@@ -34,6 +36,7 @@ the table to stdout; nothing is cached between runs of the script.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -66,6 +69,7 @@ OUTSIDE = [{"beacon": f} for f in (0.2, -0.2, 0.05, -0.05, 0.33, -0.33)] + [
     {"beacon": 0.1, "camera": -0.5}, {"beacon": -0.1, "camera": 0.5}, {"beacon": 0.2, "camera": 0.2},
     {"beacon": -0.2, "radar": 1.0}, {"beacon": 0.1, "radar": -0.5, "roadside": 1.0}]
 RESULTS = "defender_quality.json"
+CANDIDATE_RESULTS = "defender_quality-candidates.json"
 
 
 def main() -> None:
@@ -89,6 +93,10 @@ def main() -> None:
                         help="override a key of the run's config (repeatable)")
     parser.add_argument("--no-scan", action="store_true",
                         help="the main cells only, no (d) scan; results go to RUN/defender_quality-no-scan.json")
+    parser.add_argument("--candidates", action="store_true",
+                        help="score every validated defender in RUN/candidates (train with --set validation.keep_candidates=true) "
+                             "on the main cells and on alternation between every sensor pair, no scan, one row each; results "
+                             "go to RUN/defender_quality-candidates.json")
     args = parser.parse_args()
     if args.search_trials < 0:
         parser.error("--search-trials must be >= 0")
@@ -113,8 +121,28 @@ def main() -> None:
     results = RESULTS if args.defender is None else f"defender_quality-{args.defender.replace(':', '_')}.json"
     if args.no_scan:
         results = results.replace(".json", "-no-scan.json")
+    if args.candidates:
+        if args.defender is not None:
+            parser.error("--candidates scores a run's saved learned defenders; it takes no --defender")
+        args.no_scan, results = True, CANDIDATE_RESULTS
+        for run in args.runs:
+            if not sorted((run / "candidates").glob("step_*.zip")):
+                parser.error(f"{run}: no candidates/step_*.zip; train it with --set validation.keep_candidates=true")
     if args.report:
-        report([json.loads((run / results).read_text()) for run in args.runs])
+        loaded = [json.loads((run / results).read_text()) for run in args.runs]
+        if args.candidates:
+            for result in loaded:
+                report_candidates(result)
+        else:
+            report(loaded)
+        return
+    if args.candidates:
+        from hwattack.runs import atomic_write_json
+
+        for run in args.runs:
+            result = measure_candidates(run, args)
+            atomic_write_json(run / results, result)
+            report_candidates(result)
         return
     for run in args.runs:
         result = measure(run, args)
@@ -124,7 +152,42 @@ def main() -> None:
         report([result])
 
 
-def measure(run: Path, args) -> dict:
+def measure_candidates(run: Path, args) -> dict:
+    """Every saved validation candidate of ``run`` on the main cells and the alternation cells, with
+    the validation score training gave it and whether it was kept."""
+    from hwattack.runs import RunFolder, read_json
+
+    validation = read_json(run / "metrics.json").get("validation") or {}
+    scores = {int(step): score for step, score in validation.get("history", [])}
+    paths = sorted((run / "candidates").glob("step_*.zip"), key=lambda p: int(p.stem.removeprefix("step_")))
+    rows, baseline_rows = [], {}
+    for path in paths:
+        step = int(path.stem.removeprefix("step_"))
+        result = measure(run, args, model_path=path, alternation=True, baseline_rows=baseline_rows)
+        rows.append({"step": step, "validation_score": scores.get(step), "kept": step == validation.get("kept_step"),
+                     "targets": result["targets"], "seconds": result["seconds"]})
+    return {"run": str(run), "training_seed": result["training_seed"], "episodes": args.episodes, "eval_seed": args.eval_seed,
+            "aggregate": RunFolder.open(run).config().validation.aggregate, "candidates": rows}
+
+
+def report_candidates(result: dict) -> None:
+    from hwattack.tables import Column, Table, text
+
+    keys = ["a", "b", "c", "e", "f", "g", "alternate", "collisions"]
+    rows = [{"step": f"{r['step']:,}" + (" (kept)" if r["kept"] else ""),
+             "score": "-" if r["validation_score"] is None else f"{r['validation_score']:.3f}",
+             **{k: _target(r["targets"][k], k, TARGETS.get(k, ("", None))[1]) for k in keys}} for r in result["candidates"]]
+    unit = "m" if result["aggregate"] == "mean" else "x the best reference"
+    print(Table([text("step"), Column("score", f"validation ({result['aggregate']}, {unit})"),
+                 *(Column(k, f"({k})" if k != "alternate" else "worst alternate / oracle") for k in keys)], rows,
+                title=f"seed {result['training_seed']}: every validated defender, {result['episodes']} episodes per cell "
+                      f"from seed {result['eval_seed']}").markdown())
+
+
+def measure(run: Path, args, model_path: Path | None = None, alternation: bool = False, baseline_rows: dict | None = None) -> dict:
+    """The cells and targets of the defender in ``model_path`` (default RUN/defender.zip); with
+    ``alternation`` also alternate attacks on every sensor pair. ``baseline_rows`` caches the
+    baselines' rows between calls on one run."""
     from rich.progress import Progress
 
     from hwattack.compute import use_one_thread
@@ -140,7 +203,7 @@ def measure(run: Path, args) -> dict:
     started = time.perf_counter()
     cfg = override_config(RunFolder.open(run).config(), args.set)
     if args.defender is None:
-        model = load_model(cfg.defender.algo, run / "defender.zip")
+        model = load_model(cfg.defender.algo, model_path or run / "defender.zip")
         learned, learned_factory = ModelPlayer(model, "defender", name="learned"), model_factory(model, "defender")
     else:  # a baseline in the learned slot: every cell and best response scores it as "learned"
         learned, learned_factory = None, spec_factory(args.defender, "defender")
@@ -148,6 +211,7 @@ def measure(run: Path, args) -> dict:
     specs = BASELINES + (FEEDBACK_BASELINES if cfg.scenario.spacing_feedback.gain > 0 else [])
     baselines = spec_factories(specs, "defender")
     cells: dict[str, dict] = {}
+    baseline_rows = {} if baseline_rows is None else baseline_rows
     progress = Progress()
 
     def scenario(sign: int, threat: str | None = None):
@@ -160,7 +224,10 @@ def measure(run: Path, args) -> dict:
         rows = summarize(evaluate_batched(sc, learned, {name: attacker}, episodes, args.eval_seed) if learned else
                          evaluate(sc, {"learned": learned_factory}, {name: attacker}, episodes, args.eval_seed))
         if defenders:
-            rows += summarize(evaluate(sc, defenders, {name: attacker}, episodes, args.eval_seed))
+            key = (name, tuple(defenders), episodes)
+            if key not in baseline_rows:  # the baselines play the same episodes for every candidate of a run
+                baseline_rows[key] = summarize(evaluate(sc, defenders, {name: attacker}, episodes, args.eval_seed))
+            rows += baseline_rows[key]
         cells[name] = {r.defender: {"mean_abs_deviation": r.mean_abs_deviation, "mean_regret": r.mean_regret,
                                     "collision_rate": r.collision_rate, "episodes": r.episodes} for r in rows}
         progress.advance(task)
@@ -181,6 +248,9 @@ def measure(run: Path, args) -> dict:
                   (f"camera+radar {sign:+d} tau", bias(sign, "camera", "radar"), sign)]
     table += [("outside: " + ", ".join(f"{s} {f:+g}" for s, f in fractions.items()) + " tau",
                lambda fractions=fractions: FixedBiasAttack(fractions), 1) for fractions in OUTSIDE]
+    if alternation:  # one sensor per step in turn, at full bias: where switching best responses converge
+        pairs = itertools.combinations(cfg.scenario.attack.surface, 2)
+        table += [(f"alternate:{a}+{b} ({sign:+d})", spec(f"alternate:{a}+{b}"), sign) for a, b in pairs for sign in (1, -1)]
     scan = {} if args.no_scan else {"beacon": [], "switching": []}
     for threat, sensors in (("beacon", ["beacon"]), ("switching", list(cfg.scenario.attack.surface))):
         if threat not in scan:
@@ -235,6 +305,8 @@ def measure(run: Path, args) -> dict:
         f_cells = [n for n, _, _ in table if n.startswith(("constant:beacon", "beacon ", "camera+radar"))]
         targets["f"] = max(ratio(n, "oracle") for n in f_cells)
         targets["g"] = max(ratio(n, "oracle") for n, _, _ in table if n.startswith("outside: "))
+        if alternation:
+            targets["alternate"] = max(ratio(n, "oracle") for n, _, _ in table if n.startswith("alternate:"))
         targets["collisions"] = max(c[defender]["collision_rate"] for c in cells.values() if defender in c)
         return targets, strongest
 

@@ -18,15 +18,18 @@ class BestDefenderCallback(BaseCallback):
     :param every: env steps between validations
     :param state: ``state_dict()`` of an earlier instance, to continue a resumed run
     :param report: (env steps, score) -> None after every validation, e.g. a tuning trial's pruner
+    :param keep: (model, env steps) -> None after every validation, e.g. saves every candidate
     """
 
     def __init__(self, score: Callable[[object], float], save: Callable[[object], None], every: int,
-                 state: dict | None = None, verbose: int = 0, report: Callable[[int, float], None] | None = None):
+                 state: dict | None = None, verbose: int = 0, report: Callable[[int, float], None] | None = None,
+                 keep: Callable[[object, int], None] | None = None):
         super().__init__(verbose)
         self.score = score
         self.save = save
         self.every = every
         self.report = report
+        self.keep = keep
         state = state or {}
         self.best_score: float | None = state.get("best_score")
         self.best_step: int | None = state.get("best_step")
@@ -45,6 +48,8 @@ class BestDefenderCallback(BaseCallback):
         if self.best_score is None or value < self.best_score:
             self.best_score, self.best_step = value, int(self.num_timesteps)
             self.save(self.model)
+        if self.keep is not None:
+            self.keep(self.model, int(self.num_timesteps))
         if self.report is not None:
             self.report(int(self.num_timesteps), value)
 

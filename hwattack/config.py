@@ -456,6 +456,9 @@ class ValidationConfig(_Strict):
     # learned attacker; with no rounds nothing is validated and the last defender is kept), or
     # last_round (only the last defender phase's, which have met every attacker snapshot)
     candidates: Literal["all", "rounds", "last_round"] = "all"
+    # also save every validated defender to candidates/step_<env steps>.zip in the run folder, so that
+    # which one a score keeps can be checked afterwards (defender_quality.py --candidates)
+    keep_candidates: bool = False
 
     @model_validator(mode="before")
     @classmethod

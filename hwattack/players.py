@@ -199,7 +199,8 @@ class AlternatingAttack(Attacker):
     """Its full bias (the scenario's attack.sign) on one targeted sensor per step, cycling through
     them in order: ``alternate:camera+beacon`` biases each by tau_k / 2 on average within a threat
     model of one sensor at a time. The deterministic case of ``multiplex`` that switching best
-    responses converge to (camera and beacon at +tau on alternate steps)."""
+    responses converge to (camera and beacon at +tau on alternate steps). Without a target (a
+    training pool's ``alternate``) it draws a pair of the surface's sensors at every reset."""
 
     signed = True
     one_at_a_time = True
@@ -207,6 +208,8 @@ class AlternatingAttack(Attacker):
     def reset(self, env):
         super().reset(env)
         self.cycle = np.flatnonzero(self.mask)
+        if self.target is None and len(self.cycle) > 2:
+            self.cycle = np.sort(env.np_random.choice(self.cycle, size=2, replace=False))
 
     def act(self, env):
         out = np.zeros(N_SENSORS)

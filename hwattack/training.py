@@ -559,6 +559,15 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+CANDIDATES = "candidates"  # the run folder's validated defenders with validation.keep_candidates
+
+
+def keep_candidate(run: Path, model, step: int) -> Path:
+    """Save a validated defender as ``run/candidates/step_<step>.zip``."""
+    (run / CANDIDATES).mkdir(exist_ok=True)
+    return atomic_save_model(model, run / CANDIDATES / f"step_{step}.zip")
+
+
 def train(
     cfg: TrainConfig,
     run: Path,
@@ -610,6 +619,7 @@ def train(
             # interrupted phase stays on disk and is only replaced by a better one)
             state=state.get("validation"),
             report=on_validation,
+            keep=functools.partial(keep_candidate, run) if cfg.validation.keep_candidates else None,
         )
 
     plan = schedule_plan(cfg)

@@ -69,8 +69,8 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     cfg = resolve_train_config("follow", overrides=[
         "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
         "scenario.duration=5", "validation.every=512", "validation.episodes=1", "recording.enabled=false",
-        "validation.candidates=all", "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
-        "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
+        "validation.candidates=all", "validation.keep_candidates=true", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
+        "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
     ])
     # a score that is best at the second validation: the run must return that defender, not the last
     scores, seen = iter([3.0, 1.0, 2.0, 2.5, 2.5, 2.5, 2.5]), []
@@ -88,6 +88,12 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     assert not all(torch.equal(a, b) for a, b in zip(returned, seen[-1]))
     state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
     assert state["validation"]["best_score"] == 1.0
+    # keep_candidates: every validated defender, as it was validated, under its step
+    kept = sorted((tmp_path / training.CANDIDATES).glob("step_*.zip"), key=lambda p: int(p.stem[5:]))
+    assert [int(p.stem[5:]) for p in kept] == [step for step, _ in v["history"]]
+    for path, params in zip(kept, seen):
+        loaded = training.load_model(cfg.defender.algo, path)
+        assert all(torch.equal(a, b) for a, b in zip(loaded.policy.parameters(), params))
 
 
 def _validated_steps(tmp_path, monkeypatch, candidates: str, rounds: int):

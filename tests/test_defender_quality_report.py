@@ -36,3 +36,40 @@ def test_side_by_side_has_every_runs_learned_column_and_the_first_runs_baselines
     assert not any(line.startswith("| switching best response") for line in lines)  # scan cells: in the scan row only
     scan = next(line for line in lines if line.startswith("| switching threat, strongest adaptive attack"))
     assert [c.strip() for c in scan.split("|")[2:4]] == ["0.18 (0.2)", "0.83 (0.21)"]
+
+
+def test_candidates_scores_every_saved_validated_defender(tmp_path):
+    """--candidates on a tiny run trained with validation.keep_candidates: a row per saved defender,
+    each played from its own file, beside the validation score training gave it."""
+    import json
+    import subprocess
+    import sys
+
+    from test_cli import TINY
+
+    out = tmp_path / "runs"
+    train = [sys.executable, "-m", "hwattack", "train", "--scenario", "follow", "--timesteps", "512", "--seed", "3",
+             "--no-record", "--out", str(out), *TINY, "--set", "validation.keep_candidates=true",
+             "--set", "validation.every=64", "--set", "validation.episodes=1", "--set", "validation.candidates=all"]
+    proc = subprocess.run(train, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run,) = out.iterdir()
+    saved = sorted(int(p.stem.removeprefix("step_")) for p in (run / "candidates").glob("step_*.zip"))
+    history = json.loads((run / "metrics.json").read_text())["validation"]
+    assert saved == [step for step, _ in history["history"]] and len(saved) >= 2
+
+    score = [sys.executable, str(SCRIPT), str(run), "--candidates", "--episodes", "1", "--set", "scenario.duration=2"]
+    proc = subprocess.run(score, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((run / "defender_quality-candidates.json").read_text())["candidates"]
+    assert [r["step"] for r in rows] == saved
+    assert [r["validation_score"] for r in rows] == [s for _, s in history["history"]]
+    assert [r["step"] for r in rows if r["kept"]] == [history["kept_step"]]
+    assert all({"f", "alternate", "collisions"} <= set(r["targets"]) for r in rows)
+    assert len({json.dumps(r["targets"], sort_keys=True) for r in rows}) > 1  # each row plays its own defender
+    assert "(kept)" in proc.stdout and "worst alternate / oracle" in proc.stdout
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(bare), "--candidates"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "keep_candidates=true" in proc.stderr

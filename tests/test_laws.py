@@ -227,21 +227,35 @@ def test_bias_deviation_with_feedback_is_the_env_path_and_tends_to_the_steady_st
     assert theory.collision_time(b, 24.5, 1.0, 0.1, 10_000) is not None  # the printed model drifts into the leader
 
 
+def _alternation(spec: str, steps: int, seed: int = 0, sign: int = 1) -> np.ndarray:
+    """The injections of ``spec`` over ``steps`` steps of one episode, one row per step."""
+    env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": 1, "sign": sign}}))
+    env.reset(seed=seed)
+    attacker = make_player(spec, "attacker")
+    attacker.reset(env)
+    injected = []
+    for step in range(steps):
+        env.step_count = step
+        injected.append(attacker.act(env))
+    return np.array(injected)
+
+
 def test_alternate_attacks_its_sensors_in_turn_with_the_full_signed_bias():
     for sign in (1, -1):
-        env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": 1, "sign": sign}}))
-        env.reset(seed=0)
-        attacker = make_player("alternate:camera+beacon", "attacker")
-        attacker.reset(env)
-        injected = []
-        for step in range(6):
-            env.step_count = step
-            injected.append(attacker.act(env))
-        injected = np.array(injected)
+        injected = _alternation("alternate:camera+beacon", 6, sign=sign)
         camera, beacon = SENSORS.index("camera"), SENSORS.index("beacon")
         assert (np.count_nonzero(injected, axis=1) == 1).all()  # within a one-at-a-time threat model
         np.testing.assert_allclose(injected[0::2, camera], sign * TAU[camera])
         np.testing.assert_allclose(injected[1::2, beacon], sign * TAU[beacon])
+
+
+def test_alternate_without_a_target_draws_a_pair_of_the_surface_per_episode():
+    pairs = set()
+    for seed in range(30):
+        hit = [int(np.flatnonzero(row)[0]) for row in _alternation("alternate", 4, seed=seed)]
+        assert hit[0] != hit[1] and hit[:2] == hit[2:]  # two sensors, in turn
+        pairs.add(tuple(sorted(hit[:2])))
+    assert len(pairs) == 6  # every pair of the four sensors comes up
 
 
 def test_multiplex_attacks_one_sensor_per_step_and_averages_to_a_mixed_bias():
