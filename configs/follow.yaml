@@ -21,14 +21,12 @@ schedule:
   # and length, and clean stretches); hopping practises the moment a bias moves to another sensor;
   # multiplex switches every step between 2-4 sensors with held biases (how a one-at-a-time attacker
   # reaches several: switching best responses found it); constant is the all-sensor bias; random is
-  # white injection noise; bias:<sensor> holds a bias of random sign and size on one sensor all
-  # episode, each sensor alike (without them a beacon bias of one noise std cost two of five
-  # training seeds' defenders 1.3x and 1.7x the oracle's deviation). The warm-up plays the same pool. With
-  # observation.readings_slow_gate, alternating best responses and these held biases no longer pull
-  # the defender two ways: docs/benchmarks.md, "The slow average's gate".
+  # white injection noise. The warm-up plays the same pool. Without multiplex (and the mixed-sign
+  # pieces of PiecewiseAttack.P_COORDINATED), PPO best responses that alternate two sensors every
+  # step cost the defender 0.7-0.9 m; biases held all episode on the beacon (bias:beacon) fix the
+  # tau/10 beacon bias but open it to them again: docs/benchmarks.md, "The training pool".
   pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping,
-                  random, none, none, multiplex, multiplex, constant,
-                  bias:camera, bias:radar, bias:beacon, bias:roadside]
+                  random, none, none, multiplex, multiplex, constant]
   # the learning attacker may hit any one sensor at a time: over all four at once it finds the shared
   # bias that no fusion removes (piecewise already plays it), and teaches nothing about which to drop
   attacker_max_attacked: 1

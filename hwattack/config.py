@@ -175,19 +175,6 @@ class ObservationConfig(_Strict):
     # bias that has just left reads 10 for 3.6 s, not for 11.4 s as in a 50-step average, which
     # could not tell the two apart (docs/benchmarks.md, "How the defaults were chosen").
     readings_smoothing_slow: float = Field(20.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
-    # Defender only, with readings_smoothing_slow: the slow average takes a step's residual only when
-    # it is within this many noise stds of the reference (game.gated_exponential_average), so that
-    # the steps a sensor is attacked at full bias do not hide what its clean steps say: under the
-    # beacon and the camera biased on alternate steps the ungated average read "beacon biased"
-    # between its attacked steps, and defenders that dropped it paid 4-6x the oracle
-    # (docs/benchmarks.md, "The slow average's gate"). 0: off; no gate with readings_normalize: scale.
-    readings_slow_gate: float = Field(4.0, ge=0, le=100, allow_inf_nan=False)  # [noise std]
-
-    @property
-    def slow_gate(self) -> float:
-        """The gate the slow average plays: readings_slow_gate, or none when the residuals are not in
-        noise stds (the default gate is in those units)."""
-        return 0.0 if self.readings_normalize == "scale" else self.readings_slow_gate
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):

@@ -253,40 +253,6 @@ def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
         FollowEnv(config={"observation": {"readings_smoothing": 0, "readings_smoothing_slow": 40.0}})
 
 
-def test_gated_slow_average_skips_the_steps_a_sensor_reads_far_off():
-    """readings_slow_gate: the slow average takes a residual only within the gate (in noise stds).
-    Under camera and beacon alternating at full bias, the beacon's attacked steps (10 stds) stay
-    out, so its gated average reads clean while the ungated one is saturated; a beacon bias of one
-    noise std passes the gate and shows in both."""
-    from hwattack.players import FixedBiasAttack, make_player
-
-    def slow_blocks(attacker, gate: float, steps: int = 300):
-        env = FollowEnv(config={"duration": 40.0, "attack": {"max_attacked": 1},
-                                "observation": {"readings_normalize": "noise_std", "readings_slow_gate": gate}})
-        env.set_opponents([attacker])
-        obs, _ = env.reset(seed=4)
-        slow = np.zeros(4)
-        for _ in range(steps):
-            z = (env.readings - env.spacing_rate_speed) / env.noise_std
-            step = slow + (z - slow) / 20.0
-            slow = np.where(np.abs(z) <= gate, step, slow) if gate else step
-            assert np.allclose(obs[13:17], np.clip(slow, -10, 10), atol=1e-4)
-            obs, *_ = env.step(np.zeros(4))
-        return slow
-
-    beacon = game.SENSORS.index("beacon")
-    alternation = lambda: make_player("alternate:camera+beacon", "attacker")  # noqa: E731
-    gated, plain = slow_blocks(alternation, 4.0), slow_blocks(alternation, 0.0)
-    clean = 4.0 * game.exponential_average_std(20.0)  # 4 standard errors of a clean sensor's average
-    assert abs(gated[beacon]) < clean and plain[beacon] > 4.0
-    small_gated, small_plain = (slow_blocks(lambda: FixedBiasAttack(0.1, ("beacon",)), g) for g in (4.0, 0.0))
-    # one noise std, the bias itself, in both: beyond 4 standard errors of a clean average
-    assert small_gated[beacon] > clean and small_plain[beacon] > clean
-    assert small_gated[beacon] == pytest.approx(small_plain[beacon], rel=0.1) == pytest.approx(1.0, abs=0.35)
-    # the gate is in noise stds: residuals in other units are not gated
-    assert FollowEnv(config={"observation": {"readings_normalize": "scale"}}).params.observation.slow_gate == 0.0
-
-
 def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
     env = FollowEnv(config={"duration": 1.0, "observation": {"readings": "residual_to_median", "readings_normalize": "noise_std"}})
     obs, _ = env.reset(seed=0)

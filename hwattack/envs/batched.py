@@ -258,8 +258,7 @@ class BatchedPairs:
             residuals = self._residuals(idx)
             self.residual_average[idx] = game.exponential_average(self.residual_average[idx], residuals, obs.readings_smoothing)
             if obs.readings_smoothing_slow > 0:
-                self.residual_average_slow[idx] = game.gated_exponential_average(self.residual_average_slow[idx], residuals,
-                                                                                 obs.readings_smoothing_slow, obs.slow_gate)
+                self.residual_average_slow[idx] = game.exponential_average(self.residual_average_slow[idx], residuals, obs.readings_smoothing_slow)
 
     def _play(self, moves: list) -> None:
         p, f = self.params, self.params.follower

@@ -299,8 +299,7 @@ class FollowEnv(AbstractEnv):
             self.residual_average = game.exponential_average(self.residual_average, self._residuals(), smoothing)
             slow = self.params.observation.readings_smoothing_slow
             if slow > 0:
-                self.residual_average_slow = game.gated_exponential_average(self.residual_average_slow, self._residuals(), slow,
-                                                                            self.params.observation.slow_gate)
+                self.residual_average_slow = game.exponential_average(self.residual_average_slow, self._residuals(), slow)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
