@@ -16,7 +16,7 @@ from hwattack.game import N_SENSORS
 
 FEATURES_PER_STEP = N_SENSORS + 1  # own last action (4) + last deviation
 MAX_HISTORY = 1000  # steps, as ObservationConfig.history allows
-READINGS_BLOCKS = ("residuals", "average", "slow_average", "gated_average")
+READINGS_BLOCKS = ("residuals", "average", "slow_average")
 
 
 @dataclass(frozen=True)
