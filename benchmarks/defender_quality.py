@@ -124,9 +124,11 @@ def main() -> None:
     if args.candidates:
         if args.defender is not None:
             parser.error("--candidates scores a run's saved learned defenders; it takes no --defender")
+        from hwattack.training import CANDIDATES
+
         args.no_scan, results = True, CANDIDATE_RESULTS
         for run in args.runs:
-            if not sorted((run / "candidates").glob("step_*.zip")):
+            if not sorted((run / CANDIDATES).glob("step_*.zip")):
                 parser.error(f"{run}: no candidates/step_*.zip; train it with --set validation.keep_candidates=true")
     if args.report:
         loaded = [json.loads((run / results).read_text()) for run in args.runs]
@@ -156,10 +158,11 @@ def measure_candidates(run: Path, args) -> dict:
     """Every saved validation candidate of ``run`` on the main cells and the alternation cells, with
     the validation score training gave it and whether it was kept."""
     from hwattack.runs import RunFolder, read_json
+    from hwattack.training import CANDIDATES
 
     validation = read_json(run / "metrics.json").get("validation") or {}
     scores = {int(step): score for step, score in validation.get("history", [])}
-    paths = sorted((run / "candidates").glob("step_*.zip"), key=lambda p: int(p.stem.removeprefix("step_")))
+    paths = sorted((run / CANDIDATES).glob("step_*.zip"), key=lambda p: int(p.stem.removeprefix("step_")))
     rows, baseline_rows = [], {}
     for path in paths:
         step = int(path.stem.removeprefix("step_"))
