@@ -11,6 +11,12 @@ scenario:
   attack:                  # the threat model: every sensor, any number at once
     surface: [camera, radar, beacon, roadside]
     max_attacked: 4
+  observation:
+    # a fourth readings block: the slow average of the steps within 4 noise stds. Between the attacked
+    # steps of an alternation it reads what a sensor's clean steps say, where the ungated average reads
+    # "biased" as under a small held bias; the defender needs both to tell the two apart
+    # (docs/benchmarks.md, "The gated fourth block")
+    readings_gated_slow: 4.0
 defender:
   algo: recurrent_ppo
 attacker:
@@ -20,13 +26,14 @@ schedule:
   # piecewise spans the threat model (constant pieces on random sensor subsets, of random sign, size
   # and length, and clean stretches); hopping practises the moment a bias moves to another sensor;
   # multiplex switches every step between 2-4 sensors with held biases (how a one-at-a-time attacker
-  # reaches several: switching best responses found it); constant is the all-sensor bias; random is
-  # white injection noise. The warm-up plays the same pool. Without multiplex (and the mixed-sign
+  # reaches several: switching best responses found it); constant is the all-sensor bias, listed
+  # twice: listed once, two seeds in four paid 1.13-1.21x camera-only under it; random is white
+  # injection noise. The warm-up plays the same pool. Without multiplex (and the mixed-sign
   # pieces of PiecewiseAttack.P_COORDINATED), PPO best responses that alternate two sensors every
   # step cost the defender 0.7-0.9 m; biases held all episode on the beacon (bias:beacon) fix the
   # tau/10 beacon bias but open it to them again: docs/benchmarks.md, "The training pool".
   pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping,
-                  random, none, none, multiplex, multiplex, constant]
+                  random, none, none, multiplex, multiplex, constant, constant]
   # the learning attacker may hit any one sensor at a time: over all four at once it finds the shared
   # bias that no fusion removes (piecewise already plays it), and teaches nothing about which to drop
   attacker_max_attacked: 1

@@ -175,6 +175,10 @@ class ObservationConfig(_Strict):
     # bias that has just left reads 10 for 3.6 s, not for 11.4 s as in a 50-step average, which
     # could not tell the two apart (docs/benchmarks.md, "How the defaults were chosen").
     readings_smoothing_slow: float = Field(20.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
+    # Defender only, with readings_smoothing_slow: a fourth block, the slow average of the steps whose
+    # residual is within this many noise stds (game.gated_exponential_average). Between the attacked
+    # steps of an alternation it reads what a sensor's clean steps say; the ungated block stays. 0: off.
+    readings_gated_slow: float = Field(0.0, ge=0, le=100, allow_inf_nan=False)  # [noise std]
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
@@ -183,6 +187,10 @@ class ObservationConfig(_Strict):
                 raise ValueError(f"{name} = {getattr(self, name):g}: an average over fewer than 1 step; give 0 (off) or >= 1")
         if self.readings_smoothing_slow and not self.readings_smoothing:
             raise ValueError("readings_smoothing_slow needs readings_smoothing > 0 (the slow average is the second one)")
+        if self.readings_gated_slow and not self.readings_smoothing_slow:
+            raise ValueError("readings_gated_slow gates the slow average; it needs readings_smoothing_slow > 0")
+        if self.readings_gated_slow and self.readings_normalize == "scale":
+            raise ValueError("readings_gated_slow is in noise stds; it needs readings_normalize: noise_std or standard_error (not scale)")
         return self
 
 

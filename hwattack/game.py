@@ -94,6 +94,17 @@ def exponential_average(previous, value, steps: float):
     return previous + (value - previous) / steps  # floats stay Python floats: this runs every step
 
 
+def gated_exponential_average(previous, value, steps: float, gate: float):
+    """exponential_average of the steps where |value| <= ``gate`` (value in noise stds), held on the
+    others: an innovation gate, as a gated Kalman filter drops an outlying measurement. A bias
+    hidden in the noise still moves it; a reading far off (a full bias on a precise sensor, or
+    the attacked steps of an alternation) does not, so between two attacked steps a sensor's gated
+    average reads what its clean steps say. ``gate = 0``: no gate."""
+    if gate <= 0:
+        return exponential_average(previous, value, steps)
+    return np.where(np.abs(value) <= gate, previous + (value - previous) / steps, previous)
+
+
 def exponential_average_std(steps: float) -> float:
     """The stationary std of exponential_average over unit white noise: 1 / sqrt(2 steps - 1)
     (the average's variance a^2 / (1 - (1 - a)^2) with a = 1 / steps)."""

@@ -4,7 +4,8 @@ every policy that looks inside one (the paper's HistoryLSTM, an embedded model) 
     [ steps x (own last action (4), last deviation) | defender only: 4 per readings block ]
 
 The readings blocks, in order, are the current residuals and, when their smoothing is on, the
-fast and the slow exponential averages of them, each in the units observation.readings_normalize
+fast and the slow exponential averages of them and the slow average of the steps within
+observation.readings_gated_slow noise stds, each in the units observation.readings_normalize
 gives (by default standard errors: ~N(0, 1) for a clean sensor in every block).
 """
 
@@ -16,7 +17,7 @@ from hwattack.game import N_SENSORS
 
 FEATURES_PER_STEP = N_SENSORS + 1  # own last action (4) + last deviation
 MAX_HISTORY = 1000  # steps, as ObservationConfig.history allows
-READINGS_BLOCKS = ("residuals", "average", "slow_average")
+READINGS_BLOCKS = ("residuals", "average", "slow_average", "gated_average")
 
 
 @dataclass(frozen=True)

@@ -145,7 +145,7 @@ def test_batched_validation_plays_the_same_episodes_as_evaluate(algo):
     from hwattack.config import ScenarioConfig
     from stable_baselines3.common.env_util import make_vec_env
 
-    scenario = ScenarioConfig(duration=4.0, observation={"readings_smoothing": 5})
+    scenario = ScenarioConfig(duration=4.0, observation={"readings_smoothing": 5, "readings_gated_slow": 4.0})
     hp = {"n_steps": 32, "batch_size": 32}
     hp["policy_kwargs"] = {"lstm_hidden_size": 8, "net_arch": [8]} if algo == "recurrent_ppo" else {"net_arch": [8]}
     vec = make_vec_env(FollowEnv, n_envs=1, env_kwargs={"config": scenario.model_dump()})

@@ -253,6 +253,40 @@ def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
         FollowEnv(config={"observation": {"readings_smoothing": 0, "readings_smoothing_slow": 40.0}})
 
 
+def test_gated_slow_average_skips_the_steps_a_sensor_reads_far_off():
+    """readings_gated_slow: a fourth block, the slow average of the residuals within the gate (in
+    noise stds), beside the ungated one. Under camera and beacon alternating at full bias the
+    beacon's attacked steps (10 stds) stay out, so its gated average reads clean while the ungated
+    one is saturated; a beacon bias of one noise std passes the gate and shows in both."""
+    from hwattack.players import FixedBiasAttack, make_player
+
+    def slow_blocks(attacker, steps: int = 300):
+        env = FollowEnv(config={"duration": 40.0, "attack": {"max_attacked": 1},
+                                "observation": {"readings_normalize": "noise_std", "readings_gated_slow": 4.0}})
+        env.set_opponents([attacker])
+        obs, _ = env.reset(seed=4)
+        assert obs.shape == (5 + 4 * 4,) == env.observation_space.shape
+        slow, gated = np.zeros(4), np.zeros(4)
+        for _ in range(steps):
+            z = (env.readings - env.spacing_rate_speed) / env.noise_std
+            slow = slow + (z - slow) / 20.0
+            gated = np.where(np.abs(z) <= 4.0, gated + (z - gated) / 20.0, gated)
+            assert np.allclose(obs[13:17], np.clip(slow, -10, 10), atol=1e-4)
+            assert np.allclose(obs[17:21], np.clip(gated, -10, 10), atol=1e-4)
+            obs, *_ = env.step(np.zeros(4))
+        return slow, gated
+
+    beacon = game.SENSORS.index("beacon")
+    clean = 4.0 * game.exponential_average_std(20.0)  # 4 standard errors of a clean sensor's average
+    plain, gated = slow_blocks(lambda: make_player("alternate:camera+beacon", "attacker"))
+    assert abs(gated[beacon]) < clean and plain[beacon] > 4.0
+    plain, gated = slow_blocks(lambda: FixedBiasAttack(0.1, ("beacon",)))
+    # one noise std, the bias itself, in both: beyond 4 standard errors of a clean average
+    assert gated[beacon] > clean and gated[beacon] == pytest.approx(plain[beacon], rel=0.1) == pytest.approx(1.0, abs=0.35)
+    with pytest.raises(ConfigError, match="readings_gated_slow"):
+        FollowEnv(config={"observation": {"readings_normalize": "scale", "readings_gated_slow": 4.0}})
+
+
 def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
     env = FollowEnv(config={"duration": 1.0, "observation": {"readings": "residual_to_median", "readings_normalize": "noise_std"}})
     obs, _ = env.reset(seed=0)

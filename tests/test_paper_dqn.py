@@ -89,12 +89,14 @@ def test_history_lstm_reads_the_window_in_time_order():
 def test_every_valid_observation_config_builds_and_runs_the_papers_lstm():
     # the layout, not a guess from the size, decides where the history ends
     built = 0
-    for readings, fast, slow in itertools.product(("none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate"), (0.0, 5.0), (0.0, 50.0)):
+    readings_choices = ("none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate")
+    for readings, fast, slow, gated in itertools.product(readings_choices, (0.0, 5.0), (0.0, 50.0), (0.0, 4.0)):
         try:
             cfg = resolve_train_config("follow", overrides=[
                 "defender.algo=paper_dqn", "defender.n_envs=1", f"scenario.observation.readings={readings}",
-                f"scenario.observation.readings_smoothing={fast}", f"scenario.observation.readings_smoothing_slow={slow}"])
-        except ConfigError:  # a slow average without the fast one
+                f"scenario.observation.readings_smoothing={fast}", f"scenario.observation.readings_smoothing_slow={slow}",
+                f"scenario.observation.readings_gated_slow={gated}"])
+        except ConfigError:  # a slow average without the fast one, a gated one without the slow one
             continue
         built += 1
         env = make_role_env(cfg, "defender", 1, 0)
@@ -104,7 +106,7 @@ def test_every_valid_observation_config_builds_and_runs_the_papers_lstm():
         assert env.observation_space.shape == (layout.size,)
         model.predict(env.reset(), deterministic=True)
         env.close()
-    assert built >= 9
+    assert built == 16
 
 
 def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():
@@ -112,7 +114,7 @@ def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():
     assert cfg.defender.history == 66 and cfg.attacker.history == 66
     env = make_role_env(cfg, "defender", 1, 0)
     assert env.action_space == spaces.Discrete(35)
-    assert env.observation_space.shape == (66 * 5 + 3 * 4,)  # history; residuals, fast and slow averages
+    assert env.observation_space.shape == (66 * 5 + 4 * 4,)  # history; residuals, fast, slow and gated slow averages
     env.close()
     assert make_role_env(cfg, "attacker", 1, 0).action_space == spaces.Discrete(81)
     with pytest.raises(ConfigError, match="action_grid applies to the discrete algorithms"):

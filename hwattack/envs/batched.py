@@ -95,7 +95,7 @@ class BatchedPairs:
         self.optimal_spacing, self.deviation, self.estimated_speed, self.measured_leader_speed = zeros(), zeros(), zeros(), zeros()
         self.weights, self.injection, self.clean_readings, self.readings = zeros(n), zeros(n), zeros(n), zeros(n)
         self.played_readings, self.played_injection = zeros(n), zeros(n)
-        self.residual_average, self.residual_average_slow = zeros(n), zeros(n)
+        self.residual_average, self.residual_average_slow, self.residual_average_gated = zeros(n), zeros(n), zeros(n)
         self.braking_left = np.zeros(b, dtype=int)
         self.leader_position = zeros()  # [m] along the road, from the leader's start
         self.filtered_error, self.paper_deviation = zeros(), zeros()
@@ -163,7 +163,7 @@ class BatchedPairs:
         self.injection[idx] = 0.0
         self.braking_left[idx] = 0
         self.filtered_error[idx] = self.paper_deviation[idx] = 0.0
-        self.residual_average[idx] = self.residual_average_slow[idx] = 0.0
+        self.residual_average[idx] = self.residual_average_slow[idx] = self.residual_average_gated[idx] = 0.0
         self.crashed[idx] = False
         for cost in self.costs.values():
             cost[idx] = 0.0
@@ -259,6 +259,9 @@ class BatchedPairs:
             self.residual_average[idx] = game.exponential_average(self.residual_average[idx], residuals, obs.readings_smoothing)
             if obs.readings_smoothing_slow > 0:
                 self.residual_average_slow[idx] = game.exponential_average(self.residual_average_slow[idx], residuals, obs.readings_smoothing_slow)
+                if obs.readings_gated_slow > 0:
+                    self.residual_average_gated[idx] = game.gated_exponential_average(
+                        self.residual_average_gated[idx], residuals, obs.readings_smoothing_slow, obs.readings_gated_slow)
 
     def _play(self, moves: list) -> None:
         p, f = self.params, self.params.follower
@@ -392,7 +395,8 @@ class BatchedPairs:
         parts = [history.reshape(len(history), -1)]
         if role == "defender" and self.params.observation.readings != "none":
             parts.append(self._residuals(idx))
-            parts += averages_observed(self.params.observation, self.residual_average[idx], self.residual_average_slow[idx])
+            parts += averages_observed(self.params.observation, self.residual_average[idx], self.residual_average_slow[idx],
+                                       self.residual_average_gated[idx])
         return game.clip(np.concatenate(parts, axis=1), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
