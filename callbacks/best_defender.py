@@ -10,6 +10,11 @@ class BestDefenderCallback(BaseCallback):
     of every ``learn`` call, and save it whenever it beats the best score so far (SB3's
     EvalCallback keeps ``best_model.zip`` the same way). One instance spans every defender phase.
 
+    A candidate is always the model *after* the update on the steps it is labelled with: the check
+    runs when the next rollout starts (SB3 calls ``on_rollout_start`` after ``train()``), not when a
+    rollout ends (before the update on it), and at the end of ``learn`` for the last update. So
+    step S names the same parameters whatever ``every`` is, and a phase's last update is validated.
+
     A policy's quality swings from update to update; the last one is a draw from that spread, the
     best validated one much less so.
 
@@ -60,7 +65,8 @@ class BestDefenderCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
-    def _on_rollout_end(self) -> None:
+    def _on_rollout_start(self) -> None:
+        # after the update on the last rollout (none yet at a phase's first rollout: no steps since _last)
         if self.num_timesteps - self._last >= self.every:
             self._validate()
 

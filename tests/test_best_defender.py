@@ -26,7 +26,7 @@ def drive(callback, steps_and_phase_ends):
     for steps, phase_end in steps_and_phase_ends:
         callback.model.num_timesteps = steps
         callback.num_timesteps = steps
-        callback._on_training_end() if phase_end else callback._on_rollout_end()
+        callback._on_training_end() if phase_end else callback._on_rollout_start()
 
 
 def test_it_validates_every_n_steps_and_at_phase_ends_and_saves_only_improvements():
@@ -214,3 +214,36 @@ def test_the_worst_validation_score_is_the_largest_ratio_to_the_reference(monkey
 def test_held_biases_need_the_worst_aggregate():
     with pytest.raises(ConfigError, match="held_biases"):
         resolve_train_config("follow", overrides=["validation.aggregate=mean"])  # follow's held biases, unplayed
+
+
+def test_a_validated_step_names_the_same_defender_whatever_every_is(tmp_path, monkeypatch):
+    """Validation leaves training alone, and step S is the defender after the update on S steps
+    whatever validation.every is: every=640 validates the phase's end at learn()'s end, every=256
+    also had a rollout ending there (before its update) and used to score that policy instead."""
+    import hashlib
+
+    from hwattack import training
+
+    def run(every: int) -> dict[int, str]:
+        cfg = resolve_train_config("follow", overrides=[
+            "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256", "schedule.defender_steps=1024",
+            "scenario.duration=5", f"validation.every={every}", "validation.episodes=1", "recording.enabled=false",
+            "defender.n_envs=2", "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128",
+            "attacker.n_envs=2", "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
+        ])
+        seen = {}
+
+        def fake_score(cfg, model):
+            h = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in model.policy.parameters()))
+            seen[int(model.num_timesteps)] = h.hexdigest()
+            return 1.0
+
+        monkeypatch.setattr(training, "validation_score", fake_score)
+        (tmp_path / str(every)).mkdir()
+        train(cfg, tmp_path / str(every), seed=0, log=lambda s: None)
+        return seen
+
+    often, rarely = run(256), run(640)
+    common = sorted(set(often) & set(rarely))
+    assert common == [1792, 2048]  # a validation inside the phase and the phase's end
+    assert all(often[s] == rarely[s] for s in common)
