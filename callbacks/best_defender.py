@@ -24,35 +24,41 @@ class BestDefenderCallback(BaseCallback):
     :param state: ``state_dict()`` of an earlier instance, to continue a resumed run
     :param report: (env steps, score) -> None after every validation, e.g. a tuning trial's pruner
     :param keep: (model, env steps) -> None after every validation, e.g. saves every candidate
+    :param prefer_later_within: a later model whose score is within this fraction of the lowest so
+        far replaces the kept one: a score on a few episodes per cell is noisy by a few percent, and
+        a later model has met more of the training's attackers. 0: only a lower score replaces it
     """
 
     def __init__(self, score: Callable[[object], float], save: Callable[[object], None], every: int,
                  state: dict | None = None, verbose: int = 0, report: Callable[[int, float], None] | None = None,
-                 keep: Callable[[object, int], None] | None = None):
+                 keep: Callable[[object, int], None] | None = None, prefer_later_within: float = 0.0):
         super().__init__(verbose)
         self.score = score
         self.save = save
         self.every = every
         self.report = report
         self.keep = keep
+        self.prefer_later_within = prefer_later_within
         state = state or {}
-        self.best_score: float | None = state.get("best_score")
+        self.best_score: float | None = state.get("best_score")  # the kept model's
+        self.lowest_score: float | None = state.get("lowest_score", self.best_score)
         self.best_step: int | None = state.get("best_step")
         self.history: list[list[float]] = state.get("history", [])  # [env steps, score]
         self._last: int | None = state.get("last_step")  # None: counted from the first learn() it joins
 
     def state_dict(self) -> dict:
-        return {"best_score": self.best_score, "best_step": self.best_step, "history": self.history,
-                "last_step": self._last}
+        return {"best_score": self.best_score, "best_step": self.best_step, "lowest_score": self.lowest_score,
+                "history": self.history, "last_step": self._last}
 
     def _validate(self) -> None:
         self._last = self.num_timesteps
         value = float(self.score(self.model))
         self.history.append([int(self.num_timesteps), value])
         self.logger.record("validation/score", value)
-        if self.best_score is None or value < self.best_score:
+        if self.lowest_score is None or value < self.lowest_score * (1.0 + self.prefer_later_within):
             self.best_score, self.best_step = value, int(self.num_timesteps)
             self.save(self.model)
+        self.lowest_score = value if self.lowest_score is None else min(self.lowest_score, value)
         if self.keep is not None:
             self.keep(self.model, int(self.num_timesteps))
         if self.report is not None:

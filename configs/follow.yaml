@@ -58,6 +58,12 @@ validation:                # keep the best of the round defenders on held-out ep
   # every snapshot) kept a later checkpoint on seed 2: its worst best response fell from 0.55 to
   # 0.45 m, but a held two-sensor bias rose from 0.53 to 0.72 m (docs/benchmarks.md)
   candidates: rounds
+  # within 5 % of the lowest score, the later checkpoint is kept: on two episodes per cell the worst
+  # cell is noisy by a few percent. On seed 875418239 the score kept step 161,792 (1.140) over the
+  # last (1.164); a PPO switching best response trained against each cost the first 0.28 m, the
+  # last 0.17 m
+  # (docs/benchmarks.md, "Which checkpoint is kept")
+  prefer_later_within: 0.05
 evaluation:
   attacks: [none, constant:beacon, switching, constant:camera+radar, constant]
   defenders: [inverse_variance, spacing_rate_gated, median, kalman_gated, static:camera, oracle]

@@ -467,6 +467,9 @@ class ValidationConfig(_Strict):
     # also save every validated defender to candidates/step_<env steps>.zip in the run folder, so that
     # which one a score keeps can be checked afterwards (defender_quality.py --candidates)
     keep_candidates: bool = False
+    # a later candidate whose score is within this fraction of the lowest so far is kept instead
+    # (callbacks.BestDefenderCallback): ties go to the defender that has met more attackers
+    prefer_later_within: float = Field(0.0, ge=0, le=1, allow_inf_nan=False)
 
     @model_validator(mode="before")
     @classmethod

@@ -620,6 +620,7 @@ def train(
             state=state.get("validation"),
             report=on_validation,
             keep=functools.partial(keep_candidate, run) if cfg.validation.keep_candidates else None,
+            prefer_later_within=cfg.validation.prefer_later_within,
         )
 
     plan = schedule_plan(cfg)

@@ -45,6 +45,23 @@ def test_it_validates_every_n_steps_and_at_phase_ends_and_saves_only_improvement
     assert resumed.best_score == 1.0 and saved[-1] == 330  # worse than the kept best: not saved
 
 
+def test_a_later_defender_within_the_tolerance_of_the_lowest_score_is_kept():
+    scores = iter([1.20, 1.14, 1.28, 1.16, 1.21])
+    saved = []
+    cb = BestDefenderCallback(score=lambda m: next(scores), save=lambda m: saved.append(m.num_timesteps), every=100,
+                              prefer_later_within=0.05)
+    drive(cb, [(100, False), (200, False), (300, False), (400, False)])
+    # 1.16 is within 5 % of the lowest (1.14): kept; 1.28 was not; the kept score is the kept model's
+    assert saved == [100, 200, 400] and (cb.best_step, cb.best_score, cb.lowest_score) == (400, 1.16, 1.14)
+    resumed = BestDefenderCallback(score=lambda m: next(scores), save=lambda m: saved.append(m.num_timesteps), every=100,
+                                   prefer_later_within=0.05, state=cb.state_dict())
+    drive(resumed, [(500, False)])  # 1.21 is beyond 5 % of the lowest, though close to the kept 1.16
+    assert saved[-1] == 400 and resumed.best_step == 400
+    plain = BestDefenderCallback(score=lambda m: 1.16 if m.num_timesteps == 200 else 1.14, save=lambda m: None, every=100)
+    drive(plain, [(100, False), (200, False)])
+    assert plain.best_step == 100  # no tolerance: only a lower score replaces the kept defender
+
+
 def test_every_validation_is_reported_and_a_raising_report_stops_the_phase():
     heard = []
     cb = BestDefenderCallback(score=lambda m: 2.0, save=lambda m: None, every=100, report=lambda s, v: heard.append((s, v)))
