@@ -73,3 +73,16 @@ def test_candidates_scores_every_saved_validated_defender(tmp_path):
     bare.mkdir()
     proc = subprocess.run([sys.executable, str(SCRIPT), str(bare), "--candidates"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "keep_candidates=true" in proc.stderr
+
+    # search_trace.py replays a saved search attack: a beacon bias whose sign flips every 0.5 s
+    trace = [sys.executable, str(SCRIPT.parent / "search_trace.py")]
+    proc = subprocess.run([*trace, str(run)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "defender_quality.json not found" in proc.stderr
+    square = {"wave": "square", "period": 1.0, "duty": 1.0, "amplitude_beacon": 0.5, "phase_beacon": 0.0}
+    (run / "defender_quality.json").write_text(json.dumps({"eval_seed": 2_000_000, "search": {"beacon": {"params": square}}}))
+    proc = subprocess.run([*trace, str(run), "--episodes", "1", "--seconds", "1", "--changes", "2"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("change at") == 2 and "change at 0.5 s" in proc.stdout and "held at its start" in proc.stdout
+    proc = subprocess.run([*trace, str(run), "--threat", "switching"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "searched: ['beacon']" in proc.stderr

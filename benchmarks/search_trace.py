@@ -1,0 +1,79 @@
+"""What the search's strongest attack does to a defender, step by step: replays the attack that
+`benchmarks/defender_quality.py RUN` found (saved in RUN/defender_quality.json) against the run's
+defender and prints, at each moment the attack changes (a sign flip, an onset), the defender's
+weight on the sensors it attacks and the |deviation| over the seconds after it.
+
+    python benchmarks/search_trace.py RUN_DIR                    # the beacon threat's search attack
+    python benchmarks/search_trace.py RUN_DIR --threat switching --episodes 3 --seconds 8
+
+Episodes are the benchmark's held-out ones (its --eval-seed on, 2,000,000 by default). The same attack held at its first
+value (a constant bias) is played beside it, so that what the changes cost shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from hwattack import game
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--threat", default="beacon", help="a threat model the benchmark searched (beacon, switching)")
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--seconds", type=float, default=10.0, help="how long after each change to show")
+    parser.add_argument("--changes", type=int, default=3, help="changes shown per episode")
+    args = parser.parse_args()
+
+    from hwattack.compute import use_one_thread
+    from hwattack.evaluation import TraceObserver, make_eval_env, run_episode
+    from hwattack.players import ModelPlayer
+    from hwattack.runs import RunFolder
+    from hwattack.search import describe, wave_attack
+    from hwattack.training import load_model
+
+    use_one_thread()
+    results = args.run / "defender_quality.json"
+    if not results.is_file():
+        sys.exit(f"error: {results} not found; run `python benchmarks/defender_quality.py {args.run}` first")
+    saved = json.loads(results.read_text())
+    search = saved.get("search") or {}
+    if args.threat not in search:
+        sys.exit(f"error: no search attack for threat {args.threat!r} in {results}; searched: {sorted(search)}")
+    params = search[args.threat]["params"]
+    cfg = RunFolder.open(args.run).config()
+    defender = ModelPlayer(load_model(cfg.defender.algo, args.run / "defender.zip"), "defender")
+    env = make_eval_env(cfg.scenario)
+    dt = cfg.scenario.dt
+    print(f"{args.run}: {describe(params)} ({args.threat} threat)")
+    for label, attack in (("the attack", params), ("held at its start", dict(params, wave="constant"))):
+        for episode in range(args.episodes):
+            trace = TraceObserver()
+            result = run_episode(env, defender, lambda p=attack: wave_attack(p), saved["eval_seed"] + episode, trace)
+            rows = trace.arrays()
+            injected, weights, deviation = rows["attack"][1:], rows["weights"][1:], np.abs(rows["deviation"][1:])
+            attacked = np.flatnonzero(np.abs(injected).max(axis=0) > 0)
+            print(f"  {label}, episode {episode}: mean |deviation| {result.mean_abs_deviation:.3f} m")
+            if label != "the attack":
+                continue
+            changes = np.flatnonzero(np.any(np.sign(injected[1:]) != np.sign(injected[:-1]), axis=1)) + 1
+            every = max(1, int(round(1.0 / dt)))
+            for step in changes[: args.changes]:
+                window = slice(max(0, step - every), min(len(deviation), step + int(args.seconds / dt)), every)
+                shown = ", ".join(f"{game.SENSORS[k]} {_row(weights[window, k])}" for k in attacked)
+                print(f"    change at {step * dt:.1f} s, once a second from 1 s before: weight {shown}; "
+                      f"|deviation| {_row(deviation[window])} m")
+
+
+def _row(values) -> str:
+    return " ".join(f"{v:.2f}" for v in values)
+
+
+if __name__ == "__main__":
+    main()
