@@ -6,8 +6,9 @@ weight on the sensors it attacks and the |deviation| over the seconds after it.
     python benchmarks/search_trace.py RUN_DIR                    # the beacon threat's search attack
     python benchmarks/search_trace.py RUN_DIR --threat switching --episodes 3 --seconds 8
 
-Episodes are the benchmark's held-out ones (its --eval-seed on, 2,000,000 by default). The same attack held at its first
-value (a constant bias) is played beside it, so that what the changes cost shows.
+Episodes are the benchmark's held-out ones (its --eval-seed on, 2,000,000 by default). The same
+attack held at its first value (a constant bias) is played beside it, so that what the changes
+cost shows.
 """
 
 from __future__ import annotations
