@@ -21,11 +21,14 @@ from hwattack.config import ALGOS, ConfigError, TrainConfig, deep_merge
 STUDY_FILE = "study.journal"
 
 
-def _shared(trial, batch_sizes: list[int]) -> dict:
-    """What every algorithm's search has: the learning rate, the discount and the batch size."""
-    return {"learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
-            "gamma": trial.suggest_categorical("gamma", [0.5, 0.9, 0.99]),
-            "batch_size": trial.suggest_categorical("batch_size", batch_sizes)}
+def _shared(trial, batch_sizes: list[int] | None) -> dict:
+    """What every algorithm's search has: the learning rate, the discount and the batch size (none
+    for A2C, which learns from each whole rollout)."""
+    hp = {"learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
+          "gamma": trial.suggest_categorical("gamma", [0.5, 0.9, 0.99])}
+    if batch_sizes:
+        hp["batch_size"] = trial.suggest_categorical("batch_size", batch_sizes)
+    return hp
 
 
 def _ppo_family(trial, recurrent: bool) -> dict:
@@ -33,7 +36,7 @@ def _ppo_family(trial, recurrent: bool) -> dict:
         "n_steps": trial.suggest_categorical("n_steps", [64, 128, 256]),
         "n_epochs": trial.suggest_categorical("n_epochs", [3, 5, 10]),
         "gae_lambda": trial.suggest_categorical("gae_lambda", [0.9, 0.95, 0.98]),
-        "ent_coef": trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True),
+        "ent_coef": trial.suggest_categorical("ent_coef", [0.0, 1e-4, 1e-3, 1e-2]),
         "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
     }
     if recurrent:
@@ -42,27 +45,28 @@ def _ppo_family(trial, recurrent: bool) -> dict:
 
 
 def _a2c(trial) -> dict:
-    hp = _shared(trial, [1]) | {"n_steps": trial.suggest_categorical("n_steps", [5, 16, 32, 64]),
-                                "ent_coef": trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True)}
-    del hp["batch_size"]  # A2C learns from each whole rollout
-    return hp
+    return _shared(trial, None) | {"n_steps": trial.suggest_categorical("n_steps", [5, 8, 16, 32, 64]),
+                                   "ent_coef": trial.suggest_categorical("ent_coef", [0.0, 1e-4, 1e-3, 1e-2])}
 
 
 def _off_policy(trial) -> dict:
-    # the update-to-data ratio is gradient_steps / train_freq: the search covers 1/8 .. 4
+    # One gradient step per train_freq vector steps of 4 envs: 1/4 (the hand-set defaults) down to 1/32
+    # per env step. Never above 1/4: the gradient steps are the off-policy runs' whole cost
+    # (docs/benchmarks.md), and the comparison grid must fit its time budget.
     return _shared(trial, [64, 128, 256]) | {
         "buffer_size": trial.suggest_categorical("buffer_size", [10_000, 100_000, 200_000]),
         "tau": trial.suggest_categorical("tau", [0.005, 0.01, 0.02]),
-        "train_freq": trial.suggest_categorical("train_freq", [1, 4, 8]),
-        "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 2, 4]),
+        "train_freq": trial.suggest_categorical("train_freq", [1, 2, 4, 8]),
+        "gradient_steps": 1,
     }
 
 
 def _dqn(trial) -> dict:
+    # 1/16 (the hand-set defaults) down to 1/64 gradient steps per env step, as for _off_policy
     return _shared(trial, [32, 64, 128]) | {
         "target_update_interval": trial.suggest_categorical("target_update_interval", [500, 2000, 5000]),
         "exploration_fraction": trial.suggest_float("exploration_fraction", 0.05, 0.5),
-        "train_freq": trial.suggest_categorical("train_freq", [1, 4, 8]),
+        "train_freq": trial.suggest_categorical("train_freq", [4, 8, 16]),
     }
 
 
@@ -78,6 +82,45 @@ SEARCH_SPACES: dict[str, Callable] = {
     "paper_dqn": _dqn,
 }
 assert set(SEARCH_SPACES) == set(ALGOS)
+
+
+class _CurrentValues:
+    """Stands in for an Optuna trial and answers each suggestion with the algorithm's current value
+    (its YAML, else the SB3 class's default): the hand-set hyperparameters, as the study's first trial."""
+
+    def __init__(self, cfg: TrainConfig):
+        import inspect
+
+        from hwattack.training import algo_class
+
+        hp = cfg.defender.hyperparams
+        signature = inspect.signature(algo_class(cfg.defender.algo).__init__).parameters
+        self.values = {name: p.default for name, p in signature.items() if p.default is not inspect.Parameter.empty}
+        self.values |= {k: v for k, v in hp.items() if k != "policy_kwargs"} | dict(hp.get("policy_kwargs") or {})
+        self.params: dict = {}
+        self.outside: list[str] = []  # searched keys whose current value the space cannot propose
+
+    def _take(self, name, valid: bool):
+        value = self.values.get(name)
+        if not valid:
+            self.outside.append(f"{name}={value!r}")
+        self.params[name] = value
+        return value
+
+    def suggest_float(self, name, low, high, log=False):
+        value = self.values.get(name)
+        return self._take(name, isinstance(value, (int, float)) and low <= value <= high)
+
+    def suggest_categorical(self, name, choices):
+        return self._take(name, self.values.get(name) in choices)
+
+
+def current_params(cfg: TrainConfig) -> tuple[dict, list[str]]:
+    """The defender's current hyperparameters as a point of its algorithm's search space (Optuna's
+    flat parameter names), and the searched keys whose current value lies outside the space."""
+    probe = _CurrentValues(cfg)
+    SEARCH_SPACES[cfg.defender.algo](probe)
+    return probe.params, probe.outside
 
 
 def open_study(path: Path, name: str, seed: int):
@@ -133,6 +176,15 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
     # run, longer than a trial): the pruner needs several reports per trial to stop the bad ones.
     base = base.model_copy(update={"validation": base.validation.model_copy(update={"every": max(1, timesteps // VALIDATIONS)})})
 
+    if not study.trials:
+        # The hand-set values compete as trial 0 (rl-baselines3-zoo's tuned defaults would otherwise
+        # meet TPE's random first proposals): --write then never writes worse than what was there.
+        params, outside = current_params(base)
+        if outside:
+            log(f"the current hyperparameters are outside the search space ({', '.join(outside)}): not a trial")
+        else:
+            study.enqueue_trial(params)
+
     def objective(trial) -> float:
         params = SEARCH_SPACES[algo](trial)
         try:
@@ -153,7 +205,11 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
         started = time.perf_counter()
         trial_dir = out / f"trial_{trial.number}"  # numbers never repeat within a study
         trial_dir.mkdir(parents=True, exist_ok=True)
-        result = train(trial_cfg, trial_dir, seed + trial.number, log=lambda m: None, on_validation=report)
+        try:
+            result = train(trial_cfg, trial_dir, seed + trial.number, log=lambda m: None, on_validation=report)
+        except optuna.TrialPruned as e:
+            log(f"trial {trial.number}: pruned, {e}, after {time.perf_counter() - started:.0f} s")
+            raise
         score = validation_score(trial_cfg, result.defender)
         log(f"trial {trial.number}: validation {score:.3f} in {time.perf_counter() - started:.0f} s, {params}")
         return score
@@ -173,11 +229,22 @@ def best_params(study) -> dict:
     return SEARCH_SPACES[algo](optuna.trial.FixedTrial(study.best_trial.params))
 
 
+def completed_trials(study) -> list:
+    """The study's trials that ran their whole budget, best first (a pruned trial also has a value:
+    Optuna keeps its last report, from part of the budget)."""
+    from optuna.trial import TrialState
+
+    done = [t for t in study.trials if t.state == TrialState.COMPLETE and math.isfinite(t.value)]
+    return sorted(done, key=lambda t: t.value)
+
+
 def best_comment(study, timesteps: int) -> str:
-    done = [t for t in study.trials if t.value is not None and math.isfinite(t.value)]
+    from optuna.trial import TrialState
+
+    pruned = sum(t.state == TrialState.PRUNED for t in study.trials)
     best = study.best_trial
-    return (f"defender by `hwattack tune`: study {study.study_name!r}, {len(done)} completed of {len(study.trials)} "
-            f"trials of {timesteps} env steps, best validation {best.value:.3f} m (trial {best.number})")
+    return (f"defender by `hwattack tune`: study {study.study_name!r}, {len(completed_trials(study))} completed and {pruned} pruned "
+            f"of {len(study.trials)} trials of {timesteps} env steps, best validation {best.value:.3f} (trial {best.number})")
 
 
 def write_best(algo_yaml: Path, params: dict, comment: str) -> None:

@@ -75,7 +75,10 @@ def test_every_algorithms_search_space_gives_a_valid_config():
 
 
 def test_trials_report_several_validations_at_the_same_keys_for_the_pruner(tmp_path):
-    result = runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "2", "--timesteps", "1024", "--out", str(tmp_path), *SMALL])
+    # trial 0 plays the current values, set here to rollouts of 4 x 64 steps: several per phase
+    result = runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "2", "--timesteps", "2048", "--out", str(tmp_path), *SMALL,
+                                 "--set", "defender.n_envs=4", "--set", "defender.hyperparams.n_steps=64",
+                                 "--set", "defender.hyperparams.batch_size=256"])
     assert result.exit_code == 0, result.output
     from hwattack.tuning import open_study
 
@@ -84,3 +87,44 @@ def test_trials_report_several_validations_at_the_same_keys_for_the_pruner(tmp_p
     keys = [sorted(t.intermediate_values) for t in study.trials if t.intermediate_values]
     assert keys and max(len(k) for k in keys) >= 2, keys  # validations within a phase, not only at its end
     assert all(k == list(range(len(k))) for k in keys)  # keyed by validation number, equal across trials
+
+
+def test_the_hand_set_hyperparameters_are_trial_0_of_every_study():
+    from hwattack.config import ALGOS, resolve_train_config
+    from hwattack.tuning import current_params
+
+    for algo in ALGOS:
+        cfg = resolve_train_config("beacon_only", extra={"defender": {"algo": algo}})
+        params, outside = current_params(cfg)
+        assert not outside, (algo, outside)  # every hand-set value is a point of its search space
+        hp = cfg.defender.hyperparams
+        for key, value in hp.items():
+            if key in params:
+                assert params[key] == value, (algo, key)
+
+
+def test_study_starts_from_the_current_values(tmp_path):
+    result = runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "1", "--timesteps", "512", "--out", str(tmp_path), *SMALL,
+                                 "--set", "defender.hyperparams.learning_rate=0.00042"])
+    assert result.exit_code == 0, result.output
+    from hwattack.tuning import open_study
+
+    (folder,) = tmp_path.iterdir()
+    (first,) = open_study(folder / "study.journal", "ppo", 0).trials
+    assert first.params["learning_rate"] == 0.00042 and first.params["n_steps"] == 128
+
+
+def test_the_off_policy_search_never_takes_more_gradient_steps_per_env_step_than_the_defaults():
+    import optuna
+
+    from hwattack.config import resolve_train_config
+    from hwattack.tuning import SEARCH_SPACES
+
+    for algo in ("sac", "td3", "tqc", "ddpg", "paper_dqn"):
+        cfg = resolve_train_config("follow", extra={"defender": {"algo": algo}})
+        hp = cfg.defender.hyperparams
+        default_ratio = hp.get("gradient_steps", 1) / hp.get("train_freq", 1)
+        study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+        for _ in range(40):
+            proposal = SEARCH_SPACES[algo](study.ask())
+            assert proposal.get("gradient_steps", 1) / proposal["train_freq"] <= default_ratio, (algo, proposal)

@@ -51,13 +51,14 @@ def tune(
     console.print(f"study [bold]{storage}[/] ({algo}, {trials} trial(s) of {timesteps} env steps)", highlight=False)
     study = tuning.tune(cfg, algo, trials, timesteps, folder, seed, log=lambda m: console.print(m, highlight=False, markup=False),
                         study_path=storage)
-    done = sorted((t for t in study.trials if t.value is not None), key=lambda t: t.value)
+    done = tuning.completed_trials(study)
     if not done:
         fail("no trial completed (all were pruned or failed); nothing to report")
     rows = [{"trial": t.number, "validation": t.value, "params": ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                                                                           for k, v in t.params.items())} for t in done[:10]]
-    out.print(Table([Column("trial"), Column("validation", "validation |dev| (m)"), text("params")], rows,
-                    title=f"{algo} on {scenario}: the best of {len(done)} completed trials").rich())
+    out.print(Table([Column("trial"), Column("validation", "validation score"), text("params")], rows,
+                    title=f"{algo} on {scenario}: the best of {len(done)} completed trials "
+                          f"({len(study.trials) - len(done)} pruned or failed)").rich())
     if write:
         with resources.as_file(config_files() / "algos" / f"{algo}.yaml") as path:
             tuning.write_best(Path(path), tuning.best_params(study), tuning.best_comment(study, timesteps))
