@@ -337,6 +337,22 @@ class WaveAttack(Attacker):
         return self.shape(env.step_count * env.params.dt) * self.amplitude * env.tau * self.mask
 
 
+class FlipAttack(Attacker):
+    """Half the full bias on the targeted sensors, its sign flipping every ``FLIP_EVERY`` seconds
+    (first in the scenario's attack.sign). A held bias never shows the moment it exposes: as the
+    bias flips, a sensor's averages pass through zero while its reading is still tau_k / 2 off.
+    The search's strongest attack on one training seed was this (0.46 tau on the beacon, flipping
+    every 20.9 s): docs/benchmarks.md, "A bias that flips its sign"."""
+
+    signed = True
+    SIZE = 0.5
+    FLIP_EVERY = 20.0  # [s]: four flips in a 100-s episode
+
+    def act(self, env):
+        flips = int(env.step_count * env.params.dt // self.FLIP_EVERY)
+        return (1.0 if flips % 2 == 0 else -1.0) * self.SIZE * self.full
+
+
 class RampAttack(Attacker):
     """A slow ramp from 0 to the full bias over ``ramp_duration`` seconds, then held."""
 
@@ -671,6 +687,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "piecewise": PiecewiseAttack,
     "multiplex": MultiplexedAttack,
     "alternate": AlternatingAttack,
+    "flip": FlipAttack,
 }
 
 DEFENDERS: dict[str, Callable[[str], Defender]] = {

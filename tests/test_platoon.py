@@ -55,11 +55,12 @@ def test_a_platoon_of_one_plays_the_follow_episode_step_for_step(defender, attac
         assert_same_info(a, b[0])
 
 
-def test_a_platoon_of_one_trains_on_the_follow_vec_env_step_for_step(monkeypatch):
+@pytest.mark.parametrize("observation", [{}, {"readings_gated_slow": 4.0, "readings_magnitude_slow": True}], ids=["default", "every_block"])
+def test_a_platoon_of_one_trains_on_the_follow_vec_env_step_for_step(monkeypatch, observation):
     from hwattack import training
     from hwattack.vec_env import GameVecEnv, PlatoonVecEnv
 
-    follow = TrainConfig(scenario=scenario(followers=1), recording={"enabled": False})
+    follow = TrainConfig(scenario=ScenarioConfig(**SHORT, platoon={"followers": 1}, observation=observation), recording={"enabled": False})
     monkeypatch.setattr(training, "BATCHED_PAIRS", False)  # the reference: FollowEnvs in a GameVecEnv
     vec_follow = make_role_env(follow, "defender", 3, seed=5)
     assert isinstance(vec_follow, GameVecEnv)

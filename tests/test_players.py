@@ -348,3 +348,17 @@ def test_a_spec_repeated_in_the_training_pool_is_drawn_as_often_as_it_is_listed(
         names += [o.name for o in engine.opponents]
     share = names.count("constant:beacon") / len(names)
     assert 0.68 <= share <= 0.82, share  # 3/4 of the draws; uniform over the distinct specs would be 1/2
+
+
+def test_flip_holds_half_the_bias_and_flips_its_sign_every_20_s():
+    env = FollowEnv(config={"duration": 50.0, "attack": {"sign": -1}})
+    env.set_opponents([lambda: make_player("flip:beacon", "attacker")])
+    env.reset(seed=0)
+    attacks = [env.step(np.zeros(4))[4]["attack"] for _ in range(499)]
+    beacon = game.SENSORS.index("beacon")
+    half = 0.5 * env.tau[beacon]
+    # 20 s = 200 steps at the scenario's sign (-1), the next 200 at +1, then -1 again
+    signs = np.sign([a[beacon] for a in attacks])
+    assert np.allclose(np.abs([a[beacon] for a in attacks]), half)
+    assert np.all(signs[:199] == -1) and np.all(signs[200:399] == 1) and np.all(signs[400:] == -1)
+    assert not np.any(np.delete(np.array(attacks), beacon, axis=1))
