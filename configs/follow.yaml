@@ -64,7 +64,7 @@ validation:                # keep the best of the round defenders on held-out ep
   # last 0.17 m (docs/benchmarks.md, "Which checkpoint is kept")
   prefer_later_within: 0.05
 evaluation:
-  attacks: [none, constant:beacon, switching, constant:camera+radar, constant]
+  attacks: [none, constant:beacon, switching, constant:camera+radar, constant, flip:beacon]
   defenders: [inverse_variance, spacing_rate_gated, median, kalman_gated, static:camera, oracle]
   episodes: 5
   seed: 1000000

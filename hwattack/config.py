@@ -179,10 +179,6 @@ class ObservationConfig(_Strict):
     # residual is within this many noise stds (game.gated_exponential_average). Between the attacked
     # steps of an alternation it reads what a sensor's clean steps say; the ungated block stays. 0: off.
     readings_gated_slow: float = Field(0.0, ge=0, le=100, allow_inf_nan=False)  # [noise std]
-    # Defender only, with readings_smoothing_slow: a fifth block, the slow average of |residual|
-    # (game.magnitude_average). Every other block is odd in the bias: when a bias flips its sign,
-    # they pass through zero while the sensor is still far off; this one stays high. False: off.
-    readings_magnitude_slow: bool = False
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
@@ -193,11 +189,8 @@ class ObservationConfig(_Strict):
             raise ValueError("readings_smoothing_slow needs readings_smoothing > 0 (the slow average is the second one)")
         if self.readings_gated_slow and not self.readings_smoothing_slow:
             raise ValueError("readings_gated_slow gates the slow average; it needs readings_smoothing_slow > 0")
-        if self.readings_magnitude_slow and not self.readings_smoothing_slow:
-            raise ValueError("readings_magnitude_slow averages over the slow window; it needs readings_smoothing_slow > 0")
-        if (self.readings_gated_slow or self.readings_magnitude_slow) and self.readings_normalize == "scale":
-            raise ValueError("readings_gated_slow and readings_magnitude_slow are in noise stds; they need readings_normalize: "
-                             "noise_std or standard_error (not scale)")
+        if self.readings_gated_slow and self.readings_normalize == "scale":
+            raise ValueError("readings_gated_slow is in noise stds; it needs readings_normalize: noise_std or standard_error (not scale)")
         return self
 
 

@@ -105,18 +105,6 @@ def gated_exponential_average(previous, value, steps: float, gate: float):
     return np.where(np.abs(value) <= gate, previous + (value - previous) / steps, previous)
 
 
-#: E|x| and std |x| of x ~ N(0, 1): a clean sensor's residual magnitude, in noise stds
-HALF_NORMAL_MEAN = float(np.sqrt(2.0 / np.pi))
-HALF_NORMAL_STD = float(np.sqrt(1.0 - 2.0 / np.pi))
-
-
-def magnitude_average(previous, value, steps: float):
-    """exponential_average of |value| (value in noise stds; start it at HALF_NORMAL_MEAN, a clean
-    sensor's mean). Even in the bias: a bias that flips its sign keeps it high, where the averages of
-    the residual itself pass through zero while the sensor is still far off."""
-    return exponential_average(previous, np.abs(value), steps)
-
-
 def exponential_average_std(steps: float) -> float:
     """The stationary std of exponential_average over unit white noise: 1 / sqrt(2 steps - 1)
     (the average's variance a^2 / (1 - (1 - a)^2) with a = 1 / steps)."""

@@ -4,10 +4,9 @@ every policy that looks inside one (the paper's HistoryLSTM, an embedded model) 
     [ steps x (own last action (4), last deviation) | defender only: 4 per readings block ]
 
 The readings blocks, in order, are the current residuals and, when their smoothing is on, the
-fast and the slow exponential averages of them, the slow average of the steps within
-observation.readings_gated_slow noise stds, and the slow average of their magnitudes
-(observation.readings_magnitude_slow), each in the units observation.readings_normalize gives
-(by default standard errors: mean 0 and std 1 for a clean sensor in every block).
+fast and the slow exponential averages of them and the slow average of the steps within
+observation.readings_gated_slow noise stds, each in the units observation.readings_normalize
+gives (by default standard errors: ~N(0, 1) for a clean sensor in every block).
 """
 
 from __future__ import annotations
@@ -18,9 +17,7 @@ from hwattack.game import N_SENSORS
 
 FEATURES_PER_STEP = N_SENSORS + 1  # own last action (4) + last deviation
 MAX_HISTORY = 1000  # steps, as ObservationConfig.history allows
-READINGS_BLOCKS = ("residuals", "average", "slow_average", "gated_average", "magnitude_average")
-#: blocks that the mirrored game (negated injections) keeps as they are; the others it negates
-EVEN_READINGS_BLOCKS = ("magnitude_average",)
+READINGS_BLOCKS = ("residuals", "average", "slow_average", "gated_average")
 
 
 @dataclass(frozen=True)
@@ -59,11 +56,6 @@ class ObservationLayout:
     def history(self, observations):
         """The history rows of a batch of observations (numpy or torch), shape (..., steps, 5)."""
         return observations[..., : self.history_size].reshape(*observations.shape[:-1], self.steps, FEATURES_PER_STEP)
-
-    def block_slice(self, block: str) -> slice:
-        """Where readings block ``block`` sits in a flat observation."""
-        start = self.history_size + N_SENSORS * self.readings.index(block)
-        return slice(start, start + N_SENSORS)
 
     def rest(self, observations):
         """The readings blocks of a batch of observations, shape (..., readings_size)."""

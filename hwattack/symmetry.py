@@ -17,18 +17,15 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 
-from hwattack.observation import EVEN_READINGS_BLOCKS, FEATURES_PER_STEP, ObservationLayout
+from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 
 
 def sign_flip(layout: ObservationLayout) -> torch.Tensor:
     """+1 / -1 per observation entry: what the mirrored game negates (each history row's deviation
-    and the readings blocks), and what it keeps (the role's own last action, the residual magnitudes)."""
+    and every readings block), and what it keeps (the role's own last action)."""
     flip = -torch.ones(layout.size)
     for step in range(layout.steps):
         flip[step * FEATURES_PER_STEP: step * FEATURES_PER_STEP + FEATURES_PER_STEP - 1] = 1.0
-    for block in EVEN_READINGS_BLOCKS:
-        if block in layout.readings:
-            flip[layout.block_slice(block)] = 1.0
     return flip
 
 

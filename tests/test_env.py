@@ -9,7 +9,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import hwattack
 from hwattack import game, theory
 from hwattack.config import ConfigError
-from hwattack.envs.follow import FollowAttackerEnv, FollowEnv, observation_layout
+from hwattack.envs.follow import FollowAttackerEnv, FollowEnv
 
 INFO_KEYS = {
     "spacing", "optimal_spacing", "deviation", "regret", "leader_speed", "follower_speed",
@@ -387,30 +387,3 @@ def test_env_expected_oracle_gap_per_step_and_on_average():
     sampled = np.array(sampled)
     assert np.mean(sampled) == pytest.approx(np.mean(expected), abs=4 * sampled.std() / np.sqrt(len(sampled)))
     assert np.std(expected) < np.std(sampled)  # the point of it: no sampling noise
-
-
-def test_the_magnitude_block_stays_high_while_a_flipping_bias_crosses_zero():
-    """readings_magnitude_slow: a fifth block, the slow average of |residual| in standard errors
-    from a clean sensor's mean. Under a beacon bias of tau / 2 whose sign flips every 20 s (flip),
-    the slow average of the residual passes through zero after each flip; the magnitudes do not."""
-    from hwattack.players import make_player
-
-    env = FollowEnv(config={"duration": 60.0, "observation": {"readings_gated_slow": 4.0, "readings_magnitude_slow": True}})
-    env.set_opponents([lambda: make_player("flip:beacon", "attacker")])
-    obs, _ = env.reset(seed=3)
-    assert observation_layout(env.params, "defender").readings[-1] == "magnitude_average"
-    assert obs.shape == (5 + 5 * 4,) == env.observation_space.shape
-    beacon, clean = game.SENSORS.index("beacon"), game.SENSORS.index("camera")
-    slow, magnitude, clean_magnitude = [], [], []
-    for _ in range(599):
-        obs, *_ = env.step(np.zeros(4))
-        slow.append(obs[13 + beacon])
-        magnitude.append(obs[21 + beacon])
-        clean_magnitude.append(obs[21 + clean])
-    slow, magnitude = np.array(slow[100:]), np.array(magnitude[100:])
-    assert slow.min() < -3 and slow.max() > 3 and np.any(np.abs(slow) < 1)  # it crosses zero at the flips
-    assert magnitude.min() > 5  # tau / 2 is 5 noise stds on the beacon, every step
-    assert abs(np.mean(clean_magnitude)) < 1.5  # a clean sensor reads about 0
-    with pytest.raises(ConfigError, match="readings_magnitude_slow"):
-        FollowEnv(config={"observation": {"readings_smoothing_slow": 0, "readings_magnitude_slow": True}})
-

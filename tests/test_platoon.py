@@ -55,7 +55,7 @@ def test_a_platoon_of_one_plays_the_follow_episode_step_for_step(defender, attac
         assert_same_info(a, b[0])
 
 
-@pytest.mark.parametrize("observation", [{}, {"readings_gated_slow": 4.0, "readings_magnitude_slow": True}], ids=["default", "every_block"])
+@pytest.mark.parametrize("observation", [{}, {"readings_gated_slow": 4.0}], ids=["default", "gated_block"])
 def test_a_platoon_of_one_trains_on_the_follow_vec_env_step_for_step(monkeypatch, observation):
     from hwattack import training
     from hwattack.vec_env import GameVecEnv, PlatoonVecEnv

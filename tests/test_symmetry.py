@@ -1,5 +1,5 @@
 """The defender's sign symmetry: the mirror of an observation negates the deviations and the
-readings blocks odd in the bias only, and a RecurrentPPO defender built on SignInvariantExtractor plays the same
+readings blocks only, and a RecurrentPPO defender built on SignInvariantExtractor plays the same
 weights and values on an episode and on its mirror."""
 
 import numpy as np
@@ -70,12 +70,3 @@ def test_features_extractor_kwargs_that_are_not_a_mapping_are_a_config_error():
     with pytest.raises(ConfigError, match="features_extractor_kwargs = 3; give a mapping"):
         build_model(cfg.defender.algo, cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
     env.close()
-
-
-def test_the_mirror_keeps_the_magnitude_block():
-    """The slow average of |residual| is even in the bias: the mirrored game keeps it."""
-    layout = ObservationLayout(2, ("residuals", "average", "slow_average", "gated_average", "magnitude_average"))
-    flip = sign_flip(layout)
-    assert torch.equal(flip[layout.block_slice("magnitude_average")], torch.ones(4))
-    assert torch.equal(flip[layout.block_slice("gated_average")], -torch.ones(4))
-    assert flip[4] == -1 and torch.equal(flip[:4], torch.ones(4))  # own action kept, deviation negated

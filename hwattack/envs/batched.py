@@ -96,7 +96,6 @@ class BatchedPairs:
         self.weights, self.injection, self.clean_readings, self.readings = zeros(n), zeros(n), zeros(n), zeros(n)
         self.played_readings, self.played_injection = zeros(n), zeros(n)
         self.residual_average, self.residual_average_slow, self.residual_average_gated = zeros(n), zeros(n), zeros(n)
-        self.residual_magnitude = np.full((b, n), game.HALF_NORMAL_MEAN)
         self.braking_left = np.zeros(b, dtype=int)
         self.leader_position = zeros()  # [m] along the road, from the leader's start
         self.filtered_error, self.paper_deviation = zeros(), zeros()
@@ -165,7 +164,6 @@ class BatchedPairs:
         self.braking_left[idx] = 0
         self.filtered_error[idx] = self.paper_deviation[idx] = 0.0
         self.residual_average[idx] = self.residual_average_slow[idx] = self.residual_average_gated[idx] = 0.0
-        self.residual_magnitude[idx] = game.HALF_NORMAL_MEAN
         self.crashed[idx] = False
         for cost in self.costs.values():
             cost[idx] = 0.0
@@ -264,8 +262,6 @@ class BatchedPairs:
                 if obs.readings_gated_slow > 0:
                     self.residual_average_gated[idx] = game.gated_exponential_average(
                         self.residual_average_gated[idx], residuals, obs.readings_smoothing_slow, obs.readings_gated_slow)
-                if obs.readings_magnitude_slow:
-                    self.residual_magnitude[idx] = game.magnitude_average(self.residual_magnitude[idx], residuals, obs.readings_smoothing_slow)
 
     def _play(self, moves: list) -> None:
         p, f = self.params, self.params.follower
@@ -400,7 +396,7 @@ class BatchedPairs:
         if role == "defender" and self.params.observation.readings != "none":
             parts.append(self._residuals(idx))
             parts += averages_observed(self.params.observation, self.residual_average[idx], self.residual_average_slow[idx],
-                                       self.residual_average_gated[idx], self.residual_magnitude[idx])
+                                       self.residual_average_gated[idx])
         return game.clip(np.concatenate(parts, axis=1), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:

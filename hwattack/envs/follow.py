@@ -187,7 +187,6 @@ class FollowEnv(AbstractEnv):
         self.residual_average = np.zeros(game.N_SENSORS)
         self.residual_average_slow = np.zeros(game.N_SENSORS)
         self.residual_average_gated = np.zeros(game.N_SENSORS)
-        self.residual_magnitude = np.full(game.N_SENSORS, game.HALF_NORMAL_MEAN)
         self._residual_cache = None
         self.crashed = False
         self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
@@ -305,8 +304,6 @@ class FollowEnv(AbstractEnv):
                 gate = self.params.observation.readings_gated_slow
                 if gate > 0:
                     self.residual_average_gated = game.gated_exponential_average(self.residual_average_gated, self._residuals(), slow, gate)
-                if self.params.observation.readings_magnitude_slow:
-                    self.residual_magnitude = game.magnitude_average(self.residual_magnitude, self._residuals(), slow)
 
     def game_action(self, role: str, action) -> np.ndarray | Defence:
         """Map a gym action of ``role`` onto the game: weights for the defender, injection for the attacker."""
@@ -443,8 +440,7 @@ class FollowEnv(AbstractEnv):
         parts = [self._history[role][-steps:].ravel()]
         if role == "defender" and self.params.observation.readings != "none":
             parts.append(self._residuals())
-            parts += averages_observed(self.params.observation, self.residual_average, self.residual_average_slow, self.residual_average_gated,
-                                       self.residual_magnitude)
+            parts += averages_observed(self.params.observation, self.residual_average, self.residual_average_slow, self.residual_average_gated)
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
@@ -558,7 +554,7 @@ def observation_layout(p: ScenarioConfig, role: str, steps: int | None = None) -
     blocks: tuple[str, ...] = ()
     if role == "defender" and obs.readings != "none":
         blocks = ("residuals",) + ("average",) * (obs.readings_smoothing > 0) + ("slow_average",) * (obs.readings_smoothing_slow > 0)
-        blocks += ("gated_average",) * (obs.readings_gated_slow > 0) + ("magnitude_average",) * obs.readings_magnitude_slow
+        blocks += ("gated_average",) * (obs.readings_gated_slow > 0)
     return ObservationLayout(steps or obs.history, blocks)
 
 
@@ -567,18 +563,13 @@ def residual_scale(obs, noise_std):
     return obs.readings_scale if obs.readings_normalize == "scale" else noise_std
 
 
-def averages_observed(obs, fast, slow, gated, magnitude) -> list:
-    """The averaged readings blocks the defender sees, in standard errors with ``standard_error``
-    (the magnitudes' from a clean sensor's mean, E|N(0, 1)|)."""
+def averages_observed(obs, fast, slow, gated) -> list:
+    """The averaged readings blocks the defender sees, in standard errors with ``standard_error``."""
     parts = []
     gated_steps = obs.readings_smoothing_slow if obs.readings_gated_slow > 0 else 0.0
     for steps, average in ((obs.readings_smoothing, fast), (obs.readings_smoothing_slow, slow), (gated_steps, gated)):
         if steps > 0:
             parts.append(average / game.exponential_average_std(steps) if obs.readings_normalize == "standard_error" else average)
-    if obs.readings_magnitude_slow:
-        steps = obs.readings_smoothing_slow
-        parts.append((magnitude - game.HALF_NORMAL_MEAN) / (game.HALF_NORMAL_STD * game.exponential_average_std(steps))
-                     if obs.readings_normalize == "standard_error" else magnitude)
     return parts
 
 
