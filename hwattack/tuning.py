@@ -238,13 +238,14 @@ def completed_trials(study) -> list:
     return sorted(done, key=lambda t: t.value)
 
 
-def best_comment(study, timesteps: int) -> str:
+def best_comment(study, timesteps: int, scenario: str) -> str:
     from optuna.trial import TrialState
 
     pruned = sum(t.state == TrialState.PRUNED for t in study.trials)
     best = study.best_trial
-    return (f"defender by `hwattack tune`: study {study.study_name!r}, {len(completed_trials(study))} completed and {pruned} pruned "
-            f"of {len(study.trials)} trials of {timesteps} env steps, best validation {best.value:.3f} (trial {best.number})")
+    return (f"defender by `hwattack tune --scenario {scenario}`: study {study.study_name!r}, {len(completed_trials(study))} completed "
+            f"and {pruned} pruned of {len(study.trials)} trials of {timesteps} env steps, best validation score {best.value:.3f} "
+            f"(trial {best.number})")
 
 
 def write_best(algo_yaml: Path, params: dict, comment: str) -> None:
@@ -257,6 +258,7 @@ def write_best(algo_yaml: Path, params: dict, comment: str) -> None:
     from hwattack.runs import atomic_write_text
 
     yaml = YAML()
+    yaml.width = 4096  # keep each flow mapping on its line, as written (ruamel wraps at 80 by default)
     data = yaml.load(algo_yaml.read_text())
     hp = data["defender"]["hyperparams"]
     for key, value in params.items():

@@ -56,6 +56,7 @@ def test_write_keeps_the_yaml_comments_and_says_where_the_values_came_from(tmp_p
     text = target.read_text()
     assert text.startswith(f"{TUNED}study 'y'") and text.count(TUNED) == 1
     assert "# the defender's reward is dense and immediate" in text  # comments survive
+    assert all(ln.rstrip().endswith("}") for ln in text.splitlines() if "policy_kwargs" in ln)  # not wrapped at 80 columns
     hp = YAML(typ="safe").load(text)["defender"]["hyperparams"]
     assert hp["learning_rate"] == 2e-4 and hp["policy_kwargs"]["lstm_hidden_size"] == 32 and hp["policy_kwargs"]["net_arch"] == [64]
 

@@ -61,7 +61,7 @@ def tune(
                           f"({len(study.trials) - len(done)} pruned or failed)").rich())
     if write:
         with resources.as_file(config_files() / "algos" / f"{algo}.yaml") as path:
-            tuning.write_best(Path(path), tuning.best_params(study), tuning.best_comment(study, timesteps))
+            tuning.write_best(Path(path), tuning.best_params(study), tuning.best_comment(study, timesteps, scenario))
         console.print(f"wrote the best trial's hyperparameters into {path}")
 
 
