@@ -1,3 +1,4 @@
+# tuned: defender by `hwattack tune --scenario beacon_only`: study 'paper_dqn', 10 completed and 6 pruned of 16 trials of 50000 env steps, best validation score 1.103 (trial 0)
 # The paper's learner (Section IV, Algorithm 1): deep Q-learning on an LSTM summary of the last
 # n_hat = 66 steps (Theorem 1 for lam = 1, T = 0.1 s) of the player's own actions and deviations,
 # over a discretised action set: the simplex in steps of 1/4 (35 weight vectors) for the defender,
@@ -8,7 +9,7 @@ defender:
   action_grid: 4
   hyperparams:
     policy: LstmHistoryPolicy
-    learning_rate: 5.0e-4
+    learning_rate: 0.0005
     buffer_size: 100000
     learning_starts: 1000
     batch_size: 64
