@@ -33,7 +33,7 @@ TINY = TINY_COMMON + TINY_ROLE["defender"] + TINY_ROLE["attacker"]
 ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.zip", "attacker.zip", "metrics.json",
              "timings.json", "status.json", "evaluation.md", "evaluation.csv"]
 DEFENDERS = {"learned", "inverse_variance", "spacing_rate_gated", "median", "kalman_gated", "static:camera", "oracle"}
-ATTACKS = {"none", "constant:beacon", "switching", "constant:camera+radar", "constant", "learned"}
+ATTACKS = {"none", "constant:beacon", "switching", "constant:camera+radar", "constant", "flip:beacon", "learned"}
 
 runner = CliRunner()
 

@@ -112,20 +112,25 @@ def test_study_starts_from_the_current_values(tmp_path):
 
     (folder,) = tmp_path.iterdir()
     (first,) = open_study(folder / "study.journal", "ppo", 0).trials
-    assert first.params["learning_rate"] == 0.00042 and first.params["n_steps"] == 128
+    from hwattack.config import resolve_train_config
+
+    ppo = resolve_train_config("follow", extra={"defender": {"algo": "ppo"}}).defender.hyperparams
+    assert first.params["learning_rate"] == 0.00042 and first.params["n_steps"] == ppo["n_steps"]
 
 
-def test_the_off_policy_search_never_takes_more_gradient_steps_per_env_step_than_the_defaults():
+def test_the_off_policy_search_never_takes_more_gradient_steps_per_env_step_than_the_hand_set_values():
+    """At most one gradient step per vector step of 4 envs (1/4 per env step, the hand-set values
+    before tuning) for SAC, TD3, TQC and DDPG, and one per 4 vector steps (1/16) for paper-DQN."""
     import optuna
 
     from hwattack.config import resolve_train_config
     from hwattack.tuning import SEARCH_SPACES
 
-    for algo in ("sac", "td3", "tqc", "ddpg", "paper_dqn"):
-        cfg = resolve_train_config("follow", extra={"defender": {"algo": algo}})
-        hp = cfg.defender.hyperparams
-        default_ratio = hp.get("gradient_steps", 1) / hp.get("train_freq", 1)
+    for algo, most, least in (("sac", 1, 1 / 8), ("td3", 1, 1 / 8), ("tqc", 1, 1 / 8), ("ddpg", 1, 1 / 8), ("paper_dqn", 1 / 4, 1 / 16)):
+        assert resolve_train_config("follow", extra={"defender": {"algo": algo}}).defender.n_envs == 4
         study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+        ratios = set()
         for _ in range(40):
             proposal = SEARCH_SPACES[algo](study.ask())
-            assert proposal.get("gradient_steps", 1) / proposal["train_freq"] <= default_ratio, (algo, proposal)
+            ratios.add(proposal.get("gradient_steps", 1) / proposal["train_freq"])
+        assert max(ratios) == most and min(ratios) == least, (algo, ratios)
