@@ -339,8 +339,8 @@ class WaveAttack(Attacker):
 
 class FlipAttack(Attacker):
     """Half the full bias on the targeted sensors, its sign flipping every ``FLIP_EVERY`` seconds
-    (first in the scenario's attack.sign). A held bias never shows the moment it exposes: as the
-    bias flips, a sensor's averages pass through zero while its reading is still tau_k / 2 off.
+    (first in the scenario's attack.sign). It exposes what no held bias does: as the bias flips, a
+    sensor's averages pass through zero while its reading is still tau_k / 2 off.
     The search's strongest attack on one training seed was this (0.46 tau on the beacon, flipping
     every 20.9 s): docs/benchmarks.md, "A bias that flips its sign"."""
 

@@ -50,9 +50,9 @@ def _a2c(trial) -> dict:
 
 
 def _off_policy(trial) -> dict:
-    # One gradient step per train_freq vector steps of 4 envs: 1/4 (the hand-set defaults) down to 1/32
-    # per env step. Never above 1/4: the gradient steps are the off-policy runs' whole cost
-    # (docs/benchmarks.md), and the comparison grid must fit its time budget.
+    # One gradient step per train_freq vector steps of 4 envs: 1/4 (the values set by hand before
+    # tuning) down to 1/32 per env step. Never above 1/4: the gradient steps are the off-policy runs'
+    # whole cost (docs/benchmarks.md), and the comparison grid must fit its time budget.
     return _shared(trial, [64, 128, 256]) | {
         "buffer_size": trial.suggest_categorical("buffer_size", [10_000, 100_000, 200_000]),
         "tau": trial.suggest_categorical("tau", [0.005, 0.01, 0.02]),
@@ -62,7 +62,7 @@ def _off_policy(trial) -> dict:
 
 
 def _dqn(trial) -> dict:
-    # 1/16 (the hand-set defaults) down to 1/64 gradient steps per env step, as for _off_policy
+    # 1/16 (set by hand before tuning) down to 1/64 gradient steps per env step, as for _off_policy
     return _shared(trial, [32, 64, 128]) | {
         "target_update_interval": trial.suggest_categorical("target_update_interval", [500, 2000, 5000]),
         "exploration_fraction": trial.suggest_float("exploration_fraction", 0.05, 0.5),
@@ -177,8 +177,8 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
     base = base.model_copy(update={"validation": base.validation.model_copy(update={"every": max(1, timesteps // VALIDATIONS)})})
 
     if not study.trials:
-        # The hand-set values compete as trial 0 (rl-baselines3-zoo's tuned defaults would otherwise
-        # meet TPE's random first proposals): --write then never writes worse than what was there.
+        # The current values compete as trial 0 (hand-tuned defaults would otherwise meet only TPE's
+        # random first proposals): --write then never writes worse than what was there.
         params, outside = current_params(base)
         if outside:
             log(f"the current hyperparameters are outside the search space ({', '.join(outside)}): not a trial")

@@ -90,14 +90,14 @@ def test_trials_report_several_validations_at_the_same_keys_for_the_pruner(tmp_p
     assert all(k == list(range(len(k))) for k in keys)  # keyed by validation number, equal across trials
 
 
-def test_the_hand_set_hyperparameters_are_trial_0_of_every_study():
+def test_every_algorithms_current_hyperparameters_are_a_point_of_its_search_space():
     from hwattack.config import ALGOS, resolve_train_config
     from hwattack.tuning import current_params
 
     for algo in ALGOS:
         cfg = resolve_train_config("beacon_only", extra={"defender": {"algo": algo}})
         params, outside = current_params(cfg)
-        assert not outside, (algo, outside)  # every hand-set value is a point of its search space
+        assert not outside, (algo, outside)  # so that each study's trial 0 plays them
         hp = cfg.defender.hyperparams
         for key, value in hp.items():
             if key in params:
