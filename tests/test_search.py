@@ -57,3 +57,18 @@ def test_search_is_held_to_the_threat_model_deterministic_and_finds_a_strong_att
     assert isinstance(wave_attack(found.params), WaveAttack)
     with pytest.raises(ValueError, match="must be >= 1"):
         search_attack(scenario, defender, trials=0)
+
+
+def test_scan_cost_times_each_member_and_the_search():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "scan_cost.py"
+    proc = subprocess.run([sys.executable, str(script), "--members", "ppo:n_steps=64", "--steps", "256", "--search-trials", "2"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert lines[0].startswith("scan of oracle on beacon_only, threat beacon:")
+    assert [ln.split()[0] for ln in lines[1:]] == ["ppo:n_steps=64", "search"]
+    assert sum(int(ln.rstrip("%").split()[-1]) for ln in lines[1:]) in (99, 100, 101)  # the shares of one scan
