@@ -1,10 +1,10 @@
 """Where a best-response scan's time goes: each learned member, and the search, timed on its own.
 
     python benchmarks/scan_cost.py [--defender oracle] [--scenario beacon_only] [--threat beacon]
-                                   [--members recurrent-ppo,ppo,sac] [--steps 20000] [--search-trials 32]
+                                   [--members recurrent-ppo,ppo,ppo:gamma=0.9] [--steps 20000] [--search-trials 32]
 
-Trains each member of the scan (``hwattack compare``'s default: RecurrentPPO, PPO and SAC attackers
-of 20,000 env steps, on the attacker's hyperparameters in configs/algos/) against a frozen scripted
+Trains each member of the scan (``hwattack compare``'s default: RecurrentPPO, PPO and PPO at
+gamma 0.9, attackers of 20,000 env steps, on the attacker's hyperparameters in configs/algos/) against a frozen scripted
 defender, then runs the search, and prints the wall time of each and its share of the scan. The
 comparison grid runs one scan per learned run and per baseline and seed: this says which member to
 make cheaper.
@@ -16,6 +16,7 @@ import argparse
 import time
 
 from hwattack import seeds
+from hwattack.scan import DEFAULT_MEMBERS
 
 
 def main() -> None:
@@ -23,7 +24,7 @@ def main() -> None:
     parser.add_argument("--defender", default="oracle", help="a scripted defender spec (the frozen opponent)")
     parser.add_argument("--scenario", default="beacon_only")
     parser.add_argument("--threat", default="beacon", help="the threat model the attackers are held to")
-    parser.add_argument("--members", default="recurrent-ppo,ppo,sac", help="scan members, as `hwattack compare --scan`")
+    parser.add_argument("--members", default=",".join(DEFAULT_MEMBERS), help="scan members, as `hwattack compare --scan`")
     parser.add_argument("--steps", type=int, default=20000, help="env steps per learned member")
     parser.add_argument("--search-trials", type=int, default=32)
     args = parser.parse_args()

@@ -26,8 +26,10 @@ from pydantic import ValidationError
 
 from hwattack.config import ALGOS, ConfigError, TrainConfig, algo_yaml, deep_merge, format_validation_error, parse_yaml
 
-#: algorithm x hyperparameters x seed: three algorithms of different families by default
-DEFAULT_MEMBERS = ("recurrent_ppo", "ppo", "sac")
+#: algorithm x hyperparameters x seed. No SAC: at 20,000 steps a SAC attacker decided no worst case
+#: in 16 scans (beacon, all, switching) and stayed near the unattacked deviation, at 3-10x a PPO's
+#: time (docs/benchmarks.md, "Which attackers the scan trains"); a second PPO at gamma 0.9 is cheap
+DEFAULT_MEMBERS = ("recurrent-ppo", "ppo", "ppo:gamma=0.9")
 SEARCH = "search"  # the name of the search-based member in results
 
 

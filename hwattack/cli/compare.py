@@ -14,6 +14,7 @@ from typing import Optional
 import typer
 
 from hwattack import seeds
+from hwattack.scan import DEFAULT_MEMBERS
 
 DEFAULT_ALGOS = "recurrent-ppo,ppo,a2c,sac,td3,tqc,paper-dqn"
 
@@ -33,7 +34,7 @@ def compare(
     timesteps: int = typer.Option(50_000, "--timesteps", "-n", min=1, help="Training env steps per run (the schedule is scaled to it)."),
     br_timesteps: int = typer.Option(20_000, "--br-timesteps", min=1, help="Env steps of each learned attacker of the best-response scan."),
     scan: str = typer.Option(
-        "recurrent-ppo,ppo,sac", "--scan",
+        ",".join(DEFAULT_MEMBERS), "--scan",
         help="Learned attackers of the best-response scan, comma-separated: ALGO or ALGO:key=value:... (attacker hyperparameters).",
     ),
     search_trials: int = typer.Option(32, "--search-trials", help="Proposals of the scan's search-based attacker (0: none)."),
