@@ -395,6 +395,11 @@ class ScheduleConfig(_Strict):
     # At most this many sensors at once for the learning attacker; default scenario.attack.max_attacked.
     attacker_max_attacked: int | None = Field(None, ge=1, le=len(SENSORS))
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
+    # Per round, a search of this many proposals (hwattack.search) against the round's defender, in
+    # the learning attacker's threat model; the strongest attack it finds joins the rounds' pool for
+    # good (0: no search). The scan's search finds waves no learned attacker of its budget does.
+    search_trials: int = Field(0, ge=0, le=4096)
+    search_probability: float = Field(0.2, ge=0, le=1)  # chance an episode meets a searched attack
     # The sign of the scripted attacks the defender trains against: the scenario's attack.sign, or
     # random (drawn per episode), so that it meets each attack in both directions. Validation and
     # evaluation keep the scenario's.
@@ -414,6 +419,9 @@ class ScheduleConfig(_Strict):
         if self.warmup_steps and not self.warmup_pool:
             raise ValueError("warmup_attackers is empty; the warm-up needs at least one attacker spec "
                              "(or warmup_steps = 0)")
+        if self.snapshot_probability + (self.search_probability if self.search_trials else 0.0) > 1.0:
+            raise ValueError(f"snapshot_probability + search_probability = {self.snapshot_probability} + "
+                             f"{self.search_probability} > 1: they are the shares of the pool's draws")
         if self.rounds and not self.pool_scripted and not (self.pool_snapshots and self.attacker_steps):
             raise ValueError("pool_scripted is empty and no attacker snapshot joins the pool (pool_snapshots = "
                              f"{self.pool_snapshots}, attacker_steps = {self.attacker_steps}): the rounds' defender "

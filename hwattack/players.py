@@ -304,13 +304,14 @@ class WaveAttack(Attacker):
       with disjoint windows take turns: a switching attack);
     * ``ramp``: from 0 to the full bias over one period, then held.
 
-    The env projects each step's injection onto the threat model. Not a spec kind: built with its
-    parameters, as FixedBiasAttack is."""
+    The env projects each step's injection onto the threat model; ``max_attacked`` holds the attack
+    to a tighter one of its own (a search's result played in a wider game, e.g. in training). Not a
+    spec kind: built with its parameters, as FixedBiasAttack is."""
 
     WAVES = ("constant", "square", "pulse", "ramp")
 
     def __init__(self, amplitude, wave: str = "constant", period: float = 10.0, phase=None, duty: float = 0.5,
-                 name: str = "wave"):
+                 name: str = "wave", max_attacked: int = N_SENSORS):
         if wave not in self.WAVES:
             raise ValueError(f"unknown wave {wave!r}; valid: {list(self.WAVES)}")
         amplitude = np.asarray(amplitude, dtype=float)
@@ -321,6 +322,9 @@ class WaveAttack(Attacker):
         super().__init__(name, None)
         self.amplitude, self.wave, self.period, self.duty = amplitude, wave, float(period), float(duty)
         self.phase = np.zeros(N_SENSORS) if phase is None else np.asarray(phase, dtype=float) % 1.0
+        if not 1 <= max_attacked <= N_SENSORS:
+            raise ValueError(f"max_attacked must be in 1..{N_SENSORS}, got {max_attacked!r}")
+        self.max_attacked = int(max_attacked)
 
     def shape(self, t: float) -> np.ndarray:
         """The per-sensor factor in [-1, 1] at time ``t`` [s]."""
@@ -334,7 +338,10 @@ class WaveAttack(Attacker):
         return np.full(N_SENSORS, min(1.0, t / self.period))
 
     def act(self, env):
-        return self.shape(env.step_count * env.params.dt) * self.amplitude * env.tau * self.mask
+        injection = self.shape(env.step_count * env.params.dt) * self.amplitude * env.tau * self.mask
+        if self.max_attacked < N_SENSORS:
+            injection = bound_injection(injection, env.tau, self.mask, self.max_attacked)
+        return injection
 
 
 class FlipAttack(Attacker):

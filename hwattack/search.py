@@ -24,7 +24,7 @@ import numpy as np
 
 from hwattack import evaluation, seeds
 from hwattack.config import ScenarioConfig
-from hwattack.game import SENSORS
+from hwattack.game import N_SENSORS, SENSORS
 from hwattack.players import Player, WaveAttack
 
 
@@ -36,17 +36,19 @@ class SearchResult:
     trials: int
     seconds: float
 
-    def attacker(self, name: str = "searched attack") -> Callable[[], Player]:
+    def attacker(self, name: str = "searched attack", max_attacked: int = N_SENSORS) -> Callable[[], Player]:
         params = self.params
-        return lambda: wave_attack(params, name)
+        return lambda: wave_attack(params, name, max_attacked)
 
 
-def wave_attack(params: dict, name: str = "searched attack") -> WaveAttack:
+def wave_attack(params: dict, name: str = "searched attack", max_attacked: int = N_SENSORS) -> WaveAttack:
     """The WaveAttack of a search's parameters (``amplitude_<sensor>``, ``phase_<sensor>``, ``wave``,
-    ``period``, ``duty``; a sensor without an amplitude is not attacked)."""
+    ``period``, ``duty``; a sensor without an amplitude is not attacked), held to at most
+    ``max_attacked`` sensors at once (the threat model it was found in, where a wider game plays it)."""
     amplitude = [params.get(f"amplitude_{s}", 0.0) for s in SENSORS]
     phase = [params.get(f"phase_{s}", 0.0) for s in SENSORS]
-    return WaveAttack(amplitude, params["wave"], params["period"], phase, params.get("duty", 1.0), name=name)
+    return WaveAttack(amplitude, params["wave"], params["period"], phase, params.get("duty", 1.0), name=name,
+                      max_attacked=max_attacked)
 
 
 def describe(params: dict) -> str:

@@ -375,6 +375,7 @@ class TrainResult:
     timings: list[dict]  # Phase.timing() of the same phases (of this process, when resumed)
     snapshots: list[Path]
     validation: dict | None = None  # BestDefenderCallback.state_dict() and the step kept
+    searched: list[dict] = field(default_factory=list)  # the rounds' searched attacks (schedule.search_trials)
 
 
 def whole_rollouts(steps: int, chunk: int) -> int:
@@ -430,7 +431,7 @@ class Checkpoint:
         return self.manifest.is_file()
 
     def save(self, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
-             snapshots: list[Path], validation: dict | None = None) -> None:
+             snapshots: list[Path], validation: dict | None = None, searched: list[dict] | None = None) -> None:
         unit = self.run / f"{CHECKPOINT}-{completed}"
         current = self._current_unit()
         assert unit.name != current, "a unit is never rewritten"
@@ -449,6 +450,7 @@ class Checkpoint:
                 "timings": timings,
                 "snapshots": [str(p.relative_to(self.run)) for p in snapshots],
                 "validation": validation,
+                "searched": searched or [],
             }
             self._write(unit / "state.json", lambda path: Path(path).write_text(json.dumps(state, indent=2) + "\n"))
             files = {p.name: _digest(p) for p in sorted(unit.iterdir())}
@@ -599,11 +601,12 @@ def train(
         state, defender, attacker = checkpoint.load(cfg, defender_env, attacker_env)
         completed, phases, timings = state["completed"], state["phases"], state["timings"]
         snapshot_paths = [run / p for p in state["snapshots"]]
+        searched = state.get("searched", [])
         log(f"resuming after {completed} completed phase(s)")
     else:
         defender = build_model(cfg.defender.algo, cfg.defender.hyperparams, defender_env, seed, tb)
         attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + seeds.ATTACKER_MODEL, tb)
-        completed, phases, timings, snapshot_paths = 0, [], [], []
+        completed, phases, timings, snapshot_paths, searched = 0, [], [], [], []
         state = {}
         checkpoint.save(0, defender, attacker, phases, timings, snapshot_paths)
     attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device=DEVICE) for p in snapshot_paths]
@@ -686,13 +689,18 @@ def train(
             elif phase.round == 0:
                 set_pool(defender_env, scripted(sched.warmup_pool))
             else:
+                if sched.search_trials:
+                    searched.append(search_round(cfg, defender, phase, seed, log))
+                    timings.append({"phase": f"round {phase.round} search", "seconds": searched[-1]["seconds"],
+                                    "env_steps_per_s": None})
                 recent = attacker_snapshots[-sched.pool_snapshots :] if sched.pool_snapshots else []
                 set_pool(defender_env, *attacker_pool(sched.pool_scripted, recent, sched.snapshot_probability,
-                                                      cfg.learned_attacker_surface, cfg.learned_attacker_max_attacked))
+                                                      cfg.learned_attacker_surface, cfg.learned_attacker_max_attacked,
+                                                      searched_attackers(cfg, searched), sched.search_probability))
             learn(defender, phase)
             record(phase.round)
         checkpoint.save(phase.index + 1, defender, attacker, phases, timings, snapshot_paths,
-                        selector.state_dict() if selector is not None else None)
+                        selector.state_dict() if selector is not None else None, searched)
 
     defender_env.close()
     attacker_env.close()
@@ -703,7 +711,8 @@ def train(
         log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f}{unit}; "
             f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f}{unit})")
         defender = algo_class(cfg.defender.algo).load(best_path, device=DEVICE)
-    return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation)
+    return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation,
+                       [{k: v for k, v in x.items() if k != "seconds"} for x in searched])
 
 
 def best_response_config(cfg: TrainConfig, threat: str | None = None) -> TrainConfig:
@@ -789,17 +798,57 @@ def _validation_reference(cfg: TrainConfig) -> dict[str, float]:
 
 
 def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probability: float, surface=None,
-                  max_attacked: int | None = None):
-    """Scripted attackers share 1 - p of the draws, snapshots share p (all of it if no scripted)."""
-    pool = scripted(scripted_specs)
+                  max_attacked: int | None = None, searched: list[Callable[[], Player]] = (),
+                  search_probability: float = 0.0):
+    """Snapshots share p of the draws, searched attacks q, scripted attackers the rest; a group
+    that is empty leaves its share to the others (in proportion)."""
     learned = [frozen_player(m, "attacker", f"attacker_snapshot{i}", surface, max_attacked) for i, m in enumerate(snapshots)]
-    if not learned:
+    groups = [(scripted(scripted_specs), None), (learned, snapshot_probability), (list(searched), search_probability)]
+    groups = [(members, share) for members, share in groups if members]
+    if len(groups) == 1:
+        return groups[0][0], None
+    fixed = sum(share for _, share in groups if share is not None)
+    pool, probs = [], []
+    for members, share in groups:
+        share = max(0.0, 1.0 - fixed) if share is None else share
+        pool += members
+        probs += [share / len(members)] * len(members)
+    probs = np.asarray(probs)
+    if probs.sum() <= 0:  # every non-empty group has a share of 0: draw uniformly
         return pool, None
-    if not pool:
-        return learned, None
-    p = snapshot_probability
-    probs = [(1 - p) / len(pool)] * len(pool) + [p / len(learned)] * len(learned)
-    return pool + learned, np.asarray(probs) / np.sum(probs)
+    return pool, probs / probs.sum()
+
+
+def search_threat_model(cfg: TrainConfig) -> ScenarioConfig:
+    """The scenario with the learning attacker's threat model (schedule.attacker_surface and
+    attacker_max_attacked): the training search plays by the learning attacker's rules."""
+    attack = cfg.scenario.attack.model_copy(update={"surface": list(cfg.learned_attacker_surface),
+                                                    "max_attacked": cfg.learned_attacker_max_attacked})
+    return cfg.scenario.model_copy(update={"attack": attack})
+
+
+def search_round(cfg: TrainConfig, defender, phase: PlannedPhase, seed: int, log: Callable[[str], None]) -> dict:
+    """The strongest parametric attack on the current defender from schedule.search_trials proposals,
+    on episodes seeded from the run seed and the phase (a resumed run finds the same)."""
+    from hwattack.search import describe, search_attack
+
+    phase_key = phase_seed(seed, seeds.SEARCH_PHASE + phase.index)
+    result = search_attack(search_threat_model(cfg), frozen_player(defender, "defender", "learned"),
+                           trials=cfg.schedule.search_trials, seed=seeds.TRAINING_SEARCH + phase_key % 1_000_000,
+                           sampler_seed=phase_key)
+    found = {"round": phase.round, "attack": describe(result.params), "params": result.params,
+             "search_regret": result.regret, "search_mean_abs_deviation": result.mean_abs_deviation,
+             "trials": result.trials, "seconds": round(result.seconds, 1)}
+    log(f"round {phase.round} search: {found['attack']} (mean |deviation| {result.mean_abs_deviation:.2f} m on its "
+        f"search episodes, {result.trials} proposals in {result.seconds:.1f} s)")
+    return found
+
+
+def searched_attackers(cfg: TrainConfig, searched: list[dict]) -> list[Callable[[], Player]]:
+    from hwattack.search import wave_attack
+
+    most = cfg.learned_attacker_max_attacked
+    return [functools.partial(wave_attack, x["params"], f"searched@round{x['round']}", most) for x in searched]
 
 
 def _freeze(model, algo: str, path: Path):

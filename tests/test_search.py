@@ -72,3 +72,85 @@ def test_scan_cost_times_each_member_and_the_search():
     assert lines[0].startswith("scan of oracle on beacon_only, threat beacon:")
     assert [ln.split()[0] for ln in lines[1:]] == ["ppo:n_steps=64", "search"]
     assert sum(int(ln.rstrip("%").split()[-1]) for ln in lines[1:]) in (99, 100, 101)  # the shares of one scan
+
+
+# ------------------------------------------------------------------ the schedule's search
+
+
+def test_a_wave_holds_itself_to_its_own_threat_model_in_a_wider_game():
+    # overlapping pulses: where both are on, the larger relative injection (the radar's) is kept
+    args = ([0.6, 1.0, 0.0, 0.0], "pulse", 4.0, [0.0, 0.5, 0.0, 0.0], 0.75)
+    injections = _injections(WaveAttack(*args, max_attacked=1), 60)  # the env allows all four at once
+    unbound = _injections(WaveAttack(*args), 60)
+    assert (np.count_nonzero(unbound, axis=1) == 2).any()
+    assert (np.count_nonzero(injections, axis=1) <= 1).all()
+    both = np.count_nonzero(unbound, axis=1) == 2
+    assert np.allclose(injections[both], unbound[both] * [0, 1, 0, 0])
+    assert np.allclose(injections[~both], unbound[~both])
+    with pytest.raises(ValueError, match="max_attacked must be in 1..4"):
+        WaveAttack([1, 0, 0, 0], max_attacked=0)
+
+
+def test_the_pool_gives_each_group_its_share_and_an_empty_one_gives_its_share_away():
+    from hwattack.training import attacker_pool
+
+    searched = [lambda: WaveAttack([1, 0, 0, 0]), lambda: WaveAttack([0, 1, 0, 0])]
+    pool, probs = attacker_pool(["none", "constant", "random"], [], 0.5, searched=searched, search_probability=0.2)
+    assert len(pool) == 5 and np.allclose(probs, [0.8 / 3] * 3 + [0.1, 0.1])
+    pool, probs = attacker_pool([], [], 0.5, searched=searched, search_probability=0.2)
+    assert len(pool) == 2 and probs is None
+    pool, probs = attacker_pool(["none"], [], 0.5)
+    assert len(pool) == 1 and probs is None
+
+
+def test_the_search_share_and_the_snapshot_share_cannot_exceed_the_pool():
+    from pydantic import ValidationError
+
+    from hwattack.config import ScheduleConfig
+
+    ScheduleConfig(snapshot_probability=0.9, search_probability=0.5)  # no search: its share is unused
+    with pytest.raises(ValidationError, match="snapshot_probability \\+ search_probability"):
+        ScheduleConfig(snapshot_probability=0.9, search_probability=0.5, search_trials=8)
+
+
+def _tiny_search_config():
+    from hwattack.config import resolve_train_config
+
+    sets = ["scenario.duration=3", "schedule.warmup_steps=64", "schedule.rounds=2", "schedule.attacker_steps=64",
+            "schedule.defender_steps=64", "schedule.search_trials=8", "validation.every=0"]
+    for role in ("defender", "attacker"):
+        sets += [f"{role}.n_envs=2", f"{role}.hyperparams.n_steps=16", f"{role}.hyperparams.batch_size=32",
+                 f"{role}.hyperparams.n_epochs=1", f"{role}.hyperparams.policy_kwargs.lstm_hidden_size=8",
+                 f"{role}.hyperparams.policy_kwargs.net_arch=[8]"]
+    return resolve_train_config("follow", overrides=sets)
+
+
+def test_each_round_searches_its_defender_in_the_learning_attackers_threat_model_and_resume_keeps_it(tmp_path):
+    from hwattack.interrupt import Interrupted, StopFlag
+    from hwattack.training import train
+
+    cfg = _tiny_search_config()
+    assert cfg.learned_attacker_max_attacked == 1 < cfg.scenario.attack.max_attacked  # follow's
+    (tmp_path / "whole").mkdir()
+    whole = train(cfg, tmp_path / "whole", seed=3, log=lambda line: None)
+    assert [x["round"] for x in whole.searched] == [1, 2]
+    for found in whole.searched:
+        assert found["trials"] == 8 and found["search_regret"] > 0
+        assert {k for k in found["params"] if k.startswith("amplitude_")} == {"amplitude_camera", "amplitude_radar",
+                                                                              "amplitude_beacon", "amplitude_roadside"}
+    assert [t["phase"] for t in whole.timings].count("round 2 search") == 1
+
+    # stopped in round 2's defender phase: round 1's search comes back from the checkpoint
+    stop = StopFlag()
+    run = tmp_path / "stopped"
+    run.mkdir()
+
+    def log(line: str) -> None:
+        if line.startswith("round 2 search"):
+            stop.requested = "SIGTERM"
+
+    with pytest.raises(Interrupted):
+        train(cfg, run, seed=3, log=log, stop=stop)
+    resumed = train(cfg, run, seed=3, log=lambda line: None, resume=True)
+    assert resumed.searched == whole.searched
+    assert resumed.phases == whole.phases

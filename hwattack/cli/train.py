@@ -105,6 +105,7 @@ def train(
         write_results(run, rows, title)
         run.write_training(result, seed, train_seconds, timings={"eval_seconds": round(eval_seconds, 2)}, metrics={
             "validation": result.validation,
+            **({"searched_attacks": result.searched} if result.searched else {}),
             "evaluation": evaluation.as_dicts(rows),
             "evaluation_episodes": evaluation.as_dicts(episodes),
         })
