@@ -135,9 +135,12 @@ def open_study(path: Path, name: str, seed: int):
     check_journal(path)
     try:
         storage = JournalStorage(JournalFileBackend(str(path)))
-        return optuna.create_study(study_name=name, storage=storage, load_if_exists=True, direction="minimize",
-                                   sampler=optuna.samplers.TPESampler(seed=seed),
-                                   pruner=optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=0))
+        sampler = optuna.samplers.TPESampler(seed=seed)
+        pruner = optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=0)
+        # load an existing study: create_study(load_if_exists=True) logs a failed create on every join
+        if name in optuna.study.get_all_study_names(storage):
+            return optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
+        return optuna.create_study(study_name=name, storage=storage, direction="minimize", sampler=sampler, pruner=pruner)
     except (ValueError, KeyError, TypeError) as e:  # a damaged journal
         raise ConfigError(f"--storage {str(path)!r} is not an Optuna study journal ({type(e).__name__}: {e})") from None
 

@@ -42,6 +42,9 @@ def test_a_study_continues_from_its_journal(tmp_path):
 
     study = open_study(journal, "ppo", 0)
     assert len(study.trials) == 2 and (folder / "trial_1").is_dir()
+    lines = journal.read_text().count("\n")
+    open_study(journal, "ppo", 0)  # joining writes nothing (create_study(load_if_exists) logged a failed create)
+    assert journal.read_text().count("\n") == lines
 
 
 def test_write_keeps_the_yaml_comments_and_says_where_the_values_came_from(tmp_path):
