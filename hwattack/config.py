@@ -397,7 +397,8 @@ class ScheduleConfig(_Strict):
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
     # Per round, a search of this many proposals (hwattack.search) against the round's defender, in
     # the learning attacker's threat model; the strongest attack it finds joins the rounds' pool for
-    # good (0: no search). The scan's search finds waves no learned attacker of its budget does.
+    # good (0: no search). Off by default: on six seeds it fixed two failures, made one and worsened
+    # mixed held biases (docs/benchmarks.md, "Searched attacks in the training pool").
     search_trials: int = Field(0, ge=0, le=4096)
     search_probability: float = Field(0.2, ge=0, le=1)  # chance an episode meets a searched attack
     # The sign of the scripted attacks the defender trains against: the scenario's attack.sign, or
