@@ -187,10 +187,14 @@ class MultiplexedAttack(Attacker):
         self.bias = np.zeros(N_SENSORS)
         self.bias[self.subset] = rng.choice([-1.0, 1.0], count) * size * env.tau[self.subset]
         self.shares = rng.dirichlet(np.ones(count))
+        self._cdf = self.shares.cumsum()
+        self._cdf /= self._cdf[-1]
 
     def act(self, env):
         out = np.zeros(N_SENSORS)
-        k = int(env.np_random.choice(self.subset, p=self.shares))
+        # Generator.choice(subset, p=shares)'s own draw (one random(), searched in the cdf) without
+        # its per-call checks, which were most of a training step's cost with this attacker.
+        k = int(self.subset[self._cdf.searchsorted(env.np_random.random(), side="right")])
         out[k] = self.bias[k]
         return out
 

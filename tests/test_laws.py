@@ -258,6 +258,21 @@ def test_alternate_without_a_target_draws_a_pair_of_the_surface_per_episode():
     assert len(pairs) == 6  # every pair of the four sensors comes up
 
 
+def test_multiplex_draws_its_sensor_as_generator_choice_does():
+    """Its step draws what Generator.choice(subset, p=shares) would, from the same stream: the
+    shortcut changes no seed's episode."""
+    env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": 1}}))
+    for seed in range(5):
+        env.reset(seed=seed)
+        attacker = make_player("multiplex", "attacker")
+        attacker.reset(env)
+        reference = np.random.default_rng(0)
+        reference.bit_generator.state = env.np_random.bit_generator.state
+        played = [int(np.flatnonzero(attacker.act(env))[0]) for _ in range(300)]
+        assert played == [int(reference.choice(attacker.subset, p=attacker.shares)) for _ in range(300)]
+        assert env.np_random.random() == reference.random()  # and leaves the stream where choice leaves it
+
+
 def test_multiplex_attacks_one_sensor_per_step_and_averages_to_a_mixed_bias():
     env = make_eval_env(ScenarioConfig.model_validate({"attack": {"max_attacked": 1}}))
     subsets, signs = set(), set()

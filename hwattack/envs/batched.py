@@ -241,8 +241,9 @@ class BatchedPairs:
 
     def _draw_noise(self, idx: np.ndarray) -> None:
         noise = np.empty((len(idx), game.N_SENSORS))
-        for row, i in enumerate(idx.tolist()):  # each pair's own stream; out= saves an array per pair
-            self.generators[i].standard_normal(out=noise[row])
+        gens = self.generators  # each pair's own stream; out= saves an array per pair
+        for row, i in zip(noise, idx.tolist()):
+            gens[i].standard_normal(out=row)
         noise *= self.noise_std
         idx = self._rows(idx)
         self.clean_readings[idx] = game.sensor_readings(self.leader_speed[idx], noise)
@@ -324,6 +325,12 @@ class BatchedPairs:
         # The roots' draws, per pair in FollowEnv._next_leader_speed's order; then one OU step for
         # all the roots not braking (elementwise the same float operations as one root at a time).
         draw, braking = leader.process == "ou", leader.braking_rate > 0.0
+        if not braking:  # no per-pair branch: one draw per root, one OU step
+            roots, gens = self._root_list, self.generators
+            speed = self.leader_speed[roots]
+            nxt[roots] = speed if not draw else game.ou_leader_speed(
+                speed, leader.mean_speed, leader.ou_theta, leader.ou_sigma, dt, np.array([gens[i].standard_normal() for i in roots]))
+            return nxt
         rows, xi = [], []
         for i in self._root_list:
             rng = self.generators[i]
