@@ -32,11 +32,11 @@ test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # docs/comparison.md is the compare.md of this one command (its caption gives budgets, machine,
-# versions and wall time); its figures go to docs/img/comparison/.
+# versions and wall time); its figures go to docs/img/comparison/. An
+# interrupted run continues from COMPARISON_OUT.
 COMPARISON_OUT ?= runs/comparison
-COMPARISON := compare --algos recurrent-ppo,ppo,a2c --attacks beacon --seeds 3 --timesteps 30000 \
-	--br-timesteps 10000 --scan recurrent-ppo,ppo --search-trials 16 --episodes 10 \
-	--baselines inverse_variance,kalman_gated,oracle --workers 1 --out $(COMPARISON_OUT)
+COMPARISON := compare --algos recurrent-ppo,ppo,a2c,sac,td3,tqc,paper-dqn --attacks beacon,all,switching \
+	--seeds 5 --timesteps 200000 --baselines inverse_variance,kalman,kalman_gated,spacing_rate_gated,oracle --workers 2 --out $(COMPARISON_OUT)
 
 comparison: $(STAMP)
 	$(BIN)/hwattack $(COMPARISON)
