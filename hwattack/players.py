@@ -193,7 +193,7 @@ class MultiplexedAttack(Attacker):
     def act(self, env):
         out = np.zeros(N_SENSORS)
         # Generator.choice(subset, p=shares)'s own draw (one random(), searched in the cdf) without
-        # its per-call checks, which were most of a training step's cost with this attacker.
+        # its per-call checks of p, the slowest part of this step.
         k = int(self.subset[self._cdf.searchsorted(env.np_random.random(), side="right")])
         out[k] = self.bias[k]
         return out
