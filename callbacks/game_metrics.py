@@ -39,22 +39,23 @@ class GameMetricsCallback(BaseCallback):
         self._chunk_sum, self._chunk_steps, self._chunk_start = 0.0, 0, self.num_timesteps
 
     def _on_step(self) -> bool:
-        for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"])):
-            self._chunk_sum += abs(info["deviation"])
-            self._chunk_steps += 1
-            self._abs_dev[i] += abs(info["deviation"])
-            self._regret[i] += info["regret"]
-            self._steps[i] += 1
-            if done:
-                self._ended.append(
-                    {
-                        "mean_abs_deviation": self._abs_dev[i] / self._steps[i],
-                        "final_abs_deviation": abs(info["deviation"]),
-                        "mean_regret": self._regret[i] / self._steps[i],
-                        "collided": float(info["crashed"]),
-                    }
-                )
-                self._abs_dev[i] = self._regret[i] = self._steps[i] = 0.0
+        infos, dones = self.locals["infos"], self.locals["dones"]
+        abs_dev = np.abs(np.fromiter((info["deviation"] for info in infos), float, len(infos)))
+        self._chunk_sum += float(abs_dev.sum())
+        self._chunk_steps += len(infos)
+        self._abs_dev += abs_dev
+        self._regret += np.fromiter((info["regret"] for info in infos), float, len(infos))
+        self._steps += 1
+        for i in np.asarray(dones).nonzero()[0].tolist():
+            self._ended.append(
+                {
+                    "mean_abs_deviation": self._abs_dev[i] / self._steps[i],
+                    "final_abs_deviation": float(abs_dev[i]),
+                    "mean_regret": self._regret[i] / self._steps[i],
+                    "collided": float(infos[i]["crashed"]),
+                }
+            )
+            self._abs_dev[i] = self._regret[i] = self._steps[i] = 0.0
         if self.num_timesteps - self._chunk_start >= self.curve_every:
             self._close_chunk()
         return True

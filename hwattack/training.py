@@ -37,7 +37,7 @@ from pydantic import ValidationError
 from hwattack.config import (ALGOS, DISCRETE_ALGOS, THREAT_MODELS, ConfigError, ScenarioConfig, TrainConfig, deep_merge,
                              format_validation_error, one_line, quote)
 from hwattack.envs.follow import FollowEnv
-from hwattack.envs.batched import batchable
+from hwattack.envs.batched import TRAINING_INFO_KEYS, batchable
 from hwattack.envs.platoon import Platoon
 from hwattack.vec_env import GameVecEnv, PlatoonAttackerVecEnv, PlatoonVecEnv
 from hwattack.players import ModelPlayer, Player, model_factory, spec_factories, spec_factory
@@ -247,6 +247,7 @@ def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int):
     if followers > 1 or (BATCHED_PAIRS and not discrete and batchable(cfg.scenario)):
         count = max(1, n_envs // followers) if role == "defender" else n_envs
         platoon = Platoon(cfg.scenario, role, role_env_config(cfg, role), count)
+        platoon.batch.step_info_keys = TRAINING_INFO_KEYS
         vec_env = PlatoonVecEnv(platoon) if role == "defender" else PlatoonAttackerVecEnv(platoon)
         vec_env.seed(seed)
         return VecMonitor(vec_env)  # the episode returns and lengths SB3 logs, as Monitor gives a GameVecEnv

@@ -168,7 +168,7 @@ class PlatoonVecEnv(_PlatoonViews):
     def step_wait(self):
         obs, rewards, infos, done, crashed = self._step_platoons(np.asarray(self._actions, dtype=float))
         dones = np.repeat(done, self.platoon.followers)
-        for j in np.flatnonzero(done).tolist():
+        for j in done.nonzero()[0].tolist():
             slots = self.platoon.slots(j)
             for i in slots:
                 infos[i]["terminal_observation"] = obs[i].copy()

@@ -281,3 +281,29 @@ def test_a_pair_scenario_trains_on_the_batched_engine_unless_it_cannot():
     assert isinstance(make_role_env(idm, "defender", 2, 0), GameVecEnv)
     dqn = TrainConfig(scenario=scenario(followers=1), defender={"algo": "paper_dqn"}, recording={"enabled": False})
     assert isinstance(make_role_env(dqn, "defender", 2, 0), GameVecEnv)
+
+
+@pytest.mark.parametrize("role", ["defender", "attacker"])
+def test_a_training_batch_gives_what_training_reads_of_the_full_infos(role):
+    """make_role_env's batch builds TRAINING_INFO_KEYS only; their values are the full infos'."""
+    from hwattack.envs.batched import INFO_KEYS, TRAINING_INFO_KEYS
+
+    cfg = TrainConfig(scenario=scenario(followers=1), recording={"enabled": False})
+    lean, full = make_role_env(cfg, role, 3, 7), make_role_env(cfg, role, 3, 7)
+    full.venv.platoon.batch.step_info_keys = INFO_KEYS
+    opponents = ([spec_factory("piecewise", "attacker"), spec_factory("multiplex", "attacker")] if role == "defender"
+                 else [spec_factory("inverse_variance", "defender")])
+    for v in (lean, full):
+        set_pool(v, opponents)
+        v.reset()
+    rng, ended = np.random.default_rng(1), False
+    for _ in range(100):  # past the 80-step episodes
+        action = rng.uniform(-1, 1, (3, 4)).astype(np.float32)
+        _, _, dones, lean_infos = lean.step(action)
+        _, _, _, full_infos = full.step(action)
+        ended |= bool(dones.any())
+        for a, b in zip(lean_infos, full_infos):
+            assert set(TRAINING_INFO_KEYS) <= set(a) and not set(a) & (set(INFO_KEYS) - set(TRAINING_INFO_KEYS))
+            assert {k: a[k] for k in TRAINING_INFO_KEYS} == {k: b[k] for k in TRAINING_INFO_KEYS}
+            assert a["TimeLimit.truncated"] == b["TimeLimit.truncated"]
+    assert ended

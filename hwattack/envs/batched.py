@@ -33,6 +33,9 @@ ROLES = ("defender", "attacker")
 #: FollowEnv._info's keys, in its order.
 INFO_KEYS = ("time", "spacing", "optimal_spacing", "deviation", "regret", "regret_paper", "leader_speed", "follower_speed",
              "estimated_speed", "readings", "attack", "weights", "policy_weights", "crashed", "opponent", "rewards")
+#: What training reads of a step's infos (callbacks/game_metrics.py, the platoon attacker's view): a
+#: training batch builds only these: the full infos took an eighth to a fifth of its step.
+TRAINING_INFO_KEYS = ("deviation", "regret", "crashed")
 
 
 def batchable(params: ScenarioConfig) -> bool:
@@ -61,6 +64,7 @@ class BatchedPairs:
         if role not in ROLES:
             raise ValueError(f"role must be one of {ROLES}, got {role!r}")
         self.params, self.role = params, role
+        self.step_info_keys = INFO_KEYS  # what step's infos hold (make_role_env: TRAINING_INFO_KEYS)
         self.opponent_role = "attacker" if role == "defender" else "defender"
         self.predecessors = np.asarray(predecessors, dtype=int)
         if any(p >= i for i, p in enumerate(self.predecessors)):
@@ -80,6 +84,7 @@ class BatchedPairs:
                                                                       self.opponent_role)] for _ in range(b)]
         self.pool_probs: list = [None] * b
         self.opponents: list[Player | None] = [None] * b
+        self._learned_opponent = [False] * b  # isinstance(opponent, ModelPlayer) at each draw, not per step (an ABC check)
         self.attack_sign = np.full(b, 1.0 if p.attack.sign == "random" else float(p.attack.sign))
         self.views = [PairView(self, i) for i in range(b)]
         self._allocate()
@@ -108,6 +113,8 @@ class BatchedPairs:
         if self.track_steady_deviation:
             self.costs["steady_deviation_expected"] = zeros()
         self.history = {r: np.zeros((b, self.history_buffer, FEATURES_PER_STEP)) for r in ROLES}
+        weights = getattr(self.params.reward, self.role)  # the learner's reward terms; a zero-weight one adds exactly nothing
+        self._reward_terms = [(w, k) for k in self.costs if (w := getattr(weights, k)) != 0]
 
     # ------------------------------------------------------------------ opponents and resets
 
@@ -174,6 +181,7 @@ class BatchedPairs:
             rng, pool = self.generators[i], self.pools[i]
             factory = pool[0] if len(pool) == 1 else pool[int(rng.choice(len(pool), p=self.pool_probs[i]))]
             self.opponents[i] = factory()
+            self._learned_opponent[i] = isinstance(self.opponents[i], ModelPlayer)
             if p.attack.sign == "random":  # before the opponent's reset, which reads it
                 self.attack_sign[i] = float(rng.choice([-1.0, 1.0]))
             self.opponents[i].reset(self.views[i])
@@ -190,7 +198,7 @@ class BatchedPairs:
         every = self._every
         if self.role == "defender":
             self._play(moves)
-            live = every[~(self.crashed | (self.step_count >= self.max_steps))]
+            live = self._live
             if len(live):
                 self._apply_attack(self._rows(live), self._opponent_moves(live))
         else:
@@ -198,11 +206,10 @@ class BatchedPairs:
             self._apply_attack(slice(None), injection)
             self._play(self._opponent_moves(every))
         obs = self.observe(self.role)
-        weights = getattr(self.params.reward, self.role)
-        cost = sum(getattr(weights, k) * v for k, v in self.costs.items())
+        cost = sum((w * self.costs[k] for w, k in self._reward_terms), np.zeros(self.size))
         rewards = -cost if self.role == "defender" else cost
         truncated = self.step_count >= self.max_steps
-        return obs, rewards, self.crashed.copy(), truncated, self.infos()
+        return obs, rewards, self.crashed.copy(), truncated, self.infos(self.step_info_keys)
 
     def _opponent_moves(self, idx: np.ndarray) -> np.ndarray | list | Defence:
         """The embedded opponents' moves for the pairs ``idx``: the attacker's injections, one row
@@ -210,12 +217,12 @@ class BatchedPairs:
         learned model plays them all). Learned ones of one model move in one batched forward."""
         moves: list = [None] * len(idx)
         groups: dict[tuple, list[int]] = {}
-        for j, i in enumerate(idx):
-            opponent = self.opponents[i]
-            if isinstance(opponent, ModelPlayer):
-                groups.setdefault(opponent.batch_key, []).append(j)
+        learned, opponents, views = self._learned_opponent, self.opponents, self.views
+        for j, i in enumerate(idx.tolist()):
+            if learned[i]:
+                groups.setdefault(opponents[i].batch_key, []).append(j)
             else:
-                moves[j] = opponent.act(self.views[i])
+                moves[j] = opponents[i].act(views[i])
         for js in groups.values():
             rows = idx[js]
             learned = self._learned_moves([self.opponents[i] for i in rows], rows)
@@ -310,7 +317,8 @@ class BatchedPairs:
         self.costs["collision"] = self.crashed.astype(float)
         self._expected_costs(error, filtered)
         self._push_history(slice(None))
-        live = np.flatnonzero(~(self.crashed | (self.step_count >= self.max_steps)))
+        # the pairs still playing: this step's noise, and (step) the opponents' moves
+        self._live = live = (~(self.crashed | (self.step_count >= self.max_steps))).nonzero()[0]
         if len(live):
             self._draw_noise(live)
 
@@ -420,20 +428,24 @@ class BatchedPairs:
             return game.softmax_weights(game.clip(actions, -1.0, 1.0), self.params.defender_temperature, self.defender_prior)
         return game.clip(actions, -1.0, 1.0) * self.tau
 
-    def infos(self) -> list[dict]:
-        """Every pair's :meth:`info`, built from columns (the arrays are fresh copies, never touched again)."""
+    def infos(self, keys: tuple[str, ...] = INFO_KEYS) -> list[dict]:
+        """Every pair's :meth:`info` (only ``keys`` of it), built from columns (the arrays are fresh
+        copies, never touched again)."""
         p = self.params
-        readings, attack, weights = self.played_readings.copy(), self.played_injection.copy(), self.weights.copy()
-        columns = (
-            (self.step_count * p.dt).tolist(), self.spacing.tolist(), self.optimal_spacing.tolist(),
-            self.deviation.tolist(), theory.regret(self.deviation).tolist(),
-            theory.paper_regret(self.paper_deviation, p.lam, p.dt).tolist(), self.measured_leader_speed.tolist(),
-            self.follower_speed.tolist(), self.estimated_speed.tolist(), list(readings), list(attack), list(weights),
-            list(weights),  # policy_weights: the same weights, there being no feedback through them here
-            self.crashed.tolist(), [o.name if o is not None else None for o in self.opponents],
-            [dict(zip(self.costs, values)) for values in zip(*(v.tolist() for v in self.costs.values()))],
-        )
-        return [dict(zip(INFO_KEYS, values)) for values in zip(*columns)]
+        columns = {
+            "time": lambda: (self.step_count * p.dt).tolist(), "spacing": self.spacing.tolist,
+            "optimal_spacing": self.optimal_spacing.tolist, "deviation": self.deviation.tolist,
+            "regret": lambda: theory.regret(self.deviation).tolist(),
+            "regret_paper": lambda: theory.paper_regret(self.paper_deviation, p.lam, p.dt).tolist(),
+            "leader_speed": self.measured_leader_speed.tolist, "follower_speed": self.follower_speed.tolist,
+            "estimated_speed": self.estimated_speed.tolist, "readings": lambda: list(self.played_readings.copy()),
+            "attack": lambda: list(self.played_injection.copy()), "weights": lambda: list(self.weights.copy()),
+            # policy_weights: the same weights, there being no feedback through them here
+            "policy_weights": lambda: list(self.weights.copy()), "crashed": self.crashed.tolist,
+            "opponent": lambda: [o.name if o is not None else None for o in self.opponents],
+            "rewards": lambda: [dict(zip(self.costs, values)) for values in zip(*(v.tolist() for v in self.costs.values()))],
+        }
+        return [dict(zip(keys, values)) for values in zip(*(columns[k]() for k in keys))]
 
     def info(self, i: int) -> dict:
         """Pair ``i``'s FollowEnv info."""
