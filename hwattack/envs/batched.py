@@ -428,28 +428,31 @@ class BatchedPairs:
             return game.softmax_weights(game.clip(actions, -1.0, 1.0), self.params.defender_temperature, self.defender_prior)
         return game.clip(actions, -1.0, 1.0) * self.tau
 
+    #: each info key's column over the pairs, from the batch's state (fresh lists and copies)
+    _INFO_COLUMNS = {
+        "time": lambda b: (b.step_count * b.params.dt).tolist(), "spacing": lambda b: b.spacing.tolist(),
+        "optimal_spacing": lambda b: b.optimal_spacing.tolist(), "deviation": lambda b: b.deviation.tolist(),
+        "regret": lambda b: theory.regret(b.deviation).tolist(),
+        "regret_paper": lambda b: theory.paper_regret(b.paper_deviation, b.params.lam, b.params.dt).tolist(),
+        "leader_speed": lambda b: b.measured_leader_speed.tolist(), "follower_speed": lambda b: b.follower_speed.tolist(),
+        "estimated_speed": lambda b: b.estimated_speed.tolist(), "readings": lambda b: list(b.played_readings.copy()),
+        "attack": lambda b: list(b.played_injection.copy()), "weights": lambda b: list(b.weights.copy()),
+        # policy_weights: the same weights, there being no feedback through them here
+        "policy_weights": lambda b: list(b.weights.copy()), "crashed": lambda b: b.crashed.tolist(),
+        "opponent": lambda b: [o.name if o is not None else None for o in b.opponents],
+        "rewards": lambda b: [dict(zip(b.costs, values)) for values in zip(*(v.tolist() for v in b.costs.values()))],
+    }
+
     def infos(self, keys: tuple[str, ...] = INFO_KEYS) -> list[dict]:
-        """Every pair's :meth:`info` (only ``keys`` of it), built from columns (the arrays are fresh
-        copies, never touched again)."""
-        p = self.params
-        columns = {
-            "time": lambda: (self.step_count * p.dt).tolist(), "spacing": self.spacing.tolist,
-            "optimal_spacing": self.optimal_spacing.tolist, "deviation": self.deviation.tolist,
-            "regret": lambda: theory.regret(self.deviation).tolist(),
-            "regret_paper": lambda: theory.paper_regret(self.paper_deviation, p.lam, p.dt).tolist(),
-            "leader_speed": self.measured_leader_speed.tolist, "follower_speed": self.follower_speed.tolist,
-            "estimated_speed": self.estimated_speed.tolist, "readings": lambda: list(self.played_readings.copy()),
-            "attack": lambda: list(self.played_injection.copy()), "weights": lambda: list(self.weights.copy()),
-            # policy_weights: the same weights, there being no feedback through them here
-            "policy_weights": lambda: list(self.weights.copy()), "crashed": self.crashed.tolist,
-            "opponent": lambda: [o.name if o is not None else None for o in self.opponents],
-            "rewards": lambda: [dict(zip(self.costs, values)) for values in zip(*(v.tolist() for v in self.costs.values()))],
-        }
-        return [dict(zip(keys, values)) for values in zip(*(columns[k]() for k in keys))]
+        """Every pair's :meth:`info` (only ``keys`` of it), built from columns."""
+        return [dict(zip(keys, values)) for values in zip(*(self._INFO_COLUMNS[k](self) for k in keys))]
 
     def info(self, i: int) -> dict:
         """Pair ``i``'s FollowEnv info."""
         return self.infos()[i]
+
+
+assert tuple(BatchedPairs._INFO_COLUMNS) == INFO_KEYS
 
 
 class PairView:
