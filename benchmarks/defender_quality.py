@@ -1,5 +1,5 @@
 """Defender quality: a trained defender against the oracle, the baselines and best responses, on
-held-out episodes, with the targets of the project's defender-quality issue.
+held-out episodes, with the project's defender-quality targets (docs/benchmarks.md).
 
     python benchmarks/defender_quality.py RUN_DIR [RUN_DIR ...]     # run folders of `hwattack train`
     python benchmarks/defender_quality.py --report RUN_DIR [...]     # the saved results, side by side

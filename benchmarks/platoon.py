@@ -7,7 +7,7 @@ held-out episodes, string stability under a beacon attack, and what a platoon st
 Every cell plays --episodes (default 20) seeded episodes from seed 2,000,000 (used neither in
 training nor in a run's own evaluation); every defender plays the same episodes. The attacks: a full
 bias on the first follower's beacon (the leader's transmitter), +tau and -tau, and none.
-Targets (the platoon issue): under the beacon attack the learned defender's amplification ratio
+Targets: under the beacon attack the learned defender's amplification ratio
 max_k ||delta_k||_2 / ||delta_1||_2 <= 1.0, every follower's mean |deviation| <= 1.5x the oracle's,
 no collision. Results go to RUN_DIR/platoon.json (atomically) and the table to stdout.
 """

@@ -3,7 +3,7 @@
 # The game itself (the paper's Section V with T = 0.1 s, the follower law gm_feedback, the defender's
 # observation and reward) is the set of defaults in hwattack/config.py; `--dry-run` prints all of it.
 # Precedence: configs/algos/<algo>.yaml < this file < a scenario that names it as `base` < --config
-# FILE < --set key=value.
+# FILE < --set key=value < the explicit flags (--algo, --no-record, --eval-episodes; --timesteps rescales).
 scenario:
   follower:
     law: gm_feedback       # gm (the paper's printed model) | gm_feedback | idm
@@ -11,12 +11,6 @@ scenario:
   attack:                  # the threat model: every sensor, any number at once
     surface: [camera, radar, beacon, roadside]
     max_attacked: 4
-  observation:
-    # a fourth readings block: the slow average of the steps within 4 noise stds. Between the attacked
-    # steps of an alternation it reads what a sensor's clean steps say, where the ungated average reads
-    # "biased" as under a small held bias; the defender needs both to tell the two apart
-    # (docs/benchmarks.md, "The gated fourth block")
-    readings_gated_slow: 4.0
 defender:
   algo: recurrent_ppo
 attacker:
@@ -54,10 +48,7 @@ validation:                # keep the best of the round defenders on held-out ep
             alternate:camera+radar, alternate:camera+beacon, alternate:camera+roadside,
             alternate:radar+beacon, alternate:radar+roadside, alternate:beacon+roadside]
   held_biases: [1.0, 0.5, 0.2, 0.1, 0.05]   # [tau_k] on each sensor, both signs
-  # the rounds' checkpoints, which have met a learned attacker. last_round (only those that have met
-  # every snapshot) kept a later checkpoint on seed 2: its worst best response fell from 0.55 to
-  # 0.45 m, but a held two-sensor bias rose from 0.53 to 0.72 m (docs/benchmarks.md)
-  candidates: rounds
+  candidates: rounds   # the rounds' checkpoints, which have met a learned attacker
   # within 5 % of the lowest score, the later checkpoint is kept: on two episodes per cell the worst
   # cell is noisy by a few percent. On seed 875418239 the score kept step 161,792 (1.140) over the
   # last (1.164); a PPO switching best response trained against each cost the first 0.30 m, the

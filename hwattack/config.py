@@ -12,7 +12,7 @@ import difflib
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
@@ -39,8 +39,28 @@ AttackerSpec = Annotated[str, _spec_validator("attacker")]
 DefenderSpec = Annotated[str, _spec_validator("defender")]
 
 
+_ANY = object()
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # Keys a model no longer has, each with the value the code now always behaves as (_ANY: every value
+    # did nothing here): a run folder or YAML written before they went still loads when it gave that
+    # value, and fails in one line naming the key when it asked for a behaviour that is gone.
+    _retired: ClassVar[dict[str, Any]] = {}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_retired(cls, data):
+        if not cls._retired or not isinstance(data, dict) or not any(k in data for k in cls._retired):
+            return data
+        data = dict(data)
+        for key, kept in cls._retired.items():
+            if key in data:
+                value = data.pop(key)
+                if kept is not _ANY and value != kept:
+                    raise ValueError(f"{key} = {value!r} is no longer a setting: the code always behaves as {key} = {kept!r}")
+        return data
 
 
 def _per_sensor(default: dict[str, float]):
@@ -151,20 +171,15 @@ class SpacingConfig(_Strict):
 
 class ObservationConfig(_Strict):
     history: int = Field(1, ge=1, le=1000)  # steps stacked; Theorem 1's n_hat (66) for MLP policies
-    # Defender only: its readings relative to a reference: the median reading, its last fused
-    # estimate, or the leader speed that the spacing's rate implies (game.spacing_rate_speed: the
-    # follower's own speed and the spacing, which no injection reaches).
-    readings: Literal["none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate"] = "residual_to_spacing_rate"
+    # Defender only: its readings relative to a reference: the median reading, or the leader speed
+    # that the spacing's rate implies (game.spacing_rate_speed: the follower's own speed and the
+    # spacing, which no injection reaches). Each residual is in its sensor's noise stds, each average
+    # also over its own noise factor (1 / sqrt(2 W - 1), game.exponential_average_std): every block of
+    # a clean sensor is ~N(0, 1), so a bias of any size on any sensor reads as how many standard
+    # errors it is, the statistic spacing_rate_gated thresholds.
+    readings: Literal["none", "residual_to_median", "residual_to_spacing_rate"] = "residual_to_spacing_rate"
     # [m] deviation / scale: gm_feedback holds deviations of centimetres to a few metres
     deviation_scale: float = Field(1.0, ge=1e-3, le=1e4, allow_inf_nan=False)
-    # [m/s] residuals / scale with readings_normalize: scale; 0.15 puts a full beacon bias at ~7
-    readings_scale: float = Field(0.15, ge=1e-3, le=1e3, allow_inf_nan=False)
-    # scale: every residual / readings_scale. noise_std: sensor k's residual / its own noise std
-    # (a z-score, so that a noisy sensor's residuals do not sit at the clip); readings_scale unused.
-    # standard_error: noise_std, and each average also / its own noise factor (1 / sqrt(2 W - 1),
-    # game.exponential_average_std): every block of a clean sensor is ~N(0, 1), so a bias of any size on
-    # any sensor reads as how many standard errors it is, the statistic spacing_rate_gated thresholds.
-    readings_normalize: Literal["scale", "noise_std", "standard_error"] = "standard_error"
     # Defender only: also its residuals averaged over this many steps (exponential average), the
     # statistic that exposes a bias smaller than one reading's noise; short, so that it follows a
     # switch within a few steps. 0: off.
@@ -177,8 +192,11 @@ class ObservationConfig(_Strict):
     readings_smoothing_slow: float = Field(20.0, ge=0, le=1000, allow_inf_nan=False)  # [steps]
     # Defender only, with readings_smoothing_slow: a fourth block, the slow average of the steps whose
     # residual is within this many noise stds (game.gated_exponential_average). Between the attacked
-    # steps of an alternation it reads what a sensor's clean steps say; the ungated block stays. 0: off.
-    readings_gated_slow: float = Field(0.0, ge=0, le=100, allow_inf_nan=False)  # [noise std]
+    # steps of an alternation it reads what a sensor's clean steps say, where the ungated average reads
+    # "biased" as under a small held bias; the defender needs both to tell the two apart
+    # (docs/benchmarks.md, "The gated fourth block"). 0: off.
+    readings_gated_slow: float = Field(4.0, ge=0, le=100, allow_inf_nan=False)  # [noise std]
+    _retired: ClassVar[dict[str, Any]] = {"readings_normalize": "standard_error", "readings_scale": _ANY}
 
     @model_validator(mode="after")
     def _slow_needs_fast(self):
@@ -189,14 +207,11 @@ class ObservationConfig(_Strict):
             raise ValueError("readings_smoothing_slow needs readings_smoothing > 0 (the slow average is the second one)")
         if self.readings_gated_slow and not self.readings_smoothing_slow:
             raise ValueError("readings_gated_slow gates the slow average; it needs readings_smoothing_slow > 0")
-        if self.readings_gated_slow and self.readings_normalize == "scale":
-            raise ValueError("readings_gated_slow is in noise stds; it needs readings_normalize: noise_std or standard_error (not scale)")
         return self
 
 
 class RewardWeights(_Strict):
     regret: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # (deviation / scale)^2
-    estimation_error: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # (v_hat - v_leader)^2, privileged
     # E[(v_hat - the oracle's estimate)^2 | weights, attack] over the sensor noise
     # (game.expected_oracle_gap), privileged: zero exactly when the defender fuses like the oracle
     oracle_gap_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
@@ -205,13 +220,26 @@ class RewardWeights(_Strict):
     # weighed as the spacing weighs them, on the scale of the mean |deviation| a defender is judged by
     steady_deviation_expected: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)
     collision: float = Field(0.0, ge=-1e6, le=1e6, allow_inf_nan=False)  # 1 on the crash step
+    _retired: ClassVar[dict[str, Any]] = {"estimation_error": 0.0}
+
+
+# Each role's defaults are its class's field defaults (not a factory's arguments), so that a partial
+# --set such as reward.defender.collision=5 keeps the other terms.
+class DefenderRewardWeights(RewardWeights):
+    steady_deviation_expected: float = Field(1.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+    collision: float = Field(10.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+
+
+class AttackerRewardWeights(RewardWeights):
+    regret: float = Field(1.0, ge=-1e6, le=1e6, allow_inf_nan=False)
+    collision: float = Field(10.0, ge=-1e6, le=1e6, allow_inf_nan=False)
 
 
 class RewardConfig(_Strict):
     deviation_scale: float = Field(10.0, ge=1e-3, le=1e4, allow_inf_nan=False)  # [m]
     # Costs; the defender receives -sum(w * cost), the attacker +sum(w * cost).
-    defender: RewardWeights = Field(default_factory=lambda: RewardWeights(steady_deviation_expected=1.0, collision=10.0))
-    attacker: RewardWeights = Field(default_factory=lambda: RewardWeights(regret=1.0, collision=10.0))
+    defender: DefenderRewardWeights = Field(default_factory=DefenderRewardWeights)
+    attacker: AttackerRewardWeights = Field(default_factory=AttackerRewardWeights)
 
 
 class SpacingFeedbackConfig(_Strict):
@@ -283,15 +311,14 @@ class ScenarioConfig(_Strict):
     attack: AttackConfig = Field(default_factory=AttackConfig)
     spacing: SpacingConfig = Field(default_factory=SpacingConfig)
     observation: ObservationConfig = Field(default_factory=ObservationConfig)
-    # w = softmax(prior + temperature * action), action in [-1, 1]^4: 5 lets a policy drop a sensor to ~1e-4
+    # w = softmax(log 1/sigma_k^2 + temperature * action), action in [-1, 1]^4: a = 0 is the static
+    # inverse-variance weighting; 5 lets a policy drop a sensor to ~1e-4
     defender_temperature: float = Field(5.0, gt=0, le=100, allow_inf_nan=False)
-    # prior of the defender's softmax: none (0: a = 0 is equal weights) or inverse_variance
-    # (log 1/sigma_k^2: a = 0 is the static inverse-variance weighting).
-    defender_prior: Literal["none", "inverse_variance"] = "inverse_variance"
     spacing_feedback: SpacingFeedbackConfig = Field(default_factory=SpacingFeedbackConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
     platoon: PlatoonConfig = Field(default_factory=PlatoonConfig)
+    _retired: ClassVar[dict[str, Any]] = {"defender_prior": "inverse_variance"}
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -388,10 +415,6 @@ class ScheduleConfig(_Strict):
     # The warm-up's attackers; None: pool_scripted.
     warmup_attackers: list[AttackerSpec] | None = None
     pool_snapshots: int = Field(3, ge=0, le=MAX_ROUNDS)  # keep the last K attacker snapshots in the pool
-    # Sensors the learning attacker reaches in training; default scenario.attack.surface. Over the
-    # whole surface it finds the shared bias of the all-sensor attack, which no defender removes; a
-    # smaller surface makes it find what a defender can learn to answer.
-    attacker_surface: list[str] | None = None
     # At most this many sensors at once for the learning attacker; default scenario.attack.max_attacked.
     attacker_max_attacked: int | None = Field(None, ge=1, le=len(SENSORS))
     snapshot_probability: float = Field(0.5, ge=0, le=1)  # chance an episode meets a snapshot
@@ -405,11 +428,7 @@ class ScheduleConfig(_Strict):
     # random (drawn per episode), so that it meets each attack in both directions. Validation and
     # evaluation keep the scenario's.
     attack_sign: Literal["scenario", "random"] = "scenario"
-
-    @field_validator("attacker_surface")
-    @classmethod
-    def _attacker_surface(cls, v):
-        return None if v is None else check_surface(v)
+    _retired: ClassVar[dict[str, Any]] = {"attacker_surface": None}
 
     @model_validator(mode="after")
     def _phases_take_steps(self):
@@ -469,10 +488,9 @@ class ValidationConfig(_Strict):
     attacks: list[AttackerSpec] = Field(default_factory=lambda: ["none", "switching", "bias"])
     aggregate: Literal["mean", "worst"] = "mean"
     held_biases: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list)  # with worst
-    # The checkpoints that may be kept: all (the warm-up's too), rounds (only those that have met a
-    # learned attacker; with no rounds nothing is validated and the last defender is kept), or
-    # last_round (only the last defender phase's, which have met every attacker snapshot)
-    candidates: Literal["all", "rounds", "last_round"] = "all"
+    # The checkpoints that may be kept: all (the warm-up's too), or rounds (only those that have met a
+    # learned attacker; with no rounds nothing is validated and the last defender is kept)
+    candidates: Literal["all", "rounds"] = "all"
     # also save every validated defender to candidates/step_<env steps>.zip in the run folder, so that
     # which one a score keeps can be checked afterwards (defender_quality.py --candidates)
     keep_candidates: bool = False
@@ -522,7 +540,7 @@ class TrainConfig(_Strict):
     @property
     def learned_attacker_surface(self) -> list[str]:
         """The sensors the learned attacker was trained on (and plays on, wherever it is embedded)."""
-        return self.schedule.attacker_surface or self.scenario.attack.surface
+        return self.scenario.attack.surface
 
     @property
     def learned_attacker_max_attacked(self) -> int:
@@ -532,14 +550,8 @@ class TrainConfig(_Strict):
 
     @model_validator(mode="after")
     def _targets_on_the_surface(self):
-
         if self.attacker.action_grid == 1:
             raise ValueError("attacker.action_grid: the attack grid needs >= 2 levels per sensor")
-        surface = set(self.scenario.attack.surface)
-        if self.schedule.attacker_surface is not None:
-            outside = sorted(set(self.schedule.attacker_surface) - surface)
-            if outside:
-                raise ValueError(f"schedule.attacker_surface: {outside} outside scenario.attack.surface {sorted(surface)}")
         for where, specs in (
             ("schedule.warmup_attackers", self.schedule.warmup_attackers or []),
             ("schedule.pool_scripted", self.schedule.pool_scripted),

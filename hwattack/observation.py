@@ -5,8 +5,8 @@ every policy that looks inside one (the paper's HistoryLSTM, an embedded model) 
 
 The readings blocks, in order, are the current residuals and, when their smoothing is on, the
 fast and the slow exponential averages of them and the slow average of the steps within
-observation.readings_gated_slow noise stds, each in the units observation.readings_normalize
-gives (by default standard errors: ~N(0, 1) for a clean sensor in every block).
+observation.readings_gated_slow noise stds, each in its own standard errors (~N(0, 1) for a clean
+sensor in every block).
 """
 
 from __future__ import annotations

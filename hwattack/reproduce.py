@@ -55,6 +55,8 @@ LAW_OVERRIDES: dict[str, list[str]] = {
         "scenario.follower.law=gm",
         "scenario.reward.defender.oracle_gap_expected=1.0",
         "scenario.reward.defender.steady_deviation_expected=0.0",
+        # the oracle gap alone, as docs/paper-reproduction.md's gm figures were trained
+        "scenario.reward.defender.collision=0.0",
     ],
     "gm_feedback": ["scenario.follower.law=gm_feedback"],
 }

@@ -279,7 +279,7 @@ def frozen_player(model, role: str, name: str, surface: list[str] | None = None,
 
 def learned_player(cfg: TrainConfig, model, role: str, name: str = "learned") -> Callable[[], Player]:
     """A run's trained model of ``role`` as a player factory; an attacker keeps the threat model it
-    was trained under (schedule.attacker_surface, attacker_max_attacked)."""
+    was trained under (schedule.attacker_max_attacked)."""
     if role == "defender":
         return frozen_player(model, role, name)
     return frozen_player(model, role, name, cfg.learned_attacker_surface, cfg.learned_attacker_max_attacked)
@@ -640,7 +640,7 @@ def train(
         model._last_obs = None  # start the phase from fresh, seeded env resets
         metrics = GameMetricsCallback(prefix="game" if phase.role == "defender" else "attack")
         validate = selector is not None and phase.role == "defender" and {
-            "all": True, "rounds": phase.round > 0, "last_round": phase.round == cfg.schedule.rounds,
+            "all": True, "rounds": phase.round > 0,
         }[cfg.validation.candidates]
         callbacks = [progress, metrics] + ([selector] if validate else [])
         start, before = time.perf_counter(), model.num_timesteps
@@ -718,14 +718,13 @@ def train(
 
 def best_response_config(cfg: TrainConfig, threat: str | None = None) -> TrainConfig:
     """``cfg`` with the scenario's threat model replaced by the named one (config.THREAT_MODELS; None:
-    the scenario's own) and the attacker learning in all of it, whatever ``schedule.attacker_surface``
-    and ``attacker_max_attacked`` restricted the run's own learning attacker to. The scripted spec
+    the scenario's own) and the attacker learning in all of it, whatever ``schedule.attacker_max_attacked``
+    restricted the run's own learning attacker to. The scripted spec
     lists become ``none``, valid under any threat model: a best response uses none of them."""
     attack = {} if threat is None else dict(THREAT_MODELS[threat])
     return TrainConfig.model_validate(deep_merge(cfg.model_dump(), {
         "scenario": {"attack": attack},
-        "schedule": {"warmup_attackers": None, "pool_scripted": ["none"], "attacker_surface": None,
-                     "attacker_max_attacked": None},
+        "schedule": {"warmup_attackers": None, "pool_scripted": ["none"], "attacker_max_attacked": None},
         "validation": {"attacks": ["none"]}, "evaluation": {"attacks": ["none"]},
         "recording": {"attack": "none"},
     }))
@@ -821,8 +820,8 @@ def attacker_pool(scripted_specs: list[str], snapshots: list, snapshot_probabili
 
 
 def search_threat_model(cfg: TrainConfig) -> ScenarioConfig:
-    """The scenario with the learning attacker's threat model (schedule.attacker_surface and
-    attacker_max_attacked): the training search plays by the learning attacker's rules."""
+    """The scenario with the learning attacker's threat model (schedule.attacker_max_attacked): the
+    training search plays by the learning attacker's rules."""
     attack = cfg.scenario.attack.model_copy(update={"surface": list(cfg.learned_attacker_surface),
                                                     "max_attacked": cfg.learned_attacker_max_attacked})
     return cfg.scenario.model_copy(update={"attack": attack})

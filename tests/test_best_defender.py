@@ -139,11 +139,6 @@ def test_without_the_warmup_only_round_defenders_are_validated(tmp_path, monkeyp
     assert _validated_steps(tmp_path / "warmup_only", monkeypatch, "rounds", rounds=0) == (None, None)
 
 
-def test_last_round_validates_only_the_last_defender_phase(tmp_path, monkeypatch):
-    steps, kept = _validated_steps(tmp_path, monkeypatch, "last_round", rounds=2)
-    assert steps[0] > 1024 + 1024 and kept == steps[0]  # past the warm-up and round 1's defender phase
-
-
 def test_run_folders_that_say_include_warmup_still_load():
     from hwattack.config import ValidationConfig
 

@@ -61,9 +61,7 @@ def test_algo_flag_pulls_that_algorithms_hyperparameters():
         ("evaluation.attacks=[laser]", r"unknown attacker 'laser'; valid attackers"),
         ("schedule.rounds=-1", r"schedule.rounds: Input should be greater than or equal to 0 \(got -1\)"),
         ("scenario.leader.mean_speed=.nan", r"scenario.leader.mean_speed"),
-        ("schedule.attacker_surface=[lidar]", r"schedule.attacker_surface: .*unknown sensor\(s\) \['lidar'\]; valid sensors"),
-        ("scenario.observation.readings_normalize=max", r"readings_normalize: Input should be 'scale', 'noise_std' or 'standard_error'"),
-        ("scenario.defender_prior=kalman", r"defender_prior: Input should be 'none' or 'inverse_variance'"),
+        ("scenario.observation.readings=residual_to_fused", r"readings: Input should be 'none', 'residual_to_median' or 'residual_to_spacing_rate'"),
         ("scenario.observation.readings_smoothing=-1", r"readings_smoothing: Input should be greater than or equal to 0"),
     ],
 )
@@ -76,7 +74,7 @@ def test_bad_values_give_one_line_naming_the_key(override, pattern):
 def test_attack_target_outside_the_surface_is_rejected():
     with pytest.raises(ConfigError, match=r"evaluation.attacks: 'constant:beacon' targets \['beacon'\], outside"):
         resolve_train_config("follow", overrides=["scenario.attack.surface=[radar]", "schedule.warmup_attackers=[constant]",
-                                                  "schedule.pool_scripted=[constant]", "schedule.attacker_surface=null"])
+                                                  "schedule.pool_scripted=[constant]"])
 
 
 def test_unknown_scenario_lists_the_choices():
@@ -110,18 +108,37 @@ def test_a_partial_per_sensor_table_keeps_the_other_defaults():
     assert cfg.scenario.sensors.noise_std == {"camera": 0.2, "radar": 0.5, "beacon": 0.1, "roadside": 1.0}
 
 
-def test_attacker_surface_is_a_subset_of_the_scenario_surface_and_reaches_the_attacker_env():
-    from hwattack.training import role_env_config
+@pytest.mark.parametrize(
+    "override, pattern",
+    [
+        ("schedule.attacker_surface=[beacon]", r"^schedule: attacker_surface = \['beacon'\] is no longer a setting: the code always behaves as attacker_surface = None$"),
+        ("scenario.observation.readings_normalize=scale", r"^scenario.observation: readings_normalize = 'scale' is no longer a setting"),
+        ("scenario.defender_prior=none", r"^scenario: defender_prior = 'none' is no longer a setting"),
+        ("scenario.reward.defender.estimation_error=1", r"^scenario.reward.defender: estimation_error = 1 is no longer a setting"),
+    ],
+)
+def test_a_retired_key_asking_for_a_gone_behaviour_fails_in_one_line(override, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        resolve_train_config("follow", overrides=[override])
 
-    with pytest.raises(ConfigError, match=r"schedule.attacker_surface: \['camera'\] outside scenario.attack.surface"):
-        resolve_train_config("beacon_only", overrides=["schedule.attacker_surface=[camera]"])
-    cfg = resolve_train_config("follow", overrides=["schedule.attacker_surface=[roadside, beacon]"])
-    assert cfg.learned_attacker_surface == ["beacon", "roadside"]
-    assert role_env_config(cfg, "attacker")["attack"]["surface"] == ["beacon", "roadside"]
-    assert role_env_config(cfg, "defender")["attack"]["surface"] == cfg.scenario.attack.surface
-    default = resolve_train_config("switching")
-    assert default.schedule.attacker_surface is None
-    assert default.learned_attacker_surface == default.scenario.attack.surface
+
+def test_a_config_written_with_retired_keys_at_their_kept_values_loads_as_today():
+    """Run folders written before the keys went still load: each at the value the code keeps."""
+    from hwattack.config import TrainConfig
+
+    today = resolve_train_config("follow")
+    old = today.model_dump(mode="json")
+    old["schedule"]["attacker_surface"] = None
+    old["scenario"]["defender_prior"] = "inverse_variance"
+    old["scenario"]["observation"].update(readings_normalize="standard_error", readings_scale=0.15)
+    old["scenario"]["reward"]["defender"]["estimation_error"] = 0.0
+    assert TrainConfig.model_validate(old) == today
+
+
+def test_a_partial_reward_override_keeps_the_roles_other_terms():
+    cfg = resolve_train_config("follow", overrides=["scenario.reward.defender.collision=5", "scenario.reward.attacker.collision=2"])
+    assert cfg.scenario.reward.defender.steady_deviation_expected == 1.0 and cfg.scenario.reward.defender.collision == 5.0
+    assert cfg.scenario.reward.attacker.regret == 1.0 and cfg.scenario.reward.attacker.collision == 2.0
 
 
 def test_schedule_attack_sign_reaches_only_the_defender_training_env():

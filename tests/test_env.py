@@ -221,17 +221,18 @@ def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
     n_avg = 10.0
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
                             "observation": {"readings": "residual_to_median", "readings_smoothing": n_avg, "readings_smoothing_slow": 0,
-                                            "readings_scale": 0.5, "readings_normalize": "scale"}})
+                                            "readings_gated_slow": 0}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 4 + 4,) == env.observation_space.shape
     avg = np.zeros(4)
-    residual = (env.readings - game.median_reading(env.readings)) / 0.5
+    residual = (env.readings - game.median_reading(env.readings)) / env.noise_std
     avg = avg + (residual - avg) / n_avg
     for _ in range(40):
         assert np.allclose(obs[5:9], np.clip(residual, -10, 10), atol=1e-5)
-        assert np.allclose(obs[9:13], np.clip(avg, -10, 10), atol=1e-5)
+        # each average in its own standard errors
+        assert np.allclose(obs[9:13], np.clip(avg / game.exponential_average_std(n_avg), -10, 10), atol=1e-5)
         obs, _, _, _, info = env.step(np.zeros(4))
-        residual = (env.readings - game.median_reading(env.readings)) / 0.5
+        residual = (env.readings - game.median_reading(env.readings)) / env.noise_std
         avg = avg + (residual - avg) / n_avg
     # the beacon carries +tau: its average residual stands out
     assert avg[game.SENSORS.index("beacon")] > 0.5
@@ -240,14 +241,16 @@ def test_smoothed_residuals_are_exponential_averages_of_what_the_step_saw():
 def test_slow_smoothing_is_a_second_exponential_average_after_the_first():
     env = FollowEnv(config={"duration": 5.0, "opponent": "constant:beacon",
                             "observation": {"readings": "residual_to_median", "readings_smoothing": 5.0, "readings_smoothing_slow": 40.0,
-                                            "readings_scale": 1.0, "readings_normalize": "scale"}})
+                                            "readings_gated_slow": 0}})
     obs, _ = env.reset(seed=3)
     assert obs.shape == (5 + 3 * 4,) == env.observation_space.shape
     fast, slow = np.zeros(4), np.zeros(4)
+    std_fast, std_slow = game.exponential_average_std(5.0), game.exponential_average_std(40.0)
     for _ in range(30):
-        residual = env.readings - game.median_reading(env.readings)  # readings_scale 1
+        residual = (env.readings - game.median_reading(env.readings)) / env.noise_std
         fast, slow = fast + (residual - fast) / 5.0, slow + (residual - slow) / 40.0
-        assert np.allclose(obs[9:13], fast, atol=1e-5) and np.allclose(obs[13:17], slow, atol=1e-5)
+        assert np.allclose(obs[9:13], np.clip(fast / std_fast, -10, 10), atol=1e-5)
+        assert np.allclose(obs[13:17], np.clip(slow / std_slow, -10, 10), atol=1e-5)
         obs, *_ = env.step(np.zeros(4))
     with pytest.raises(ConfigError, match="readings_smoothing_slow needs readings_smoothing"):
         FollowEnv(config={"observation": {"readings_smoothing": 0, "readings_smoothing_slow": 40.0}})
@@ -260,9 +263,10 @@ def test_gated_slow_average_skips_the_steps_a_sensor_reads_far_off():
     one is saturated; a beacon bias of one noise std passes the gate and shows in both."""
     from hwattack.players import FixedBiasAttack, make_player
 
+    standard_error = game.exponential_average_std(20.0)  # what the blocks are divided by
+
     def slow_blocks(attacker, steps: int = 300):
-        env = FollowEnv(config={"duration": 40.0, "attack": {"max_attacked": 1},
-                                "observation": {"readings_normalize": "noise_std", "readings_gated_slow": 4.0}})
+        env = FollowEnv(config={"duration": 40.0, "attack": {"max_attacked": 1}})  # the default blocks: the gate at 4 stds
         env.set_opponents([attacker])
         obs, _ = env.reset(seed=4)
         assert obs.shape == (5 + 4 * 4,) == env.observation_space.shape
@@ -271,24 +275,24 @@ def test_gated_slow_average_skips_the_steps_a_sensor_reads_far_off():
             z = (env.readings - env.spacing_rate_speed) / env.noise_std
             slow = slow + (z - slow) / 20.0
             gated = np.where(np.abs(z) <= 4.0, gated + (z - gated) / 20.0, gated)
-            assert np.allclose(obs[13:17], np.clip(slow, -10, 10), atol=1e-4)
-            assert np.allclose(obs[17:21], np.clip(gated, -10, 10), atol=1e-4)
+            assert np.allclose(obs[13:17], np.clip(slow / standard_error, -10, 10), atol=1e-4)
+            assert np.allclose(obs[17:21], np.clip(gated / standard_error, -10, 10), atol=1e-4)
             obs, *_ = env.step(np.zeros(4))
         return slow, gated
 
     beacon = game.SENSORS.index("beacon")
-    clean = 4.0 * game.exponential_average_std(20.0)  # 4 standard errors of a clean sensor's average
+    clean = 4.0 * standard_error  # 4 standard errors of a clean sensor's average
     plain, gated = slow_blocks(lambda: make_player("alternate:camera+beacon", "attacker"))
     assert abs(gated[beacon]) < clean and plain[beacon] > 4.0
     plain, gated = slow_blocks(lambda: FixedBiasAttack(0.1, ("beacon",)))
     # one noise std, the bias itself, in both: beyond 4 standard errors of a clean average
     assert gated[beacon] > clean and gated[beacon] == pytest.approx(plain[beacon], rel=0.1) == pytest.approx(1.0, abs=0.35)
-    with pytest.raises(ConfigError, match="readings_gated_slow"):
-        FollowEnv(config={"observation": {"readings_normalize": "scale", "readings_gated_slow": 4.0}})
+    with pytest.raises(ConfigError, match="readings_gated_slow gates the slow average"):
+        FollowEnv(config={"observation": {"readings_smoothing_slow": 0}})
 
 
-def test_noise_std_normalisation_divides_each_residual_by_its_own_noise():
-    env = FollowEnv(config={"duration": 1.0, "observation": {"readings": "residual_to_median", "readings_normalize": "noise_std"}})
+def test_each_residual_is_in_its_own_sensors_noise_stds():
+    env = FollowEnv(config={"duration": 1.0, "observation": {"readings": "residual_to_median"}})
     obs, _ = env.reset(seed=0)
     expected = (env.readings - game.median_reading(env.readings)) / env.noise_std
     assert np.allclose(obs[5:9], np.clip(expected, -10, 10), atol=1e-5)
@@ -305,11 +309,9 @@ def test_exponential_average_std_is_the_averages_noise():
 
 
 def test_standard_error_normalisation_puts_every_clean_block_at_unit_std():
-    """With readings_normalize: standard_error each block of a clean sensor is ~N(0, 1) (the
-    spacing-rate reference is exact), and a bias of 1 noise std on the beacon reads, in the slow
-    block, as sqrt(2 W - 1) standard errors."""
-    config = {"duration": 400.0, "observation": {"readings_normalize": "standard_error", "readings_smoothing": 5.0,
-                                                 "readings_smoothing_slow": 50.0}}
+    """Each block of a clean sensor is ~N(0, 1) (the spacing-rate reference is exact), and a bias
+    of 1 noise std on the beacon reads, in the slow block, as sqrt(2 W - 1) standard errors."""
+    config = {"duration": 400.0, "observation": {"readings_smoothing": 5.0, "readings_smoothing_slow": 50.0}}
     env = FollowEnv(config={**config, "opponent": "none"})
     env.reset(seed=0)
     rows = np.array([env.step(np.zeros(4))[0][5:] for _ in range(4000)])[200:]  # the averages settled
@@ -323,7 +325,7 @@ def test_standard_error_normalisation_puts_every_clean_block_at_unit_std():
 
 
 def test_inverse_variance_prior_makes_the_zero_action_the_static_baseline():
-    env = FollowEnv(config={"duration": 1.0, "defender_prior": "inverse_variance"})
+    env = FollowEnv(config={"duration": 1.0})
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.zeros(4))
     assert np.allclose(info["weights"], game.inverse_variance_weights(env.noise_std))

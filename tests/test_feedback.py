@@ -47,8 +47,8 @@ def test_the_pick_moves_the_estimate_by_the_expected_maximum_of_two_readings(sig
 
 def test_the_learned_defender_plays_the_feedback_and_the_rewards_score_its_own_weights():
     config = {"duration": 30.0, "opponent": "switching", "attack": {"switch_period": 5.0},
-              "defender_prior": "inverse_variance", "spacing_feedback": {"gain": 2.0},
-              "reward": {"defender": {"estimation_error": 1.0, "oracle_gap_expected": 1.0, "steady_deviation_expected": 0.0}}}
+              "spacing_feedback": {"gain": 2.0},
+              "reward": {"defender": {"oracle_gap_expected": 1.0, "steady_deviation_expected": 0.0}}}
     env = FollowEnv(config=config)
     env.reset(seed=3)
     fed_back = 0
@@ -59,9 +59,8 @@ def test_the_learned_defender_plays_the_feedback_and_the_rewards_score_its_own_w
         np.testing.assert_allclose(info["weights"], game.spacing_feedback_weights(own, readings, deviation, 2.0, candidates=3))
         oracle = game.oracle_weights(1.0 / NOISE**2, injection)
         gap = game.expected_oracle_gap(own, oracle, injection, NOISE**2)
-        error = game.fuse(own, readings) - info["leader_speed"]
         assert info["rewards"]["oracle_gap_expected"] == pytest.approx(gap, abs=1e-12)
-        assert reward == pytest.approx(-(gap + error**2))
+        assert reward == pytest.approx(-gap - 10.0 * info["crashed"])  # the policy's own weights, not the fed-back ones
         assert info["estimated_speed"] == pytest.approx(game.fuse(info["weights"], readings))
         fed_back += not np.allclose(info["weights"], own)
         if terminated:

@@ -89,7 +89,7 @@ def test_history_lstm_reads_the_window_in_time_order():
 def test_every_valid_observation_config_builds_and_runs_the_papers_lstm():
     # the layout, not a guess from the size, decides where the history ends
     built = 0
-    readings_choices = ("none", "residual_to_median", "residual_to_fused", "residual_to_spacing_rate")
+    readings_choices = ("none", "residual_to_median", "residual_to_spacing_rate")
     for readings, fast, slow, gated in itertools.product(readings_choices, (0.0, 5.0), (0.0, 50.0), (0.0, 4.0)):
         try:
             cfg = resolve_train_config("follow", overrides=[
@@ -106,7 +106,7 @@ def test_every_valid_observation_config_builds_and_runs_the_papers_lstm():
         assert env.observation_space.shape == (layout.size,)
         model.predict(env.reset(), deterministic=True)
         env.close()
-    assert built == 16
+    assert built == 12  # 3 references x 4 valid block sets
 
 
 def test_paper_dqn_config_observes_n_hat_steps_on_a_discrete_grid():

@@ -127,7 +127,7 @@ def test_malformed_yaml_text_fails_in_one_line(tmp_path_factory, text):
         ("schedule.rounds=two", "rounds"),
     ],
 )
-def test_the_issue_categories_fail_in_one_line(tmp_path, override, key):
+def test_bad_value_categories_fail_in_one_line(tmp_path, override, key):
     result = _invoke("--out", str(tmp_path), "--set", override)
     _assert_one_line_error(result, key)
     assert not any(tmp_path.iterdir())

@@ -269,7 +269,7 @@ SIGNAL_COMMANDS = {
     # prints nothing before its table: busy once the imports are surely done
     "evaluate": (lambda d: ["evaluate", "--defender", "kalman", "--episodes", "500"], lambda d, proc: _older_than(proc, 15)),
 }
-# the default suite keeps two cases the issue found broken (SIGTERM: record ignored it, view left
+# the default suite keeps two cases once found broken (SIGTERM: record ignored it, view left
 # the server listening); compare's orphaned workers, Ctrl-C and evaluate run with the slow ones
 SLOW_SIGNAL_CASES = {(c, "SIGINT") for c in SIGNAL_COMMANDS} | {("evaluate", "SIGTERM"), ("compare", "SIGTERM")}
 

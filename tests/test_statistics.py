@@ -65,7 +65,7 @@ def test_members_parse_with_yaml_values_and_name_themselves():
 
 def test_the_default_scan_is_three_learned_attackers_of_distinct_settings():
     members = scan.parse_members(list(scan.DEFAULT_MEMBERS))
-    assert len(members) >= 3 and len(set(members)) == len(members)  # the floor; no member twice
+    assert len(members) >= 3 and len(set(members)) == len(members)  # at least three members; no member twice
     cfg = best_response_config(resolve_train_config("beacon_only"))
     gammas = {m.name: scan.member_config(cfg, m).attacker.hyperparams.get("gamma") for m in members}
     assert gammas["ppo:gamma=0.9"] == 0.9 and gammas["ppo"] != 0.9

@@ -70,7 +70,6 @@ def test_env_with_constant_bias_and_no_noise_drifts_at_minus_T_b():
             "duration": 20.0,
             "follower": {"law": "gm"},  # the printed model: no spacing term
             "reward": {"defender": {"steady_deviation_expected": 0.0, "oracle_gap_expected": 1.0}},
-            "defender_prior": "none",
             "defender_temperature": 3.0,
         }
     )

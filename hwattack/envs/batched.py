@@ -25,7 +25,7 @@ from gymnasium.utils import seeding
 from hwattack import game, theory
 from hwattack.config import ConfigError, ScenarioConfig
 from hwattack.envs.follow import (OBS_CLIP, averages_observed, finite_vector as _finite, game_constants, observation_layout,
-                                  reading_reference, residual_scale)
+                                  reading_reference)
 from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
 from hwattack.players import Defence, ModelPlayer, Player, spec_factory
 
@@ -107,7 +107,7 @@ class BatchedPairs:
         self.crashed = np.zeros(b, dtype=bool)
         self._no_filter = np.zeros(b, dtype=bool)
         self._residual_cache = None
-        self.costs: dict[str, np.ndarray] = {"regret": zeros(), "estimation_error": zeros(), "collision": zeros()}
+        self.costs: dict[str, np.ndarray] = {"regret": zeros(), "collision": zeros()}
         if self.track_expected_oracle_gap:
             self.costs["oracle_gap_expected"] = zeros()
         if self.track_steady_deviation:
@@ -313,7 +313,6 @@ class BatchedPairs:
         self.played_readings, self.played_injection = self.readings.copy(), self.injection.copy()
         self.crashed = self.spacing <= 0.0
         self.costs["regret"] = (self.deviation / p.reward.deviation_scale) ** 2
-        self.costs["estimation_error"] = error**2
         self.costs["collision"] = self.crashed.astype(float)
         self._expected_costs(error, filtered)
         self._push_history(slice(None))
@@ -381,7 +380,7 @@ class BatchedPairs:
             buf[idx, -1, -1] = deviation
 
     def _residuals(self, idx) -> np.ndarray:
-        """The readings relative to the median reading or to the last estimate, scaled; for every
+        """The readings relative to the reference (observation.readings), in noise stds; for every
         pair (``idx`` a full slice) kept until the readings or the estimates change, since the
         averages and the observation of one step both need them."""
         every = isinstance(idx, slice)
@@ -395,8 +394,8 @@ class BatchedPairs:
     def _compute_residuals(self, idx) -> np.ndarray:
         obs = self.params.observation
         readings = self.readings[idx]
-        ref = reading_reference(obs.readings, readings, self.estimated_speed[idx], self.spacing_rate_speed[idx])
-        return (readings - np.asarray(ref)[..., None]) / residual_scale(obs, self.noise_std)
+        ref = reading_reference(obs.readings, readings, self.spacing_rate_speed[idx])
+        return (readings - np.asarray(ref)[..., None]) / self.noise_std
 
     @property
     def spacing_rate_speed(self) -> np.ndarray:

@@ -58,7 +58,7 @@ class FollowEnv(AbstractEnv):
     """Car following under false-data injection (Ferdowsi et al., 2018), as a highway-env scenario.
 
     Defender action: a in [-1, 1]^4, weights w = softmax(prior + defender_temperature * a) on the
-    simplex, with prior 0 or log(1/sigma_k^2) (``defender_prior``).
+    simplex, with the prior log(1/sigma_k^2) (a = 0 is the static inverse-variance weighting).
     Attacker action: a in [-1, 1]^4, injection a_k * tau_k on the attack surface; values outside
     [-1, 1] are clipped to the bound, NaN or inf raise ``ValueError``.
     """
@@ -189,7 +189,7 @@ class FollowEnv(AbstractEnv):
         self.residual_average_gated = np.zeros(game.N_SENSORS)
         self._residual_cache = None
         self.crashed = False
-        self._costs = {"regret": 0.0, "estimation_error": 0.0, "collision": 0.0}
+        self._costs = {"regret": 0.0, "collision": 0.0}
         for key, tracked in (("oracle_gap_expected", self.track_expected_oracle_gap),
                              ("steady_deviation_expected", self.track_steady_deviation)):
             if tracked:
@@ -360,7 +360,6 @@ class FollowEnv(AbstractEnv):
             self.follower.color = self.leader.color = CRASH_COLOR
         self._costs = {
             "regret": float((self.deviation / p.reward.deviation_scale) ** 2),
-            "estimation_error": float(own_error**2),
             "collision": float(self.crashed),
         }
         self._expected_costs(defence, own_error)
@@ -444,7 +443,7 @@ class FollowEnv(AbstractEnv):
         return game.clip(np.concatenate(parts), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
     def _residuals(self) -> np.ndarray:
-        """The current readings relative to the median reading or to the last estimate, scaled.
+        """The current readings relative to the reference (observation.readings), in noise stds.
 
         Kept until the readings or the estimate change: with readings_smoothing the step's average
         and the defender's observation both need them.
@@ -453,8 +452,8 @@ class FollowEnv(AbstractEnv):
         if cached is not None and cached[0] is self.readings and cached[1] == self.estimated_speed:
             return cached[2]
         obs = self.params.observation
-        ref = reading_reference(obs.readings, self.readings, self.estimated_speed, self.spacing_rate_speed)
-        value = (self.readings - ref) / residual_scale(obs, self.noise_std)
+        ref = reading_reference(obs.readings, self.readings, self.spacing_rate_speed)
+        value = (self.readings - ref) / self.noise_std
         self._residual_cache = (self.readings, self.estimated_speed, value)
         return value
 
@@ -539,7 +538,7 @@ def game_constants(p: ScenarioConfig) -> dict:
         "track_steady_deviation": any(r.steady_deviation_expected for r in rewards),
         "surface": game.sensor_mask(p.attack.surface),
         "max_attacked": p.attack.max_attacked,
-        "defender_prior": -2.0 * np.log(noise_std) if p.defender_prior == "inverse_variance" else 0.0,
+        "defender_prior": -2.0 * np.log(noise_std),  # the softmax's prior: a = 0 is inverse variance
     }
     if out["track_steady_deviation"]:  # gm_feedback only (ScenarioConfig checks it)
         out["steady_bias_gain"] = p.lam / p.follower.spacing_gain
@@ -558,27 +557,20 @@ def observation_layout(p: ScenarioConfig, role: str, steps: int | None = None) -
     return ObservationLayout(steps or obs.history, blocks)
 
 
-def residual_scale(obs, noise_std):
-    """What the defender's residuals are divided by (observation.readings_normalize)."""
-    return obs.readings_scale if obs.readings_normalize == "scale" else noise_std
-
-
 def averages_observed(obs, fast, slow, gated) -> list:
-    """The averaged readings blocks the defender sees, in standard errors with ``standard_error``."""
+    """The averaged readings blocks the defender sees, each in its own standard errors."""
     parts = []
     gated_steps = obs.readings_smoothing_slow if obs.readings_gated_slow > 0 else 0.0
     for steps, average in ((obs.readings_smoothing, fast), (obs.readings_smoothing_slow, slow), (gated_steps, gated)):
         if steps > 0:
-            parts.append(average / game.exponential_average_std(steps) if obs.readings_normalize == "standard_error" else average)
+            parts.append(average / game.exponential_average_std(steps))
     return parts
 
 
-def reading_reference(kind: str, readings, estimated_speed, spacing_rate_speed):
-    """What the defender's residuals are taken against (observation.readings): the median reading,
-    the last fused estimate, or the spacing-rate speed; for one pair or a batch (one per row)."""
-    if kind == "residual_to_median":
-        return game.median_reading(readings)
-    return estimated_speed if kind == "residual_to_fused" else spacing_rate_speed
+def reading_reference(kind: str, readings, spacing_rate_speed):
+    """What the defender's residuals are taken against (observation.readings): the median reading or
+    the spacing-rate speed; for one pair or a batch (one per row)."""
+    return game.median_reading(readings) if kind == "residual_to_median" else spacing_rate_speed
 
 
 def headless_sdl() -> None:
