@@ -224,12 +224,32 @@ def tune(cfg: TrainConfig, algo: str, trials: int, timesteps: int, out: Path, se
 TUNED = "# tuned: "  # the first line of an algorithm YAML that `hwattack tune --write` wrote
 
 
-def best_params(study) -> dict:
-    """The best trial's defender hyperparameters, nested as the algorithm YAML holds them."""
+#: Completed trials whose scores are within this fraction of the best are a tie, and the fastest of
+#: them is written: two validation episodes per cell move the worst-cell score by a few percent
+#: (validation.prefer_later_within), and a trial that trains in half the time halves every run of it.
+TIE_WITHIN = 0.01
+
+
+def trial_seconds(trial) -> float:
+    return (trial.datetime_complete - trial.datetime_start).total_seconds()
+
+
+def chosen_trial(study, tie_within: float = TIE_WITHIN):
+    """The trial ``--write`` writes: the fastest completed trial scoring within ``tie_within`` of the best."""
+    done = completed_trials(study)
+    if not done:
+        raise ConfigError(f"study {study.study_name!r} has no completed trial")
+    tied = [t for t in done if t.value <= done[0].value * (1 + tie_within)]
+    return min(tied, key=trial_seconds)
+
+
+def best_params(study, trial=None) -> dict:
+    """The hyperparameters of ``trial`` (default: the chosen trial), nested as the algorithm YAML holds them."""
     import optuna
 
     algo = study.study_name
-    return SEARCH_SPACES[algo](optuna.trial.FixedTrial(study.best_trial.params))
+    trial = trial or chosen_trial(study)
+    return SEARCH_SPACES[algo](optuna.trial.FixedTrial(trial.params))
 
 
 def completed_trials(study) -> list:
@@ -241,14 +261,17 @@ def completed_trials(study) -> list:
     return sorted(done, key=lambda t: t.value)
 
 
-def best_comment(study, timesteps: int, scenario: str) -> str:
+def best_comment(study, timesteps: int, scenario: str, tie_within: float = TIE_WITHIN) -> str:
     from optuna.trial import TrialState
 
     pruned = sum(t.state == TrialState.PRUNED for t in study.trials)
-    best = study.best_trial
-    return (f"defender by `hwattack tune --scenario {scenario}`: study {study.study_name!r}, {len(completed_trials(study))} completed "
-            f"and {pruned} pruned of {len(study.trials)} trials of {timesteps} env steps, best validation score {best.value:.3f} "
-            f"(trial {best.number})")
+    best, chosen = completed_trials(study)[0], chosen_trial(study, tie_within)
+    text = (f"defender by `hwattack tune --scenario {scenario}`: study {study.study_name!r}, {len(completed_trials(study))} completed "
+            f"and {pruned} pruned of {len(study.trials)} trials of {timesteps} env steps, ")
+    if chosen.number == best.number:
+        return text + f"best validation score {best.value:.3f} (trial {best.number})"
+    return (text + f"trial {chosen.number}: validation score {chosen.value:.3f} in {trial_seconds(chosen):.0f} s, within "
+            f"{tie_within:.0%} of the best ({best.value:.3f}, trial {best.number}, {trial_seconds(best):.0f} s) and the fastest of those")
 
 
 def write_best(algo_yaml: Path, params: dict, comment: str) -> None:

@@ -137,3 +137,36 @@ def test_the_off_policy_search_never_takes_more_gradient_steps_per_env_step_than
             proposal = SEARCH_SPACES[algo](study.ask())
             ratios.add(proposal.get("gradient_steps", 1) / proposal["train_freq"])
         assert max(ratios) == most and min(ratios) == least, (algo, ratios)
+
+
+def test_write_takes_the_fastest_trial_of_those_tied_with_the_best():
+    import datetime
+
+    import optuna
+    from optuna.distributions import CategoricalDistribution, FloatDistribution
+    from optuna.trial import FrozenTrial, TrialState
+
+    from hwattack.tuning import best_comment, best_params, chosen_trial
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(study_name="tqc")
+    start = datetime.datetime(2026, 1, 1)
+    fixed = {"gamma": 0.9, "batch_size": 128, "buffer_size": 100_000, "tau": 0.005, "train_freq": 4}
+    spaces = {"learning_rate": FloatDistribution(1e-5, 1e-2, log=True)} | {k: CategoricalDistribution([v]) for k, v in fixed.items()}
+    # (score, seconds, state): trial 1 is the best, trial 2 ties it at 0.9 % and is 2x faster,
+    # trial 3 is faster still but 3 % worse, trial 4 was pruned early with a better partial score
+    for number, (value, seconds, state) in enumerate([(1.10, 60, TrialState.COMPLETE), (1.000, 120, TrialState.COMPLETE),
+                                                      (1.009, 60, TrialState.COMPLETE), (1.03, 30, TrialState.COMPLETE),
+                                                      (0.9, 10, TrialState.PRUNED)]):
+        study.add_trial(FrozenTrial(
+            number=number, state=state, value=value, values=None, datetime_start=start,
+            datetime_complete=start + datetime.timedelta(seconds=seconds), params={"learning_rate": 1e-3 * (number + 1)} | fixed,
+            distributions=spaces, user_attrs={}, system_attrs={},
+            intermediate_values={}, trial_id=number))
+    assert chosen_trial(study).number == 2
+    assert chosen_trial(study, tie_within=0.0).number == 1
+    assert chosen_trial(study, tie_within=0.05).number == 3
+    assert best_params(study)["learning_rate"] == 3e-3 and best_params(study)["train_freq"] == 4
+    comment = best_comment(study, 50_000, "beacon_only")
+    assert "trial 2: validation score 1.009 in 60 s, within 1% of the best (1.000, trial 1, 120 s)" in comment
+    assert "best validation score 1.000 (trial 1)" in best_comment(study, 50_000, "beacon_only", tie_within=0.0)

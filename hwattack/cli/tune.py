@@ -23,7 +23,9 @@ def tune(
     seed: int = typer.Option(0, "--seed", min=0, max=2**31 - 1, help="Seed of the sampler; trial k trains with seed + k."),
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered study folder."),
     storage: Optional[Path] = typer.Option(None, "--storage", help="A study journal to join or continue (its folder holds the trials)."),
-    write: bool = typer.Option(False, "--write", help="Write the best hyperparameters into configs/algos/<algo>.yaml."),
+    write: bool = typer.Option(False, "--write", help="Write the chosen trial's hyperparameters into configs/algos/<algo>.yaml."),
+    tie_within: float = typer.Option(0.01, "--tie-within", min=0.0, max=1.0,
+                                     help="Scores within this fraction of the best tie; --write takes the fastest of them (0: the best)."),
 ) -> None:
     """Tune the defender's hyperparameters of one algorithm (TPE, median pruning on the validation score).
 
@@ -54,15 +56,16 @@ def tune(
     done = tuning.completed_trials(study)
     if not done:
         fail("no trial completed (all were pruned or failed); nothing to report")
-    rows = [{"trial": t.number, "validation": t.value, "params": ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+    rows = [{"trial": t.number, "validation": t.value, "seconds": tuning.trial_seconds(t), "params": ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                                                                           for k, v in t.params.items())} for t in done[:10]]
-    out.print(Table([Column("trial"), Column("validation", "validation score"), text("params")], rows,
+    out.print(Table([Column("trial"), Column("validation", "validation score"), Column("seconds", "s", show=lambda v: f"{v:.0f}"), text("params")], rows,
                     title=f"{algo} on {scenario}: the best of {len(done)} completed trials "
                           f"({len(study.trials) - len(done)} pruned or failed)").rich())
     if write:
         with resources.as_file(config_files() / "algos" / f"{algo}.yaml") as path:
-            tuning.write_best(Path(path), tuning.best_params(study), tuning.best_comment(study, timesteps, scenario))
-        console.print(f"wrote the best trial's hyperparameters into {path}")
+            chosen = tuning.chosen_trial(study, tie_within)
+            tuning.write_best(Path(path), tuning.best_params(study, chosen), tuning.best_comment(study, timesteps, scenario, tie_within))
+        console.print(f"wrote trial {chosen.number}'s hyperparameters into {path}")
 
 
 def register(app: typer.Typer) -> None:
