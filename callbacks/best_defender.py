@@ -18,7 +18,8 @@ class BestDefenderCallback(BaseCallback):
     A policy's quality swings from update to update; the last one is a draw from that spread, the
     best validated one much less so.
 
-    :param score: model -> validation score (lower is better), e.g. mean |deviation| in m
+    :param score: model -> validation score (lower is better), e.g. mean |deviation| in m; or
+        (score, label), the label (e.g. the worst cell's name) kept beside the kept model's score
     :param save: model -> None, writes the new best model
     :param every: env steps between validations
     :param state: ``state_dict()`` of an earlier instance, to continue a resumed run
@@ -43,20 +44,22 @@ class BestDefenderCallback(BaseCallback):
         self.best_score: float | None = state.get("best_score")  # the kept model's
         self.lowest_score: float | None = state.get("lowest_score", self.best_score)
         self.best_step: int | None = state.get("best_step")
+        self.best_label: str | None = state.get("best_label")
         self.history: list[list[float]] = state.get("history", [])  # [env steps, score]
         self._last: int | None = state.get("last_step")  # None: counted from the first learn() it joins
 
     def state_dict(self) -> dict:
-        return {"best_score": self.best_score, "best_step": self.best_step, "lowest_score": self.lowest_score,
-                "history": self.history, "last_step": self._last}
+        return {"best_score": self.best_score, "best_step": self.best_step, "best_label": self.best_label,
+                "lowest_score": self.lowest_score, "history": self.history, "last_step": self._last}
 
     def _validate(self) -> None:
         self._last = self.num_timesteps
-        value = float(self.score(self.model))
+        result = self.score(self.model)
+        value, label = (float(result[0]), result[1]) if isinstance(result, tuple) else (float(result), None)
         self.history.append([int(self.num_timesteps), value])
         self.logger.record("validation/score", value)
         if self.lowest_score is None or value < self.lowest_score * (1.0 + self.prefer_later_within):
-            self.best_score, self.best_step = value, int(self.num_timesteps)
+            self.best_score, self.best_step, self.best_label = value, int(self.num_timesteps), label
             self.save(self.model)
         self.lowest_score = value if self.lowest_score is None else min(self.lowest_score, value)
         if self.keep is not None:

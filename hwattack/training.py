@@ -614,9 +614,15 @@ def train(
 
     best_path = checkpoint.best_path
     selector = None
+
+    def score(model):
+        found: list[tuple[str, float]] = []
+        value = validation_score(cfg, model, found)
+        return (value, found[0][0]) if found else value  # the worst cell's name goes with the score
+
     if cfg.validation.every > 0:
         selector = BestDefenderCallback(
-            score=lambda model: validation_score(cfg, model),
+            score=score,
             save=lambda model: atomic_save_model(model, best_path),
             every=cfg.validation.every,
             # on resume, the best score of the last completed phase (a better model saved in the
@@ -709,8 +715,14 @@ def train(
     if selector is not None and selector.best_step is not None:
         validation = selector.state_dict() | {"kept_step": selector.best_step, "final_step": int(defender.num_timesteps)}
         unit = " m" if cfg.validation.aggregate == "mean" else "x the best reference"
-        log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f}{unit}; "
+        worst = selector.best_label  # the worst cell's name (validation.aggregate: worst)
+        where = f", in {worst}" if worst else ""
+        log(f"validation: kept the defender of step {selector.best_step} (score {selector.best_score:.3f}{unit}{where}; "
             f"the last, step {defender.num_timesteps}, scored {selector.history[-1][1]:.3f}{unit})")
+        if worst and selector.best_score > WEAK_VALIDATION:
+            log(f"warning: the kept defender's mean |deviation| under {worst} is {selector.best_score:.2f}x the best "
+                f"reference's on the validation episodes: it is weak there; a longer run (--timesteps) or "
+                f"another --seed may not be")
         defender = algo_class(cfg.defender.algo).load(best_path, device=DEVICE)
     return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation,
                        [{k: v for k, v in x.items() if k != "seconds"} for x in searched])
@@ -742,9 +754,15 @@ def train_best_response(cfg: TrainConfig, defender: Callable[[], Player], steps:
     return model
 
 
-def validation_score(cfg: TrainConfig, model) -> float:
+#: A kept defender whose worst validation cell is above this ratio to the best reference gets a
+#: warning: the loosest of the defender-quality targets (docs/benchmarks.md) is 1.5x the oracle.
+WEAK_VALIDATION = 1.5
+
+
+def validation_score(cfg: TrainConfig, model, worst: list | None = None) -> float:
     """The defender's validation score (``validation.aggregate``): the mean over ``validation.attacks``
-    of its mean |deviation| [m] on the validation seeds, or its worst ratio to the best reference."""
+    of its mean |deviation| [m] on the validation seeds, or its worst ratio to the best reference
+    (then ``worst``, when given, receives that cell's (name, ratio))."""
     from hwattack.evaluation import mean_abs_deviation_batched
 
     v = cfg.validation
@@ -756,7 +774,10 @@ def validation_score(cfg: TrainConfig, model) -> float:
     scores = {name: value for scenario, attackers in validation_cells(cfg)
               for name, value in mean_abs_deviation_batched(scenario, learned, attackers, v.episodes, v.seed).items()}
     reference = _validation_reference(cfg)
-    return max(scores[name] / reference[name] for name in scores)
+    name, ratio = max(((name, scores[name] / reference[name]) for name in scores), key=lambda cell: cell[1])
+    if worst is not None:
+        worst.append((name, ratio))
+    return ratio
 
 
 def validation_cells(cfg: TrainConfig) -> list[tuple[ScenarioConfig, dict[str, Callable[[], Player]]]]:

@@ -92,7 +92,7 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     # a score that is best at the second validation: the run must return that defender, not the last
     scores, seen = iter([3.0, 1.0, 2.0, 2.5, 2.5, 2.5, 2.5]), []
 
-    def fake_score(cfg, model):
+    def fake_score(cfg, model, worst=None):
         seen.append([p.detach().clone() for p in model.policy.parameters()])
         return next(scores)
 
@@ -125,7 +125,7 @@ def _validated_steps(tmp_path, monkeypatch, candidates: str, rounds: int):
         "defender.hyperparams.n_steps=128", "defender.hyperparams.batch_size=128", "attacker.n_envs=2",
         "attacker.hyperparams.n_steps=64", "attacker.hyperparams.batch_size=64",
     ])
-    monkeypatch.setattr(training, "validation_score", lambda cfg, model: float(model.num_timesteps))
+    monkeypatch.setattr(training, "validation_score", lambda cfg, model, worst=None: float(model.num_timesteps))
     v = train(cfg, tmp_path, seed=0, log=lambda s: None).validation
     return (None, None) if v is None else ([h[0] for h in v["history"]], v["kept_step"])
 
@@ -221,6 +221,9 @@ def test_the_worst_validation_score_is_the_largest_ratio_to_the_reference(monkey
     monkeypatch.setattr(evaluation, "mean_abs_deviation_batched", lambda scenario, learned, attackers, episodes, seed:
                         {name: 0.5 if name == "radar -0.1 tau" else 0.2 for name in attackers})
     assert training.validation_score(cfg, model=None) == pytest.approx(2.5)
+    worst = []
+    training.validation_score(cfg, None, worst)
+    assert worst == [("radar -0.1 tau", pytest.approx(2.5))]
 
 
 def test_held_biases_need_the_worst_aggregate():
@@ -245,7 +248,7 @@ def test_a_validated_step_names_the_same_defender_whatever_every_is(tmp_path, mo
         ])
         seen = {}
 
-        def fake_score(cfg, model):
+        def fake_score(cfg, model, worst=None):
             h = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in model.policy.parameters()))
             seen[int(model.num_timesteps)] = h.hexdigest()
             return 1.0
@@ -259,3 +262,34 @@ def test_a_validated_step_names_the_same_defender_whatever_every_is(tmp_path, mo
     common = sorted(set(often) & set(rarely))
     assert common == [1792, 2048]  # a validation inside the phase and the phase's end
     assert all(often[s] == rarely[s] for s in common)
+
+
+def test_the_log_names_the_kept_defenders_worst_validation_cell_and_warns_when_it_is_weak(tmp_path, monkeypatch):
+    from hwattack import training
+
+    cfg = resolve_train_config("follow", overrides=[
+        "schedule.warmup_steps=1024", "schedule.rounds=1", "schedule.attacker_steps=256",
+        "schedule.defender_steps=1024", "scenario.duration=5", "validation.every=512", "validation.episodes=1",
+        "recording.enabled=false", "defender.n_envs=2", "defender.hyperparams.n_steps=128",
+        "defender.hyperparams.batch_size=128", "attacker.n_envs=2", "attacker.hyperparams.n_steps=64",
+        "attacker.hyperparams.batch_size=64",
+    ])
+    cells = iter([("alternate:camera+beacon (-1)", 2.9), ("beacon +0.1 tau", 1.2)] + [("none", 1.4)] * 20)
+
+    def fake_score(cfg, model, worst=None):
+        cell = next(cells)
+        worst.append(cell)
+        return cell[1]
+
+    monkeypatch.setattr(training, "validation_score", fake_score)
+    lines: list[str] = []
+    v = train(cfg, tmp_path, seed=0, log=lines.append).validation
+    kept = next(line for line in lines if line.startswith("validation: kept"))
+    assert "in beacon +0.1 tau" in kept and v["best_label"] == "beacon +0.1 tau"
+    assert not any(line.startswith("warning") for line in lines)  # 1.2x: within the bound
+
+    cells = iter([("alternate:camera+beacon (-1)", 2.9)] * 20)
+    lines.clear()
+    (tmp_path / "weak").mkdir()
+    train(cfg, tmp_path / "weak", seed=0, log=lines.append)
+    assert any(line.startswith("warning") and "alternate:camera+beacon (-1) is 2.90x" in line for line in lines)
