@@ -2,7 +2,7 @@
 
     python benchmarks/train_speed.py [--timesteps 40000] [--scenario follow] [--seed 0] [--profile]
                                      [--no-batch-opponents] [--no-batched-pairs] [--set KEY=VALUE ...]
-    python benchmarks/train_speed.py --ceiling recurrent-ppo,ppo,sac [--timesteps 20000] [--repeats 2]
+    python benchmarks/train_speed.py --ceiling recurrent-ppo,ppo,sac [--timesteps 20000] [--repeats 2] [--set KEY=VALUE]
 
 Runs the default schedule of `hwattack train --scenario follow` scaled to --timesteps (warm-up,
 attacker and defender phases with their embedded opponents, rollouts and PPO updates) in a
@@ -164,7 +164,8 @@ def ceiling(args) -> None:
 
     use_one_thread()
     for algo in [a.strip().replace("-", "_") for a in args.ceiling.split(",") if a.strip()]:
-        cfg = resolve_train_config(args.scenario, extra={"recording": {"enabled": False}, "defender": {"algo": algo}})
+        cfg = resolve_train_config(args.scenario, overrides=args.overrides,
+                                   extra={"recording": {"enabled": False}, "defender": {"algo": algo}})
         d = cfg.defender
         best = {"game": 0.0, "zero-cost": 0.0}
         for _ in range(args.repeats):
