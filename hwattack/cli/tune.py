@@ -10,6 +10,7 @@ import typer
 
 from hwattack.cli.common import console, fail, out
 from hwattack.config import ALGOS
+from hwattack.tuning import TIE_WITHIN
 
 ALGO_CHOICES = ", ".join(ALGOS)
 
@@ -24,7 +25,7 @@ def tune(
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered study folder."),
     storage: Optional[Path] = typer.Option(None, "--storage", help="A study journal to join or continue (its folder holds the trials)."),
     write: bool = typer.Option(False, "--write", help="Write the chosen trial's hyperparameters into configs/algos/<algo>.yaml."),
-    tie_within: float = typer.Option(0.01, "--tie-within", min=0.0, max=1.0,
+    tie_within: float = typer.Option(TIE_WITHIN, "--tie-within", min=0.0, max=1.0,
                                      help="Scores within this fraction of the best tie; --write takes the fastest of them (0: the best)."),
 ) -> None:
     """Tune the defender's hyperparameters of one algorithm (TPE, median pruning on the validation score).
