@@ -8,7 +8,8 @@ It is SB3's DQN with three pieces added here:
   delta(n - n_hat..n - 1)}), runs an LSTM over it and keeps the last hidden state (plus the
   defender's current reading residuals, our addition, when the scenario observes them);
 * :class:`DiscreteGameActions`, a wrapper that turns a Discrete action into a point of the
-  simplex grid (defender) or the attack-box grid (attacker) from :mod:`hwattack.game`;
+  simplex grid (defender) or the attack-box grid (attacker) from :mod:`hwattack.game`
+  (:class:`DiscreteVecActions`: the same for the batched engine's training VecEnvs);
 * :class:`PaperDQN`, DQN with the ``LstmHistoryPolicy`` alias, so YAML can name the policy.
 
 The action table is a function of (role, number of actions) only, so a saved model needs nothing
@@ -25,6 +26,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.dqn.policies import DQNPolicy
 
 from hwattack import game
@@ -82,6 +84,30 @@ class DiscreteGameActions(gym.ActionWrapper):
 
     def action(self, action):
         return discrete_env_action(self.role, self.table, action, self.env.unwrapped)
+
+
+class DiscreteVecActions(VecEnvWrapper):
+    """:class:`DiscreteGameActions` for a training VecEnv of the batched engine (a PlatoonVecEnv or
+    PlatoonAttackerVecEnv): one grid index per pair in, every pair's move out, the defender's weights
+    as one Defence (played as given, as FollowEnv.step plays a Defence), the attacker's points of
+    [-1, 1]^4."""
+
+    def __init__(self, venv: VecEnv, role: str, grid: int | None = None):
+        if role not in DEFAULT_GRID:
+            raise ValueError(f"role must be one of {sorted(DEFAULT_GRID)}, got {role!r}")
+        self.role = role
+        self.table = action_table(role, grid)
+        super().__init__(venv, action_space=spaces.Discrete(len(self.table)))
+
+    def step_async(self, actions) -> None:
+        points = self.table[np.asarray(actions, dtype=np.int64).reshape(-1)]
+        self.venv.step_async(Defence(points) if self.role == "defender" else points)
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        return self.venv.step_wait()
 
 
 class HistoryLSTM(BaseFeaturesExtractor):

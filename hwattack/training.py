@@ -235,8 +235,8 @@ BATCHED_PAIRS = True
 
 def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int):
     """``role``'s training VecEnv. A pair's: ``n_envs`` pairs of the batched engine (FollowEnvs in a
-    GameVecEnv for what it does not play: the idm law, the opt-in feedback through the weights,
-    discrete-action algorithms, or with BATCHED_PAIRS off). A platoon's: the defender's view (one
+    GameVecEnv for what it does not play: the idm law, the opt-in feedback through the weights, or
+    with BATCHED_PAIRS off; a discrete-action algorithm's grid indices are mapped to moves on either). A platoon's: the defender's view (one
     slot per follower of n_envs // followers platoons, at least one) or the attacker's (n_envs platoons)."""
     algo = getattr(cfg, role)
     followers = cfg.scenario.platoon.followers
@@ -244,12 +244,16 @@ def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int):
     if followers > 1 and discrete:
         raise ConfigError(f"{role}.algo {algo.algo!r}: the platoon trains continuous-action algorithms only "
                           f"(valid: {[a for a in ALGOS if a not in DISCRETE_ALGOS]})")
-    if followers > 1 or (BATCHED_PAIRS and not discrete and batchable(cfg.scenario)):
+    if followers > 1 or (BATCHED_PAIRS and batchable(cfg.scenario)):
         count = max(1, n_envs // followers) if role == "defender" else n_envs
         platoon = Platoon(cfg.scenario, role, role_env_config(cfg, role), count)
         platoon.batch.step_info_keys = TRAINING_INFO_KEYS
         vec_env = PlatoonVecEnv(platoon) if role == "defender" else PlatoonAttackerVecEnv(platoon)
         vec_env.seed(seed)
+        if discrete:
+            from hwattack.paper_dqn import DiscreteVecActions
+
+            vec_env = DiscreteVecActions(vec_env, role, algo.action_grid)
         return VecMonitor(vec_env)  # the episode returns and lengths SB3 logs, as Monitor gives a GameVecEnv
     wrapper, wrapper_kwargs = None, None
     if algo.algo in DISCRETE_ALGOS:

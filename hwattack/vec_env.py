@@ -23,6 +23,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from hwattack import game
+from hwattack.game import Defence
 from hwattack.envs.follow import OBS_CLIP, FollowEnv
 from hwattack.envs.platoon import Platoon
 from hwattack.players import ModelPlayer, Player
@@ -166,7 +167,8 @@ class PlatoonVecEnv(_PlatoonViews):
         return obs
 
     def step_wait(self):
-        obs, rewards, infos, done, crashed = self._step_platoons(np.asarray(self._actions, dtype=float))
+        moves = self._actions if isinstance(self._actions, Defence) else np.asarray(self._actions, dtype=float)
+        obs, rewards, infos, done, crashed = self._step_platoons(moves)
         dones = np.repeat(done, self.platoon.followers)
         for j in done.nonzero()[0].tolist():
             slots = self.platoon.slots(j)

@@ -280,7 +280,38 @@ def test_a_pair_scenario_trains_on_the_batched_engine_unless_it_cannot():
                       recording={"enabled": False})
     assert isinstance(make_role_env(idm, "defender", 2, 0), GameVecEnv)
     dqn = TrainConfig(scenario=scenario(followers=1), defender={"algo": "paper_dqn"}, recording={"enabled": False})
-    assert isinstance(make_role_env(dqn, "defender", 2, 0), GameVecEnv)
+    assert isinstance(make_role_env(dqn, "defender", 2, 0).venv.venv, PlatoonVecEnv)
+
+
+@pytest.mark.parametrize("role", ["defender", "attacker"])
+def test_paper_dqn_trains_on_the_batched_engine_step_for_step_as_on_follow_envs(monkeypatch, role):
+    """The discrete grid indices, mapped to moves by DiscreteVecActions, play the FollowEnvs' game
+    with DiscreteGameActions, resets included."""
+    from hwattack import training
+    from hwattack.paper_dqn import DiscreteVecActions
+    from hwattack.vec_env import GameVecEnv
+
+    cfg = TrainConfig(scenario=scenario(followers=1), recording={"enabled": False},
+                      **{role: {"algo": "paper_dqn", "history": 10}})
+    opponents = ([spec_factory("piecewise", "attacker"), spec_factory("hopping", "attacker")] if role == "defender"
+                 else [spec_factory("inverse_variance", "defender"), spec_factory("kalman_gated", "defender")])
+    batched = make_role_env(cfg, role, 3, seed=5)
+    monkeypatch.setattr(training, "BATCHED_PAIRS", False)  # the reference: FollowEnvs in a GameVecEnv
+    reference = make_role_env(cfg, role, 3, seed=5)
+    assert isinstance(reference, GameVecEnv) and isinstance(batched.venv, DiscreteVecActions)
+    assert reference.action_space == batched.action_space
+    for v in (reference, batched):
+        set_pool(v, opponents)
+    a, b = reference.reset(), batched.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(200):  # past the 80-step episodes
+        np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
+        action = rng.integers(0, reference.action_space.n, reference.num_envs)
+        a, ra, da, ia = reference.step(action)
+        b, rb, db, ib = batched.step(action)
+        np.testing.assert_allclose(rb, ra, rtol=1e-6, atol=1e-8)
+        np.testing.assert_array_equal(da, db)
+        assert [i["TimeLimit.truncated"] for i in ia] == [i["TimeLimit.truncated"] for i in ib]
 
 
 @pytest.mark.parametrize("role", ["defender", "attacker"])
