@@ -236,8 +236,9 @@ BATCHED_PAIRS = True
 def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int):
     """``role``'s training VecEnv. A pair's: ``n_envs`` pairs of the batched engine (FollowEnvs in a
     GameVecEnv for what it does not play: the idm law, the opt-in feedback through the weights, or
-    with BATCHED_PAIRS off; a discrete-action algorithm's grid indices are mapped to moves on either). A platoon's: the defender's view (one
-    slot per follower of n_envs // followers platoons, at least one) or the attacker's (n_envs platoons)."""
+    with BATCHED_PAIRS off; a discrete-action algorithm's grid indices are mapped to moves on either).
+    A platoon's: the defender's view (one slot per follower of n_envs // followers platoons, at least
+    one) or the attacker's (n_envs platoons)."""
     algo = getattr(cfg, role)
     followers = cfg.scenario.platoon.followers
     discrete = algo.algo in DISCRETE_ALGOS
