@@ -538,7 +538,8 @@ def caption(jobs: list[Job], wall_seconds: float, command: str, results: list[di
     cfg = job_config(j)
     trained = [r for r in results if r["job"]["trained"]]
     steps = sorted({r["train_steps"] for r in trained})
-    scan = ", ".join(j.scan) + (f" and a search of {j.search_trials} proposals" if j.search_trials else "")
+    search = f"a search of {j.search_trials} proposals" if j.search_trials else ""
+    scan = " and ".join(part for part in (", ".join(j.scan), search) if part)
     packages = ", ".join(f"{k} {v}" for k, v in versions().items())
     job_seconds = sum(r["seconds"]["total"] for r in results)
     return (

@@ -238,3 +238,14 @@ def test_ray_backend_without_a_cluster_is_a_clear_error(tmp_path):
                                  "--address", f"127.0.0.1:{port}"])
     assert result.exit_code == 2, result.output
     assert "cannot connect to a Ray cluster" in result.output
+
+
+@pytest.mark.parametrize("scan, search_trials, says", [
+    (("ppo", "recurrent-ppo"), 32, "threat model: ppo, recurrent-ppo and a search of 32 proposals (20000 env steps per learned attacker)."),
+    (("ppo",), 0, "threat model: ppo (20000 env steps per learned attacker)."),
+    ((), 32, "threat model: a search of 32 proposals. "),
+])
+def test_the_caption_names_the_scan_that_ran(scan, search_trials, says):
+    job = compare.Job("beacon", "inverse_variance", False, 0, 1000, 20000, 1, 3000000, scan=scan, search_trials=search_trials)
+    text = compare.caption([job], 1.0, "hwattack compare", [{"job": {"trained": False}, "seconds": {"total": 1.0}}])
+    assert says in text
