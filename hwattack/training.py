@@ -257,7 +257,7 @@ def make_role_env(cfg: TrainConfig, role: str, n_envs: int, seed: int):
             vec_env = DiscreteVecActions(vec_env, role, algo.action_grid)
         return VecMonitor(vec_env)  # the episode returns and lengths SB3 logs, as Monitor gives a GameVecEnv
     wrapper, wrapper_kwargs = None, None
-    if algo.algo in DISCRETE_ALGOS:
+    if discrete:
         from hwattack.paper_dqn import DiscreteGameActions
 
         wrapper, wrapper_kwargs = DiscreteGameActions, {"role": role, "grid": algo.action_grid}
