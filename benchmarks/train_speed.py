@@ -3,6 +3,7 @@
     python benchmarks/train_speed.py [--timesteps 40000] [--scenario follow] [--seed 0] [--profile]
                                      [--no-batch-opponents] [--no-batched-pairs] [--set KEY=VALUE ...]
     python benchmarks/train_speed.py --ceiling recurrent-ppo,ppo,sac [--timesteps 20000] [--repeats 2] [--set KEY=VALUE]
+    python benchmarks/train_speed.py --trim-ab sac,td3,tqc [--timesteps 20000] [--chunk 2000]
 
 Runs the default schedule of `hwattack train --scenario follow` scaled to --timesteps (warm-up,
 attacker and defender phases with their embedded opponents, rollouts and PPO updates) in a
@@ -17,6 +18,10 @@ a zero-cost VecEnv of the same spaces (what SB3 itself costs: the ceiling), inte
 of --repeats each; the ratio game / ceiling says how much of the algorithm's speed the env leaves.
 --no-batched-pairs trains on FollowEnvs in a GameVecEnv instead of the batched engine (the code
 before it), for the two side by side.
+
+With --trim-ab ALGOS, per algorithm: the same phase with SB3 as it ships and with
+hwattack.compute.trim_sb3_overhead (which changes no number), trained in alternating chunks of
+--chunk env steps in one process, so that a change in the machine's speed hits both alike.
 """
 
 from __future__ import annotations
@@ -46,7 +51,12 @@ def main() -> None:
                         help="train on FollowEnvs in a GameVecEnv instead of the batched engine (the code before it)")
     parser.add_argument("--no-batch-opponents", action="store_true",
                         help="one policy call per env for embedded learned opponents (the code before GameVecEnv batched them)")
+    parser.add_argument("--trim-ab", metavar="ALGOS", help="comma-separated algorithms: SB3 as shipped / trimmed, interleaved")
+    parser.add_argument("--chunk", type=int, default=2000, help="with --trim-ab: env steps per turn")
     args = parser.parse_args()
+    if args.trim_ab:
+        trim_ab(args)
+        return
     if args.no_batched_pairs:
         from hwattack import training
 
@@ -155,7 +165,10 @@ def zero_cost_vec_env(game_env, length: int):
     return ZeroCostVecEnv()
 
 
-def ceiling(args) -> None:
+def first_phase(args, algos: str):
+    """Per algorithm of ``algos`` (comma-separated): its config and a function that builds a
+    defender model for the first phase (the scenario's scripted pool) on the game's VecEnv, or on
+    ``wrap(env)`` instead."""
     import warnings
 
     from hwattack.compute import use_one_thread
@@ -163,29 +176,62 @@ def ceiling(args) -> None:
     from hwattack.training import build_model, make_role_env, scripted, set_pool
 
     use_one_thread()
-    for algo in [a.strip().replace("-", "_") for a in args.ceiling.split(",") if a.strip()]:
+    for algo in [a.strip().replace("-", "_") for a in algos.split(",") if a.strip()]:
         cfg = resolve_train_config(args.scenario, overrides=args.overrides,
                                    extra={"recording": {"enabled": False}, "defender": {"algo": algo}})
-        d = cfg.defender
+
+        def model(wrap=None, cfg=cfg, algo=algo):
+            env = make_role_env(cfg, "defender", cfg.defender.n_envs, args.seed)
+            set_pool(env, scripted(cfg.schedule.pool_scripted))
+            if wrap is not None:
+                game_env, env = env, wrap(env)
+                game_env.close()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                return build_model(algo, cfg.defender.hyperparams, env, args.seed, None)
+
+        yield algo, cfg, model
+
+
+def ceiling(args) -> None:
+    for algo, cfg, build in first_phase(args, args.ceiling):
+        length = int(round(cfg.scenario.duration / cfg.scenario.dt))
         best = {"game": 0.0, "zero-cost": 0.0}
         for _ in range(args.repeats):
             for kind in best:  # interleaved, so that a change in the machine's speed hits both
-                env = make_role_env(cfg, "defender", d.n_envs, args.seed)
-                set_pool(env, scripted(cfg.schedule.pool_scripted))
-                if kind == "zero-cost":
-                    game_env, env = env, zero_cost_vec_env(env, int(round(cfg.scenario.duration / cfg.scenario.dt)))
-                    game_env.close()
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", UserWarning)
-                    model = build_model(algo, d.hyperparams, env, args.seed, None)
+                model = build(None if kind == "game" else lambda env: zero_cost_vec_env(env, length))
                 start = time.perf_counter()
                 model.learn(args.timesteps)
                 best[kind] = max(best[kind], model.num_timesteps / (time.perf_counter() - start))
-                env.close()
+                model.get_env().close()
         print(f"{algo:>14}: game {best['game']:7.0f} env-steps/s, zero-cost env {best['zero-cost']:7.0f}, "
               f"ratio {best['game'] / best['zero-cost']:.2f}", flush=True)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; {args.timesteps} env steps per run, "
           f"best of {args.repeats}; scenario {args.scenario}; target ratio >= 0.75")
+
+
+def trim_ab(args) -> None:
+    from hwattack import training
+
+    for algo, _, build in first_phase(args, args.trim_ab):
+        models, seconds = {}, {"as shipped": 0.0, "trimmed": 0.0}
+        for kind in seconds:
+            training.TRIM_SB3_OVERHEAD = kind == "trimmed"
+            models[kind] = build()
+        training.TRIM_SB3_OVERHEAD = True
+        turn = 0
+        while any(m.num_timesteps < args.timesteps for m in models.values()):
+            for kind in (list(seconds) if turn % 2 == 0 else list(seconds)[::-1]):  # alternate who goes first
+                model = models[kind]
+                start = time.perf_counter()
+                model.learn(min(args.chunk, args.timesteps - model.num_timesteps), reset_num_timesteps=False)
+                seconds[kind] += time.perf_counter() - start
+            turn += 1
+        rate = {kind: models[kind].num_timesteps / seconds[kind] for kind in seconds}
+        print(f"{algo:>14}: as shipped {rate['as shipped']:7.0f} env-steps/s, trimmed {rate['trimmed']:7.0f}, "
+              f"ratio {rate['trimmed'] / rate['as shipped']:.3f}", flush=True)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; {args.timesteps} env steps per model "
+          f"in turns of {args.chunk}; scenario {args.scenario}")
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ from hwattack.vec_env import GameVecEnv, PlatoonAttackerVecEnv, PlatoonVecEnv
 from hwattack.players import ModelPlayer, Player, model_factory, spec_factories, spec_factory
 from hwattack import seeds
 from hwattack.symmetry import FEATURES_EXTRACTORS
-from hwattack.compute import DEVICE, use_one_thread
+from hwattack.compute import DEVICE, trim_sb3_overhead, use_one_thread
 from hwattack.interrupt import StopFlag
 from hwattack.runs import atomic_save_model, atomic_write_bytes, naming, read_json
 
@@ -173,6 +173,10 @@ def check_constructible(cfg: TrainConfig) -> None:
             env.close()
 
 
+#: benchmarks/train_speed.py --trim-ab turns it off for the A/B; the results are the same either way
+TRIM_SB3_OVERHEAD = True
+
+
 def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: str | None):
     cls = algo_class(algo)
     hp = copy.deepcopy(hyperparams)  # SB3 writes into policy_kwargs (A2C adds its optimizer class)
@@ -198,6 +202,8 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     if tensorboard_log is None:
         # without it SB3's learn() makes an empty $TMPDIR/SB3-<time> folder at every call
         model.set_logger(Logger(folder=None, output_formats=[]))
+    if TRIM_SB3_OVERHEAD:
+        trim_sb3_overhead(model)
     return model
 
 
@@ -542,6 +548,8 @@ class Checkpoint:
             replay = unit / f"{role}_replay.pkl"
             if replay.is_file():
                 models[role].load_replay_buffer(replay)
+            if TRIM_SB3_OVERHEAD:
+                trim_sb3_overhead(models[role])
         # the best defender as it was at the boundary, not one the interrupted phase saved later
         best = unit / self.best_path.name
         if best.is_file():
