@@ -1,6 +1,7 @@
-# A leader and four followers on one road; the attacker reaches the first follower (its readings of
-# the leader, the leader's beacon transmitter among them), as in `follow`. One defender policy drives
-# every follower (shared parameters, an observation and LSTM state each).
+# A leader and four followers on one road, one defender policy for them all; attacks as in follow.
+# The attacker reaches the first follower (its readings of the leader, the leader's beacon
+# transmitter among them). The followers share the policy's parameters and have an observation and
+# an LSTM state each.
 # `hwattack train --scenario platoon`; `--set scenario.platoon.followers=8` for a longer string.
 base: follow
 scenario:

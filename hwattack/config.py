@@ -880,6 +880,9 @@ def resolve_train_config(
     base: dict = {}
     for role in ("defender", "attacker"):
         section = user.get(role, {})
+        if isinstance(section, dict) and isinstance(section.get("algo"), str) and section["algo"].replace("-", "_") in ALGOS:
+            section = {**section, "algo": section["algo"].replace("-", "_")}  # compare's spelling (recurrent-ppo) too
+            user = {**user, role: section}
         algo = section.get("algo", AlgoConfig.model_fields["algo"].default) if isinstance(section, dict) else None
         if isinstance(algo, str) and algo in ALGOS:
             defaults = algo_yaml(algo).get(role, {})

@@ -182,3 +182,14 @@ def test_a_model_without_tensorboard_leaves_no_sb3_folder_in_the_temp_dir(tmp_pa
     env = make_role_env(cfg, "defender", 1, 0)
     build_model("recurrent_ppo", cfg.defender.hyperparams, env, seed=0, tensorboard_log=None).learn(32)
     assert tempfile.gettempdir() == str(tmp_path) and not list(tmp_path.glob("SB3-*"))
+
+
+def test_algorithm_names_take_compares_spelling_too():
+    """`train --algo recurrent-ppo` is `compare --algos recurrent-ppo`'s name: the same config as
+    recurrent_ppo, its configs/algos/ defaults included; an unknown name keeps its own spelling."""
+    for hyphen, underscore in (("recurrent-ppo", "recurrent_ppo"), ("paper-dqn", "paper_dqn")):
+        given = resolve_train_config("follow", extra={"defender": {"algo": hyphen}, "attacker": {"algo": hyphen}})
+        expected = resolve_train_config("follow", extra={"defender": {"algo": underscore}, "attacker": {"algo": underscore}})
+        assert given.model_dump() == expected.model_dump()
+    with pytest.raises(ConfigError, match="unknown algorithm 'foo-bar'"):
+        resolve_train_config("follow", extra={"defender": {"algo": "foo-bar"}})

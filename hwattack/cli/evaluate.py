@@ -66,7 +66,7 @@ def evaluate(
         for spec in specs:
             if spec.endswith(".zip"):
                 console.print(f"loading {spec} ({PICKLE_WARNING})")
-                models[role] = load_model(algo, Path(spec))
+                models[role] = load_model(algo.replace("-", "_"), Path(spec))
                 continue
             try:
                 validate_spec(spec, role)

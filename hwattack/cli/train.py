@@ -20,7 +20,7 @@ def train(
     eval_episodes: Optional[int] = typer.Option(None, "--eval-episodes", min=1, help="Evaluation episodes per cell (default: evaluation.episodes, 5)."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Seed; drawn and printed when not given."),
     out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
-    algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm: recurrent_ppo (default), ppo, a2c, sac, td3, tqc, ddpg, paper_dqn."),
+    algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm: recurrent_ppo (default), ppo, a2c, sac, td3, tqc, ddpg, paper_dqn (or recurrent-ppo, paper-dqn)."),
     no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run folder with its own config."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the resolved config and exit without training."),
