@@ -21,7 +21,8 @@ before it), for the two side by side.
 
 With --trim-ab ALGOS, per algorithm: the same phase with SB3 as it ships and with
 hwattack.compute.trim_sb3_overhead (which changes no number), trained in alternating chunks of
---chunk env steps in one process, so that a change in the machine's speed hits both alike.
+--chunk env steps (whole rollouts for the on-policy algorithms) in one process, so that a change
+in the machine's speed hits both alike.
 """
 
 from __future__ import annotations
@@ -54,15 +55,15 @@ def main() -> None:
     parser.add_argument("--trim-ab", metavar="ALGOS", help="comma-separated algorithms: SB3 as shipped / trimmed, interleaved")
     parser.add_argument("--chunk", type=int, default=2000, help="with --trim-ab: env steps per turn")
     args = parser.parse_args()
-    if args.trim_ab:
-        trim_ab(args)
-        return
     if args.no_batched_pairs:
         from hwattack import training
 
         training.BATCHED_PAIRS = False
     if args.ceiling:
         ceiling(args)
+        return
+    if args.trim_ab:
+        trim_ab(args)
         return
 
     from hwattack.training import scale_schedule
@@ -228,6 +229,8 @@ def trim_ab(args) -> None:
                 seconds[kind] += time.perf_counter() - start
             turn += 1
         rate = {kind: models[kind].num_timesteps / seconds[kind] for kind in seconds}
+        for model in models.values():
+            model.get_env().close()
         print(f"{algo:>14}: as shipped {rate['as shipped']:7.0f} env-steps/s, trimmed {rate['trimmed']:7.0f}, "
               f"ratio {rate['trimmed'] / rate['as shipped']:.3f}", flush=True)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; {args.timesteps} env steps per model "

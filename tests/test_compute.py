@@ -1,6 +1,8 @@
 """trim_sb3_overhead changes SB3's speed, not its numbers: trained weights, optimizer states and
 training-mode flags equal those of SB3's own code, bit for bit, for every algorithm."""
 
+import copy
+import pickle
 import warnings
 
 import pytest
@@ -61,3 +63,14 @@ def test_trimmed_training_is_bit_identical(algo, monkeypatch):
         plain_model.policy.set_training_mode(mode)
         trimmed_model.policy.set_training_mode(mode)
         assert [m.training for m in plain_model.policy.modules()] == [m.training for m in trimmed_model.policy.modules()]
+
+
+@pytest.mark.parametrize("copy_of", [copy.deepcopy, lambda policy: pickle.loads(pickle.dumps(policy))])
+def test_a_copy_of_a_trimmed_policy_switches_its_own_modules(copy_of, monkeypatch):
+    model, _ = trained("td3", True, monkeypatch)
+    policy = model.policy
+    policy.set_training_mode(True)
+    twin = copy_of(policy)
+    twin.set_training_mode(False)
+    assert not twin.actor.training and not twin.critic.training and not twin.training
+    assert policy.actor.training and policy.critic.training and policy.training  # the original untouched

@@ -16,7 +16,7 @@ def evaluate(
     scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario, when no run folder is given."),
     defender: list[str] = typer.Option([], "--defender", help="Baseline spec (repeatable) or one model .zip."),
     attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec (repeatable) or one model .zip."),
-    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker: recurrent_ppo, ppo, a2c, sac, td3, tqc, ddpg, paper_dqn."),
+    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker: recurrent_ppo, ppo, a2c, sac, td3, tqc, ddpg, paper_dqn (or recurrent-ppo, paper-dqn)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="Episodes per cell."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="First evaluation seed."),
     set_: list[str] = typer.Option([], "--set", help="Override a dotted key (repeatable)."),
