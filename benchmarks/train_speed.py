@@ -198,15 +198,31 @@ def ceiling(args) -> None:
     for algo, cfg, build in first_phase(args, args.ceiling):
         length = int(round(cfg.scenario.duration / cfg.scenario.dt))
         best = {"game": 0.0, "zero-cost": 0.0}
+        env_ms = float("inf")  # the game's VecEnv step inside training, per step of all its envs
         for _ in range(args.repeats):
             for kind in best:  # interleaved, so that a change in the machine's speed hits both
                 model = build(None if kind == "game" else lambda env: zero_cost_vec_env(env, length))
+                vec_env, in_env = model.get_env(), [0.0, 0]
+                n_envs = vec_env.num_envs
+                step_wait = vec_env.step_wait
+
+                def timed_step_wait(step_wait=step_wait, in_env=in_env):
+                    t = time.perf_counter()
+                    out = step_wait()
+                    in_env[0] += time.perf_counter() - t
+                    in_env[1] += 1
+                    return out
+
+                vec_env.step_wait = timed_step_wait
                 start = time.perf_counter()
                 model.learn(args.timesteps)
                 best[kind] = max(best[kind], model.num_timesteps / (time.perf_counter() - start))
-                model.get_env().close()
+                if kind == "game":
+                    env_ms = min(env_ms, 1e3 * in_env[0] / max(in_env[1], 1))
+                vec_env.close()
         print(f"{algo:>14}: game {best['game']:7.0f} env-steps/s, zero-cost env {best['zero-cost']:7.0f}, "
-              f"ratio {best['game'] / best['zero-cost']:.2f}", flush=True)
+              f"ratio {best['game'] / best['zero-cost']:.2f}; per step of its {n_envs} envs: SB3 alone "
+              f"{1e3 * n_envs / best['zero-cost']:.3f} ms, the game's step {env_ms:.3f} ms", flush=True)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1; {args.timesteps} env steps per run, "
           f"best of {args.repeats}; scenario {args.scenario}; target ratio >= 0.75")
 

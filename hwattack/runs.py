@@ -96,13 +96,19 @@ def atomic_save_model(model, path: str | Path) -> Path:
 
 def cpu() -> str:
     """The CPU model and the instruction set torch's kernels use: the same seed trains other
-    policies on another CPU (float sums in other orders), so a run's bundle names it."""
+    policies on another CPU (float sums in other orders), so a run's bundle names it. The family
+    and model numbers too: a virtual machine's model name ("AMD EPYC") hides the generation, and
+    two generations of one name have trained different policies from the same seed."""
     import torch
 
     model = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as info:
-            model = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), model)
+            fields = dict(line.split(":", 1) for line in info.read().split("\n\n", 1)[0].splitlines() if ":" in line)
+        fields = {k.strip(): v.strip() for k, v in fields.items()}
+        model = fields.get("model name", model)
+        if "cpu family" in fields and "model" in fields:
+            model += f" (family {fields['cpu family']}, model {fields['model']})"
     except OSError:
         pass
     return f"{model}, torch {torch.backends.cpu.get_cpu_capability()}"

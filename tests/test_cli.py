@@ -65,6 +65,9 @@ def test_train_writes_every_artefact(trained_run):
     bundle = json.loads((run / "run.json").read_text())
     assert bundle["seed"] == 3 and bundle["versions"]["stable-baselines3"] != "not installed"
     assert "torch" in bundle["versions"]["cpu"]  # the same seed trains other policies on another CPU
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file() and "cpu family" in cpuinfo.read_text():  # x86 Linux: the generation, not only the name
+        assert "family" in bundle["versions"]["cpu"]
     assert "learned" in proc.stdout and "oracle" in proc.stdout  # the printed table
 
 
