@@ -96,9 +96,9 @@ def atomic_save_model(model, path: str | Path) -> Path:
 
 def cpu() -> str:
     """The CPU model and the instruction set torch's kernels use: the same seed trains other
-    policies on another CPU (float sums in other orders), so a run's bundle names it. The family
-    and model numbers too: a virtual machine's model name ("AMD EPYC") hides the generation, and
-    two generations of one name have trained different policies from the same seed."""
+    policies on another CPU (float sums in other orders), so a run's bundle names it, with the
+    family and model numbers: a virtual machine's model name ("AMD EPYC") does not tell one
+    generation from the next."""
     import torch
 
     model = platform.processor() or platform.machine()
