@@ -5,6 +5,12 @@ weight on the sensors it attacks and the |deviation| over the seconds after it.
 
     python benchmarks/search_trace.py RUN_DIR                    # the beacon threat's search attack
     python benchmarks/search_trace.py RUN_DIR --threat switching --episodes 3 --seconds 8
+    python benchmarks/search_trace.py RUN_DIR --threat switching --member ppo   # a learned attacker of the scan
+
+With --member, the scan's learned attacker of that name is trained again (the benchmark's seed,
+steps and threat model: the same attacker on the same CPU) and its play is summarised instead:
+per sensor, the share of steps it attacks and its mean injection in tau, beside the defender's
+mean weights.
 
 Episodes are the benchmark's held-out ones (its --eval-seed on, 2,000,000 by default). The same
 attack held at its first value (a constant bias) is played beside it, so that what the changes
@@ -30,6 +36,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--seconds", type=float, default=10.0, help="how long after each change to show")
     parser.add_argument("--changes", type=int, default=3, help="changes shown per episode")
+    parser.add_argument("--member", help="a learned member of the benchmark's scan (e.g. ppo) instead of the search")
     args = parser.parse_args()
 
     from hwattack.compute import use_one_thread
@@ -44,6 +51,8 @@ def main() -> None:
     if not results.is_file():
         sys.exit(f"error: {results} not found; run `python benchmarks/defender_quality.py {args.run}` first")
     saved = json.loads(results.read_text())
+    if args.member is not None:
+        return trace_member(args, saved)
     search = saved.get("search") or {}
     if args.threat not in search:
         sys.exit(f"error: no search attack for threat {args.threat!r} in {results}; searched: {sorted(search)}")
@@ -70,6 +79,41 @@ def main() -> None:
                 shown = ", ".join(f"{game.SENSORS[k]} {_row(weights[window, k])}" for k in attacked)
                 print(f"    change at {step * dt:.1f} s, once a second from 1 s before: weight {shown}; "
                       f"|deviation| {_row(deviation[window])} m")
+
+
+def trace_member(args, saved: dict) -> None:
+    """Train the scan's ``args.member`` again, as defender_quality.py did, and summarise its play."""
+    from hwattack.evaluation import TraceObserver, make_eval_env, run_episode
+    from hwattack.players import ModelPlayer, model_factory
+    from hwattack.runs import RunFolder
+    from hwattack.scan import member_config, parse_member
+    from hwattack.training import best_response_config, load_model, train_best_response
+
+    names = [parse_member(m).name for m in saved.get("scan") or []]
+    member = parse_member(args.member)
+    if member.name not in names:
+        sys.exit(f"error: {args.member!r} is not a learned member of this run's scan; its members: {names}")
+    if args.threat not in saved.get("strongest", {}):
+        sys.exit(f"error: no scan for threat {args.threat!r} in {args.run}; scanned: {sorted(saved.get('strongest', {}))}")
+    cfg = RunFolder.open(args.run).config()
+    model = load_model(cfg.defender.algo, args.run / "defender.zip")
+    br_cfg = best_response_config(cfg, args.threat)
+    # defender_quality.py: member i of the scan trains on seed eval_seed (+50 for switching) + 1000 i
+    seed = saved["eval_seed"] + (0 if args.threat == "beacon" else 50) + 1000 * names.index(member.name)
+    attacker = train_best_response(member_config(br_cfg, member), model_factory(model, "defender"), saved["br_steps"], seed, seed + 1)
+    tau = np.array([br_cfg.scenario.attack.tau[s] for s in game.SENSORS])
+    env = make_eval_env(br_cfg.scenario)
+    print(f"{args.run}: best response {member.name} (seed {seed}, {saved['br_steps']} steps, {args.threat} threat)")
+    print(f"  sensors {', '.join(game.SENSORS)}")
+    for episode in range(args.episodes):
+        trace = TraceObserver()
+        result = run_episode(env, ModelPlayer(model, "defender"), model_factory(attacker, "attacker", member.name),
+                             saved["eval_seed"] + episode, trace)
+        rows = trace.arrays()
+        injected, weights = rows["attack"][1:] / tau, rows["weights"][1:]
+        print(f"  episode {episode}: mean |deviation| {result.mean_abs_deviation:.3f} m; share of steps attacked "
+              f"{_row((np.abs(injected) > 1e-9).mean(axis=0))}; mean injection (tau) {_row(injected.mean(axis=0))}; "
+              f"the defender's mean weights {_row(weights.mean(axis=0))}")
 
 
 def _row(values) -> str:

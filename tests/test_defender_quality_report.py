@@ -86,3 +86,16 @@ def test_candidates_scores_every_saved_validated_defender(tmp_path):
     assert proc.stdout.count("change at") == 2 and "change at 0.5 s" in proc.stdout and "held at its start" in proc.stdout
     proc = subprocess.run([*trace, str(run), "--threat", "switching"], capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "searched: ['beacon']" in proc.stderr
+
+    # --member trains the scan's learned attacker again (the benchmark's seed) and summarises its play
+    saved = {"eval_seed": 2_000_000, "br_steps": 256, "scan": ["recurrent-ppo", "ppo"],
+             "strongest": {"switching": {}}, "search": {"beacon": {"params": square}}}
+    (run / "defender_quality.json").write_text(json.dumps(saved))
+    proc = subprocess.run([*trace, str(run), "--threat", "switching", "--member", "ppo", "--episodes", "1"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "best response ppo (seed 2001050, 256 steps, switching threat)" in proc.stdout  # member 1: + 1000
+    shares = [float(v) for v in proc.stdout.split("share of steps attacked ")[1].split(";")[0].split()]
+    assert len(shares) == 4 and sum(shares) <= 1.0 + 1e-9  # one sensor at a time: the switching threat model
+    proc = subprocess.run([*trace, str(run), "--member", "sac"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "its members: ['recurrent-ppo', 'ppo']" in proc.stderr
