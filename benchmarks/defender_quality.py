@@ -72,6 +72,11 @@ RESULTS = "defender_quality.json"
 CANDIDATE_RESULTS = "defender_quality-candidates.json"
 
 
+def scan_seed(eval_seed: int, threat: str) -> int:
+    """The seed of a threat model's best-response scan: its own per threat, off the held-out episodes'."""
+    return eval_seed + (0 if threat == "beacon" else 50)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (defender.zip, config.yaml)")
@@ -278,7 +283,7 @@ def measure(run: Path, args, model_path: Path | None = None, alternation: bool =
         for threat in scan:
             br_cfg = best_response_config(cfg, threat)
             members = best_response_scan(br_cfg, learned_factory, args.br_steps,
-                                         args.eval_seed + (0 if threat == "beacon" else 50), args.members,
+                                         scan_seed(args.eval_seed, threat), args.members,
                                          args.search_trials, progress=lambda: progress.advance(task))
             adaptive[threat] = [f"{threat} {m.name}" for m in members]
             for m in members:

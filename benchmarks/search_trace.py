@@ -86,7 +86,8 @@ def trace_member(args, saved: dict) -> None:
     from hwattack.evaluation import TraceObserver, make_eval_env, run_episode
     from hwattack.players import ModelPlayer, model_factory
     from hwattack.runs import RunFolder
-    from hwattack.scan import member_config, parse_member
+    from defender_quality import scan_seed
+    from hwattack.scan import member_config, member_seed, parse_member
     from hwattack.training import best_response_config, load_model, train_best_response
 
     names = [parse_member(m).name for m in saved.get("scan") or []]
@@ -98,8 +99,7 @@ def trace_member(args, saved: dict) -> None:
     cfg = RunFolder.open(args.run).config()
     model = load_model(cfg.defender.algo, args.run / "defender.zip")
     br_cfg = best_response_config(cfg, args.threat)
-    # defender_quality.py: member i of the scan trains on seed eval_seed (+50 for switching) + 1000 i
-    seed = saved["eval_seed"] + (0 if args.threat == "beacon" else 50) + 1000 * names.index(member.name)
+    seed = member_seed(scan_seed(saved["eval_seed"], args.threat), names.index(member.name))  # as the benchmark trained it
     attacker = train_best_response(member_config(br_cfg, member), model_factory(model, "defender"), saved["br_steps"], seed, seed + 1)
     tau = np.array([br_cfg.scenario.attack.tau[s] for s in game.SENSORS])
     env = make_eval_env(br_cfg.scenario)

@@ -109,6 +109,11 @@ def member_config(cfg: TrainConfig, member: Member) -> TrainConfig:
         raise ConfigError(f"best-response scan member {member.name}: {format_validation_error(e)}") from None
 
 
+def member_seed(seed: int, index: int) -> int:
+    """The env and model seed of the scan's member ``index`` (its model: this + 1)."""
+    return seed + 1000 * index
+
+
 @dataclass
 class Adaptive:
     """One adaptive attacker the scan produced, to be scored on held-out episodes."""
@@ -128,7 +133,7 @@ def best_response_scan(
     progress: Callable[[], None] = lambda: None,
 ) -> list[Adaptive]:
     """Train every member ``steps`` env steps against the frozen ``defender`` (member i on env and
-    model seed ``seed + 1000 i``) and run the search, all in ``cfg.scenario``'s threat model."""
+    model seed :func:`member_seed`) and run the search, all in ``cfg.scenario``'s threat model."""
     from hwattack.players import model_factory
     from hwattack.search import describe, search_attack
     from hwattack.training import train_best_response
@@ -138,11 +143,11 @@ def best_response_scan(
     out = []
     for i, member in enumerate(members):
         started = time.perf_counter()
-        member_seed = seed + 1000 * i
-        model = train_best_response(member_config(cfg, member), defender, steps, member_seed, member_seed + 1)
-        name = f"best response {member.name} (seed {member_seed})"
+        env_seed = member_seed(seed, i)
+        model = train_best_response(member_config(cfg, member), defender, steps, env_seed, env_seed + 1)
+        name = f"best response {member.name} (seed {env_seed})"
         out.append(Adaptive(name, model_factory(model, "attacker", name),
-                            {"member": member.name, "seed": member_seed, "steps": int(model.num_timesteps),
+                            {"member": member.name, "seed": env_seed, "steps": int(model.num_timesteps),
                              "seconds": round(time.perf_counter() - started, 1)}))
         progress()
     if search_trials:
