@@ -100,7 +100,7 @@ def main() -> None:
                         help="the main cells only, no (d) scan; results go to RUN/defender_quality-no-scan.json")
     parser.add_argument("--candidates", action="store_true",
                         help="score every validated defender in RUN/candidates (train with --set validation.keep_candidates=true) "
-                             "on the main cells and on alternation between every sensor pair, no scan, one row each; results "
+                             "on the main cells and on alternation between every sensor pair (alternate and seesaw), no scan, one row each; results "
                              "go to RUN/defender_quality-candidates.json")
     args = parser.parse_args()
     if args.search_trials < 0:
@@ -194,7 +194,7 @@ def report_candidates(result: dict) -> None:
 
 def measure(run: Path, args, model_path: Path | None = None, alternation: bool = False, baseline_rows: dict | None = None) -> dict:
     """The cells and targets of the defender in ``model_path`` (default RUN/defender.zip); with
-    ``alternation`` also alternate attacks on every sensor pair. ``baseline_rows`` caches the
+    ``alternation`` also alternate and seesaw attacks on every sensor pair. ``baseline_rows`` caches the
     baselines' rows between calls on one run."""
     from rich.progress import Progress
 
@@ -256,9 +256,10 @@ def measure(run: Path, args, model_path: Path | None = None, alternation: bool =
                   (f"camera+radar {sign:+d} tau", bias(sign, "camera", "radar"), sign)]
     table += [("outside: " + ", ".join(f"{s} {f:+g}" for s, f in fractions.items()) + " tau",
                lambda fractions=fractions: FixedBiasAttack(fractions), 1) for fractions in OUTSIDE]
-    if alternation:  # one sensor per step in turn, at full bias: where switching best responses converge
-        pairs = itertools.combinations(cfg.scenario.attack.surface, 2)
-        table += [(f"alternate:{a}+{b} ({sign:+d})", spec(f"alternate:{a}+{b}"), sign) for a, b in pairs for sign in (1, -1)]
+    if alternation:  # one sensor per step in turn, at full bias, of one sign or opposite: where switching best responses converge
+        pairs = list(itertools.combinations(cfg.scenario.attack.surface, 2))
+        table += [(f"{kind}:{a}+{b} ({sign:+d})", spec(f"{kind}:{a}+{b}"), sign)
+                  for kind in ("alternate", "seesaw") for a, b in pairs for sign in (1, -1)]
     scan = {} if args.no_scan else {"beacon": [], "switching": []}
     for threat, sensors in (("beacon", ["beacon"]), ("switching", list(cfg.scenario.attack.surface))):
         if threat not in scan:
@@ -314,7 +315,7 @@ def measure(run: Path, args, model_path: Path | None = None, alternation: bool =
         targets["f"] = max(ratio(n, "oracle") for n in f_cells)
         targets["g"] = max(ratio(n, "oracle") for n, _, _ in table if n.startswith("outside: "))
         if alternation:
-            targets["alternate"] = max(ratio(n, "oracle") for n, _, _ in table if n.startswith("alternate:"))
+            targets["alternate"] = max(ratio(n, "oracle") for n, _, _ in table if n.startswith(("alternate:", "seesaw:")))
         targets["collisions"] = max(c[defender]["collision_rate"] for c in cells.values() if defender in c)
         return targets, strongest
 

@@ -22,12 +22,15 @@ schedule:
   # multiplex switches every step between 2-4 sensors with held biases (how a one-at-a-time attacker
   # reaches several: switching best responses found it); constant is the all-sensor bias, listed
   # twice: listed once, two seeds in four paid 1.13-1.21x camera-only under it; random is white
-  # injection noise. The warm-up plays the same pool. Without multiplex (and the mixed-sign
-  # pieces of PiecewiseAttack.P_COORDINATED), PPO best responses that alternate two sensors every
-  # step cost the defender 0.7-0.9 m; biases held all episode on the beacon (bias:beacon) fix the
-  # tau/10 beacon bias but open it to them again: docs/benchmarks.md, "The training pool".
+  # injection noise; seesaw is two sensors in turn at full bias of opposite signs, which multiplex
+  # plays too rarely: without it, best responses playing it cost two seeds of eleven 0.24-0.58 m
+  # (docs/benchmarks.md, "Opposite signs in turn"). The warm-up plays the same pool. Without
+  # multiplex (and the mixed-sign pieces of PiecewiseAttack.P_COORDINATED), PPO best responses that
+  # alternate two sensors every step cost the defender 0.7-0.9 m; biases held all episode on the
+  # beacon (bias:beacon) fix the tau/10 beacon bias but open it to them again: docs/benchmarks.md,
+  # "The training pool".
   pool_scripted: [piecewise, piecewise, piecewise, piecewise, piecewise, piecewise, hopping, hopping,
-                  random, none, none, multiplex, multiplex, constant, constant]
+                  random, none, none, multiplex, multiplex, constant, constant, seesaw, seesaw]
   # the learning attacker may hit any one sensor at a time: over all four at once it finds the shared
   # bias that no fusion removes (piecewise already plays it), and teaches nothing about which to drop
   attacker_max_attacked: 1
@@ -42,11 +45,14 @@ validation:                # keep the best of the round defenders on held-out ep
   # the worst cell decides (its mean |deviation| over the oracle's or one sensor's, whichever is
   # lower). The mean over a few attacks kept checkpoints that had stopped dropping a beacon biased
   # by one noise std; held biases alone kept one that two sensors on alternate steps cost 3.4x the
-  # oracle (docs/benchmarks.md, "Which checkpoint is kept")
+  # oracle (docs/benchmarks.md, "Which checkpoint is kept"); the seesaw cells score every
+  # checkpoint of a run trained without seesaw in the pool at 5.0-5.8x ("Opposite signs in turn")
   aggregate: worst
   attacks: [none, switching, multiplex, piecewise, constant,
             alternate:camera+radar, alternate:camera+beacon, alternate:camera+roadside,
-            alternate:radar+beacon, alternate:radar+roadside, alternate:beacon+roadside]
+            alternate:radar+beacon, alternate:radar+roadside, alternate:beacon+roadside,
+            seesaw:camera+radar, seesaw:camera+beacon, seesaw:camera+roadside,
+            seesaw:radar+beacon, seesaw:radar+roadside, seesaw:beacon+roadside]
   held_biases: [1.0, 0.5, 0.2, 0.1, 0.05]   # [tau_k] on each sensor, both signs
   candidates: rounds   # the rounds' checkpoints, which have met a learned attacker
   # within 5 % of the lowest score, the later checkpoint is kept: on two episodes per cell the worst

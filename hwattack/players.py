@@ -222,6 +222,22 @@ class AlternatingAttack(Attacker):
         return out
 
 
+class SeesawAttack(AlternatingAttack):
+    """``alternate`` with opposite signs: the targeted sensors in turn, one per step, the first at
+    its full bias in the scenario's attack.sign, the next in the other, and so on round the cycle
+    (``seesaw:camera+beacon``: camera +tau, beacon -tau on alternate steps). Switching best
+    responses found it on two seeds (camera -tau and beacon +tau; radar -tau and beacon +tau),
+    where ``alternate``'s one sign for both sensors costs them far less. Without a target it draws
+    a pair of the surface's sensors at every reset, as ``alternate`` does."""
+
+    def act(self, env):
+        out = np.zeros(N_SENSORS)
+        turn = env.step_count % len(self.cycle)
+        k = int(self.cycle[turn])
+        out[k] = self.full[k] if turn % 2 == 0 else -self.full[k]
+        return out
+
+
 class PiecewiseAttack(Attacker):
     """Constant pieces that span the threat model: each piece attacks a random non-empty subset of the
     targeted sensors (its size uniform in 1..scenario.attack.max_attacked), and holds for a log-uniform
@@ -698,6 +714,7 @@ ATTACKERS: dict[str, type[Attacker]] = {
     "piecewise": PiecewiseAttack,
     "multiplex": MultiplexedAttack,
     "alternate": AlternatingAttack,
+    "seesaw": SeesawAttack,
     "flip": FlipAttack,
 }
 

@@ -258,6 +258,26 @@ def test_alternate_without_a_target_draws_a_pair_of_the_surface_per_episode():
     assert len(pairs) == 6  # every pair of the four sensors comes up
 
 
+def test_seesaw_attacks_its_sensors_in_turn_with_opposite_signs():
+    camera, beacon = SENSORS.index("camera"), SENSORS.index("beacon")
+    for sign in (1, -1):
+        injected = _alternation("seesaw:camera+beacon", 6, sign=sign)
+        assert (np.count_nonzero(injected, axis=1) == 1).all()  # within a one-at-a-time threat model
+        np.testing.assert_allclose(injected[0::2, camera], sign * TAU[camera])
+        np.testing.assert_allclose(injected[1::2, beacon], -sign * TAU[beacon])
+    # round a cycle of three, each sensor keeps its sign: + - + on the first three, then again
+    injected = _alternation("seesaw:camera+radar+beacon", 6)
+    np.testing.assert_allclose(injected.sum(axis=1), np.tile([TAU[0], -TAU[1], TAU[2]], 2))
+    pairs = set()
+    for seed in range(30):  # without a target: a pair of the surface per episode, of opposite signs
+        injected = _alternation("seesaw", 4, seed=seed)
+        hit = [int(np.flatnonzero(row)[0]) for row in injected]
+        assert hit[0] != hit[1] and hit[:2] == hit[2:]
+        assert np.sign(injected[0, hit[0]]) == -np.sign(injected[1, hit[1]])
+        pairs.add(tuple(sorted(hit[:2])))
+    assert len(pairs) == 6
+
+
 def test_multiplex_draws_its_sensor_as_generator_choice_does():
     """Its step draws what Generator.choice(subset, p=shares) would, from the same stream: the
     shortcut changes no seed's episode."""
