@@ -46,13 +46,16 @@ validation:                # keep the best of the round defenders on held-out ep
   # lower). The mean over a few attacks kept checkpoints that had stopped dropping a beacon biased
   # by one noise std; held biases alone kept one that two sensors on alternate steps cost 3.4x the
   # oracle (docs/benchmarks.md, "Which checkpoint is kept"); the seesaw cells score every
-  # checkpoint of a run trained without seesaw in the pool at 5.0-5.8x ("Opposite signs in turn")
+  # checkpoint of a run trained without seesaw in the pool at 5.0-5.8x ("Opposite signs in turn");
+  # without the flip cells two seeds of eighteen kept checkpoints that searched square waves (a
+  # bias flipping its sign) cost 0.22-0.25 m ("A bias that flips its sign in validation")
   aggregate: worst
   attacks: [none, switching, multiplex, piecewise, constant,
             alternate:camera+radar, alternate:camera+beacon, alternate:camera+roadside,
             alternate:radar+beacon, alternate:radar+roadside, alternate:beacon+roadside,
             seesaw:camera+radar, seesaw:camera+beacon, seesaw:camera+roadside,
-            seesaw:radar+beacon, seesaw:radar+roadside, seesaw:beacon+roadside]
+            seesaw:radar+beacon, seesaw:radar+roadside, seesaw:beacon+roadside,
+            flip:camera, flip:radar, flip:beacon, flip:roadside]
   held_biases: [1.0, 0.5, 0.2, 0.1, 0.05]   # [tau_k] on each sensor, both signs
   candidates: rounds   # the rounds' checkpoints, which have met a learned attacker
   # within 5 % of the lowest score, the later checkpoint is kept: on two episodes per cell the worst
