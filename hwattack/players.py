@@ -227,8 +227,8 @@ class SeesawAttack(AlternatingAttack):
     its full bias in the scenario's attack.sign, the next in the other, and so on round the cycle
     (``seesaw:camera+beacon``: camera +tau, beacon -tau on alternate steps). Switching best
     responses found it on two seeds (camera -tau and beacon +tau; radar -tau and beacon +tau),
-    where ``alternate``'s one sign for both sensors costs them far less. Without a target it draws
-    a pair of the surface's sensors at every reset, as ``alternate`` does."""
+    which ``alternate`` (one sign for both) never plays. Without a target it draws a pair of the
+    surface's sensors at every reset, as ``alternate`` does."""
 
     def act(self, env):
         out = np.zeros(N_SENSORS)
