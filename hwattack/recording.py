@@ -13,8 +13,8 @@ Entity layout (``docs/recording.md`` has the full table):
   readings, the injection and the defender's weights);
 * ``events``: text events of every episode (start, collision, end), prefixed with the episode.
 
-Each episode has its own prefix and its own ``step`` / ``sim_time`` clock starting at 0, so the
-time cursor at step k shows every episode at step k and the blueprint has one tab per episode.
+Each episode has its own prefix and its own clock, the ``sim_time`` timeline (seconds since its
+reset), so the time cursor at t shows every episode at t and the blueprint has one tab per episode.
 """
 
 from __future__ import annotations
@@ -65,20 +65,33 @@ ROAD_COLORS = {
     "believed_leader": BELIEVED_COLOR,
 }
 ROAD_LABELS = {"follower": "follower", "leader": "leader", "target": "target", "believed_leader": "believed leader"}
-# [m] across the lane: the ghosts (the target and the believed leader) sit off the cars' line, one
-# each side, so that their boxes and labels never overprint the real cars' when they overlap
-ROAD_OFFSETS = {"follower": 0.0, "leader": 0.0, "target": -2.4, "believed_leader": 2.4}
+# [m] across the lane: the ghosts (the target and the believed leader) ride rows of their own, one
+# each side of the cars' row. The viewer draws a box's label under the box: ROAD_LABEL_HEIGHT holds
+# two lines of it at the road view's default zoom (measured in viewers 1280 and 1600 pixels wide), and
+# rows ROAD_ROW apart leave that much free under every box, so no label lies on another row's box
+# wherever the boxes are along the road.
+ROAD_LABEL_HEIGHT = 4.0
+ROAD_ROW = CAR_WIDTH + ROAD_LABEL_HEIGHT + 0.5
+ROAD_OFFSETS = {"follower": 0.0, "leader": 0.0, "target": -ROAD_ROW, "believed_leader": ROAD_ROW}
 SERIES_STYLES: dict[str, tuple[str, tuple[int, ...]]] = {
     "spacing/actual": ("spacing", LEADER_COLOR),
-    "spacing/optimal": ("optimal spacing", OPTIMAL_COLOR),
-    "spacing/believed": ("believed spacing", BELIEVED_COLOR[:3]),
+    "spacing/optimal": ("optimal", OPTIMAL_COLOR),
+    "spacing/believed": ("believed", BELIEVED_COLOR[:3]),
     "deviation": ("deviation", DEVIATION_COLOR),
     "regret": ("regret", REGRET_COLOR),
     "speed/leader": ("leader", LEADER_COLOR),
     "speed/follower": ("follower", FOLLOWER_COLOR),
-    "speed/estimated": ("estimated leader", ESTIMATE_COLOR),
+    "speed/estimated": ("estimated", ESTIMATE_COLOR),
     **{f"{group}/{s}": (s, SENSOR_COLORS[s]) for group in ("readings", "attack", "weights", "policy_weights") for s in SENSORS},
 }
+#: The one timeline of a recording: seconds since the episode's reset (a duration), k * dt at step k.
+TIMELINE = "sim_time"
+# Plot legends sit in the right top corner, past the end of the data: every plot's time axis runs
+# from 0 to duration / (1 - legend_share(its labels)), and the legend box is narrower than that right
+# share of the plot. The box is about LEGEND_BASE_PX + LEGEND_CHAR_PX per character of the longest
+# label wide (the viewer's default font, measured on its screenshots); a plot is at least
+# PLOT_WIDTH_PX wide in a viewer 1600 pixels wide (two plots side by side in three fifths of it).
+LEGEND_BASE_PX, LEGEND_CHAR_PX, PLOT_WIDTH_PX = 36.0, 6.5, 440.0
 NAMESPACE = uuid.UUID("6f1d2b8e-3c4a-5e6f-8a9b-0c1d2e3f4a5b")  # recording ids are uuid5 in it
 
 
@@ -268,6 +281,8 @@ class _EpisodeRecorder:
         self.collision_step: int | None = None
         self.believed = 0.0
         self.names: dict[str, str] = {"defender": defender}
+        # the defender's own weights are a series of their own only where they can differ from the fused
+        self.groups = ("readings", "attack", "weights") + (("policy_weights",) if spacing_feedback_on(env.params) else ())
 
     # --------------------------------------------------------------- hooks
 
@@ -329,8 +344,7 @@ class _EpisodeRecorder:
         return f" [{self.round_label}]" if self.round_label else ""
 
     def _set_time(self, k: int) -> None:
-        self.stream.set_time("step", sequence=k)
-        self.stream.set_time("sim_time", duration=k * self.dt)
+        self.stream.set_time(TIMELINE, duration=k * self.dt)
 
     def _log_static(self) -> None:
         """Series styling and the parts of the road view that never change, once per episode."""
@@ -338,6 +352,8 @@ class _EpisodeRecorder:
 
         log = self.stream.log
         for entity, (name, color) in SERIES_STYLES.items():
+            if entity.split("/")[0] == "policy_weights" and "policy_weights" not in self.groups:
+                continue
             log(f"{self.prefix}/plots/{entity}", rr.SeriesLines(colors=[color], names=[name], widths=[1.5]), static=True)
         r = f"{self.prefix}/road"
         for entity, label in ROAD_LABELS.items():
@@ -383,8 +399,7 @@ class _EpisodeRecorder:
         send = self.stream.send_columns
 
         def times(mask):
-            steps = tr.step[mask]
-            return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=steps * self.dt)]
+            return [rr.TimeColumn(TIMELINE, duration=tr.step[mask] * self.dt)]
 
         every = np.ones(len(tr.step), dtype=bool)
         moves = tr.step > 0
@@ -400,8 +415,8 @@ class _EpisodeRecorder:
         for entity, values in state.items():
             send(f"{p}/{entity}", indexes=times(every), columns=rr.Scalars.columns(scalars=values))
         send(f"{p}/speed/estimated", indexes=times(moves), columns=rr.Scalars.columns(scalars=tr.estimated_speed[moves]))
-        for group, data in (("readings", tr.readings), ("attack", tr.attack), ("weights", tr.weights),
-                            ("policy_weights", tr.policy_weights)):
+        for group in self.groups:
+            data = getattr(tr, group)
             for j, s in enumerate(SENSORS):
                 send(f"{p}/{group}/{s}", indexes=times(moves), columns=rr.Scalars.columns(scalars=data[moves, j]))
 
@@ -465,11 +480,18 @@ class _EpisodeRecorder:
         )
 
 
+def spacing_feedback_on(scenario: ScenarioConfig) -> bool:
+    """Whether the spacing feedback (``scenario.spacing_feedback``) can move a weight: a positive gain."""
+    return scenario.spacing_feedback.gain > 0
+
+
 def _about_text(scenario: ScenarioConfig, frame_every: int) -> str:
     frames = f"every {frame_every} steps and at the last step" if frame_every else "not recorded"
+    own = " (fused, and its own before the spacing feedback)" if spacing_feedback_on(scenario) else ""
     return f"""# hwattack recording
 
-One tab per episode; each episode has its own `step` and `sim_time` clock starting at 0.
+One tab per episode; each episode has its own clock, `sim_time` in seconds, starting at 0 at its
+reset (step k is at k * {scenario.dt:g} s). The plots' legends sit past the end of the data.
 
 * `episode_i/frame`: the highway-env picture ({frames}).
 * `episode_i/road`: the road in metres in the follower's frame: its front bumper at x = 0.
@@ -481,27 +503,76 @@ One tab per episode; each episode has its own `step` and `sim_time` clock starti
   put while the real one closes in.
 * `episode_i/plots`: spacing (actual, optimal, believed) [m], deviation = spacing - o [m], regret =
   deviation^2 [m^2], speeds [m/s], and per sensor the readings the defender saw [m/s], the attacker's
-  injection [m/s] and the defender's weights. A step's moves (readings, attack, weights, estimated
-  speed) start at step 1; the state starts at the reset (step 0).
+  injection [m/s] and the defender's weights{own}. A step's moves (readings, attack, weights,
+  estimated speed) start at step 1; the state starts at the reset (step 0).
 * `events`: episode start, collision and end, with the defender, the attacker and the metrics.
 """
 
 
+def legend_share(labels: list[str]) -> float:
+    """The right share of a plot's width that a legend of ``labels`` takes (LEGEND_BASE_PX, above)."""
+    return (LEGEND_BASE_PX + LEGEND_CHAR_PX * max(len(label) for label in labels)) / PLOT_WIDTH_PX
+
+
+def time_axis_end(duration: float, labels: list[str]) -> float:
+    """[s] where the plots' time axis ends: the data fill 0..``duration``, the legend of ``labels``
+    the rest."""
+    return duration / (1.0 - legend_share(labels))
+
+
+def _time_series_view(origin: str, name: str, labels: list[str], end: float, **kwargs):
+    """A plot of the series named ``labels`` on a time axis from 0 to ``end`` seconds: a legend in the
+    right top corner, past the data, when there are several; none for one (the title names it)."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=len(labels) > 1)
+    axis = rrb.TimeAxis(view_range=rr.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+                                                end=rrb.TimeRangeBoundary.absolute(seconds=end)))
+    return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=legend, axis_x=axis, **kwargs)
+
+
+def follow_plots(scenario: ScenarioConfig) -> list[tuple[str, str, list[str]]]:
+    """The plots of a pair's tab, in grid order: (entity under ``episode_i/plots``, title, the names
+    of its series). The defender's own weights get a plot only with the spacing feedback on."""
+    def names(group):
+        return [name for entity, (name, _) in SERIES_STYLES.items() if entity == group or entity.startswith(group + "/")]
+
+    feedback = spacing_feedback_on(scenario)
+    plots = [
+        ("spacing", "spacing [m]", names("spacing")),
+        ("speed", "speeds [m/s]", names("speed")),
+        ("deviation", "deviation [m]", names("deviation")),
+        ("regret", "regret [m^2]", names("regret")),
+        ("readings", "readings [m/s] (and the true leader speed)", names("readings") + [SERIES_STYLES["speed/leader"][0]]),
+        ("attack", "injection [m/s]", names("attack")),
+        ("weights", "weights (fused)" if feedback else "weights", names("weights")),
+    ]
+    if feedback:
+        plots.append(("policy_weights", "the defender's own weights (before the spacing feedback)", names("policy_weights")))
+    return plots
+
+
 def default_blueprint(episodes: int, scenario: ScenarioConfig):
-    """One tab per episode: the picture, the road view and the events on the left, the plots on the right."""
+    """One tab per episode: the picture, the road view and the events on the left, the plots on the
+    right, all on one time axis in seconds with the legends past the data."""
     import rerun.blueprint as rrb
 
     optimal = scenario.spacing.standstill + scenario.spacing.headway * scenario.leader.mean_speed
-    bounds = rrb.VisualBounds2D(x_range=(-CAR_LENGTH - 8.0, 1.6 * optimal + 12.0), y_range=(-10.0, 10.0))
-
-    def plot(origin: str, name: str, legend: bool = True, **kwargs):
-        # a title that names the one series needs no legend; the others keep theirs in a corner
-        shown = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=legend)
-        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=shown, **kwargs)
+    # the rows: the target's, the cars' and the believed leader's, with the labels under each box
+    bounds = rrb.VisualBounds2D(x_range=(-CAR_LENGTH - 8.0, 1.6 * optimal + 12.0),
+                                y_range=(-ROAD_ROW - CAR_WIDTH, ROAD_ROW + CAR_WIDTH + 3.0))
+    plots = follow_plots(scenario)
+    end = time_axis_end(scenario.duration, [label for _, _, labels in plots if len(labels) > 1 for label in labels])
 
     def tab(i: int):
         p = f"episode_{i}"
-        unit = rrb.ScalarAxis(range=(0.0, 1.0))
+        views = []
+        for group, title, labels in plots:
+            extra = {"axis_y": rrb.ScalarAxis(range=(0.0, 1.0))} if group.endswith("weights") else {}
+            if group == "readings":
+                extra["contents"] = ["$origin/**", f"{p}/plots/speed/leader"]
+            views.append(_time_series_view(f"{p}/plots/{group}", title, labels, end, **extra))
         return rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin=f"{p}/frame", name="highway-env"),
@@ -509,25 +580,14 @@ def default_blueprint(episodes: int, scenario: ScenarioConfig):
                 rrb.Tabs(rrb.TextLogView(origin="events", name="events"), rrb.TextDocumentView(origin="about", name="about")),
                 row_shares=[2, 2, 1],
             ),
-            rrb.Grid(  # eight plots in 2 x 4 (the about note moved to the events' tabs to make room)
-                plot(f"{p}/plots/spacing", "spacing [m]"),
-                plot(f"{p}/plots/speed", "speeds [m/s]"),
-                plot(f"{p}/plots/deviation", "deviation [m]", legend=False),
-                plot(f"{p}/plots/regret", "regret [m^2]", legend=False),
-                plot(f"{p}/plots/readings", "readings [m/s] (and the true leader speed)",
-                     contents=["$origin/**", f"{p}/plots/speed/leader"]),
-                plot(f"{p}/plots/attack", "injection [m/s]"),
-                plot(f"{p}/plots/weights", "weights (fused)", axis_y=unit),
-                plot(f"{p}/plots/policy_weights", "the defender's own weights (before the spacing feedback)", axis_y=unit),
-                grid_columns=2,
-            ),
+            rrb.Grid(*views, grid_columns=2),
             column_shares=[2, 3],
             name=f"episode {i}",
         )
 
     return rrb.Blueprint(
         rrb.Tabs(*[tab(i) for i in range(episodes)], active_tab=0),
-        rrb.TimePanel(timeline="step", state="expanded"),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
@@ -692,10 +752,32 @@ def view(target: str | Path, web: bool = False, port: int = 9090, grpc_port: int
 # ---------------------------------------------------------------------------------------------
 # Platoon recordings
 
-#: One colour per follower position down the string (matplotlib's tab10 without the leader's orange).
-FOLLOWER_SERIES_COLORS = [(31, 119, 180), (44, 160, 44), (148, 103, 189), (140, 86, 75), (227, 119, 194),
-                          (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+#: The colours of the followers the attacker does not reach, in their order down the string, the
+#: same in the plots, the road view and the highway-env picture: apart from one another, from the
+#: leader's orange, the attacked followers' magenta and a collision's red, and from the road's grey.
+#: A string with more such followers than colours starts the list again.
+FOLLOWER_SERIES_COLORS = [(31, 119, 180), (44, 160, 44), (30, 30, 30), (23, 190, 207), (128, 128, 0),
+                          (40, 40, 140), (150, 230, 60), (170, 170, 170), (240, 210, 0), (150, 190, 255)]
 ATTACKED_MARK = (200, 40, 200)  # magenta, as in the highway-env picture
+PLATOON_LINE_WIDTH = 2.0  # [px] the series per follower
+
+
+def platoon_colors(followers: int, attacked) -> list[tuple[int, int, int]]:
+    """Follower k + 1's colour at index k: magenta when ``attacked`` (pair indices 0 .. followers-1)
+    holds k, else the next of FOLLOWER_SERIES_COLORS."""
+    colors, free = [], 0
+    for k in range(followers):
+        if k in attacked:
+            colors.append(ATTACKED_MARK)
+        else:
+            colors.append(FOLLOWER_SERIES_COLORS[free % len(FOLLOWER_SERIES_COLORS)])
+            free += 1
+    return colors
+
+
+def platoon_name(k: int, attacked) -> str:
+    """Follower k + 1's name in the legends: its number, as on its box in the road view."""
+    return f"{k + 1} (attacked)" if k in attacked else str(k + 1)
 
 
 def _play_platoon_episodes(stream, scenario, defender, attacker, episodes, seed, frame_every, round_label):
@@ -731,21 +813,23 @@ class _PlatoonRecorder:
         self.prefix = f"episode_{index}"
         self.dt = float(env.params.dt)
         self.attacked = set(env.platoon.attacked)
+        self.colors = platoon_colors(env.followers, self.attacked)
         self.rows: list[list[dict]] = []
         self.frames = 0
 
     def name(self, k: int) -> str:
-        return f"follower {k + 1}" + (" (attacked)" if k in self.attacked else "")
+        return platoon_name(k, self.attacked)
 
     def on_reset(self, infos: list[dict]) -> None:
         import rerun as rr
 
         log = self.stream.log
+        width = [PLATOON_LINE_WIDTH]
         for k in range(len(infos)):
-            color = ATTACKED_MARK if k in self.attacked else FOLLOWER_SERIES_COLORS[k % len(FOLLOWER_SERIES_COLORS)]
             for group in ("deviation", "regret", "speed", "estimation_error"):
-                log(f"{self.prefix}/plots/{group}/follower_{k + 1}", rr.SeriesLines(colors=[color], names=[self.name(k)], widths=[1.5]), static=True)
-        log(f"{self.prefix}/plots/speed/leader", rr.SeriesLines(colors=[LEADER_COLOR], names=["leader"], widths=[1.5]), static=True)
+                log(f"{self.prefix}/plots/{group}/follower_{k + 1}",
+                    rr.SeriesLines(colors=[self.colors[k]], names=[self.name(k)], widths=width), static=True)
+        log(f"{self.prefix}/plots/speed/leader", rr.SeriesLines(colors=[LEADER_COLOR], names=["leader"], widths=width), static=True)
         for group in ("attack", "weights"):
             for s in SENSORS:
                 log(f"{self.prefix}/plots/{group}/{s}", rr.SeriesLines(colors=[SENSOR_COLORS[s]], names=[s], widths=[1.5]), static=True)
@@ -778,14 +862,16 @@ class _PlatoonRecorder:
             level="WARN" if result.collided else "INFO"))
 
     def _set_time(self, k: int) -> None:
-        self.stream.set_time("step", sequence=k)
-        self.stream.set_time("sim_time", duration=k * self.dt)
+        self.stream.set_time(TIMELINE, duration=k * self.dt)
 
     def _frame(self, k: int, last: bool) -> None:
         import rerun as rr
 
         if self.frame_every and (k % self.frame_every == 0 or last):
             self.env.place_vehicles()
+            for vehicle, color in zip(self.env.vehicles[1:], self.colors):
+                if not vehicle.crashed:  # a collision's red stays
+                    vehicle.color = color
             self.stream.log(f"{self.prefix}/frame", rr.Image(self.env.render()))
             self.frames += 1
 
@@ -796,7 +882,7 @@ class _PlatoonRecorder:
         send = self.stream.send_columns
 
         def times(mask):
-            return [rr.TimeColumn("step", sequence=steps[mask]), rr.TimeColumn("sim_time", duration=steps[mask] * self.dt)]
+            return [rr.TimeColumn(TIMELINE, duration=steps[mask] * self.dt)]
 
         every, moves = np.ones(len(steps), dtype=bool), steps > 0
         p = f"{self.prefix}/plots"
@@ -820,7 +906,7 @@ class _PlatoonRecorder:
         crashed = np.stack([column("crashed", k) for k in range(n)], axis=1) > 0
         for v in range(n + 1):
             name = "leader" if v == 0 else f"follower_{v}"
-            color = LEADER_COLOR if v == 0 else (ATTACKED_MARK if v - 1 in self.attacked else FOLLOWER_COLOR)
+            color = LEADER_COLOR if v == 0 else self.colors[v - 1]
             colors = np.tile(np.array(color + (255,), dtype=np.uint8), (len(steps), 1))
             hit = crashed[:, v - 1] if v > 0 else crashed[:, 0]
             colors[hit] = CRASH_COLOR
@@ -830,41 +916,55 @@ class _PlatoonRecorder:
             send(f"{self.prefix}/road/{name}", indexes=times(every), columns=rr.Boxes2D.columns(centers=centers, colors=colors))
 
 
+def platoon_plots(scenario: ScenarioConfig) -> list[tuple[str, str, list[str]]]:
+    """The plots of a platoon's tab: (entity under ``episode_i/plots``, title, the names of its
+    series); the first four are the grid on the right, in its order, the last two sit on the left."""
+    attacked = {k - 1 for k in scenario.platoon.attacked}
+    followers = [platoon_name(k, attacked) for k in range(scenario.platoon.followers)]
+    return [
+        ("deviation", "deviation per follower [m]", followers),
+        ("speed", "speeds [m/s]", ["leader"] + followers),
+        ("regret", "regret per follower [m^2]", followers),
+        ("estimation_error", "estimate - predecessor speed [m/s]", followers),
+        ("attack", "injection on the first attacked follower [m/s]", list(SENSORS)),
+        ("weights", "its weights", list(SENSORS)),
+    ]
+
+
 def platoon_blueprint(episodes: int, scenario: ScenarioConfig):
-    """One tab per episode: the picture and the road view of the whole string, then one plot per
-    quantity with a series per follower (readable for 8 followers: a legend, colours per position,
-    the attacked followers in magenta) and the first attacked follower's injection and weights."""
+    """One tab per episode: on the left the picture and the road view of the whole string, the first
+    attacked follower's injection and weights, and the events; on the right the four plots with a
+    series per follower (a colour each, the attacked followers in magenta), two by two, tall enough
+    for the legend of the leader and 8 followers in a viewer 900 pixels high (the viewer cuts a
+    legend taller than about three quarters of its plot). All on one time axis in seconds, the
+    legends past the data."""
     import rerun.blueprint as rrb
 
     n = scenario.platoon.followers
     length = (n + 1) * (scenario.spacing.standstill + scenario.spacing.headway * scenario.leader.mean_speed + CAR_LENGTH)
     bounds = rrb.VisualBounds2D(x_range=(-length - 5.0, CAR_LENGTH + 5.0), y_range=(-length / 8, length / 8))
-
-    def plot(origin, name, **kwargs):
-        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop), **kwargs)
+    plots = platoon_plots(scenario)
+    end = time_axis_end(scenario.duration, [label for _, _, labels in plots for label in labels])
 
     def tab(i: int):
         p = f"episode_{i}"
+        views = {group: _time_series_view(f"{p}/plots/{group}", title, labels, end,
+                                          **({"axis_y": rrb.ScalarAxis(range=(0.0, 1.0))} if group == "weights" else {}))
+                 for group, title, labels in plots}
         return rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin=f"{p}/frame", name="highway-env"),
                 rrb.Spatial2DView(origin=f"{p}/road", name="road [m], leader frame", visual_bounds=bounds),
+                views.pop("attack"),
+                views.pop("weights"),
                 rrb.TextLogView(origin="events", name="events"),
-                row_shares=[1, 2, 1],
+                row_shares=[1, 1, 1.5, 1.5, 1],
             ),
-            rrb.Grid(
-                plot(f"{p}/plots/deviation", "deviation per follower [m]"),
-                plot(f"{p}/plots/speed", "speeds [m/s]"),
-                plot(f"{p}/plots/regret", "regret per follower [m^2]"),
-                plot(f"{p}/plots/estimation_error", "estimate - predecessor speed [m/s]"),
-                plot(f"{p}/plots/attack", "injection on the first attacked follower [m/s]"),
-                plot(f"{p}/plots/weights", "its weights", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
-                grid_columns=2,
-            ),
+            rrb.Grid(*views.values(), grid_columns=2),
             column_shares=[2, 3],
             name=f"episode {i}",
         )
 
     return rrb.Blueprint(rrb.Tabs(*[tab(i) for i in range(episodes)], active_tab=0),
-                         rrb.TimePanel(timeline="step", state="expanded"),
+                         rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))

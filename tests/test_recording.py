@@ -24,7 +24,7 @@ rr = pytest.importorskip("rerun")
 SCENARIO = ScenarioConfig(duration=3.0)  # 30 steps
 DEFENDER, ATTACKER, SEED, FRAME_EVERY = "kalman", "switching", 4321, 5
 STATE = ["spacing/actual", "spacing/optimal", "spacing/believed", "deviation", "regret", "speed/leader", "speed/follower"]
-MOVES = ["speed/estimated"] + [f"{g}/{s}" for g in ("readings", "attack", "weights", "policy_weights") for s in SENSORS]
+MOVES = ["speed/estimated"] + [f"{g}/{s}" for g in ("readings", "attack", "weights") for s in SENSORS]
 ROAD = ["road/leader", "road/follower", "road/target", "road/believed_leader"]
 
 
@@ -48,19 +48,22 @@ def env_trajectory(scenario, defender, attacker, seed):
     return infos
 
 
-def read_rrd(path):
-    """entity -> {"static": {component: value}, "rows": {step: [row, ...]}, "frames": {step: ndarray}}."""
+def read_rrd(path, dt=0.1):
+    """entity -> {"static": {component: value}, "rows": {step: [row, ...]}, "frames": {step: ndarray}};
+    the step of a row is its sim_time / ``dt`` (the scenario's step)."""
+    import pyarrow as pa
+
     reader = rr.chunk.RrdReader(path)
     out = defaultdict(lambda: {"static": {}, "rows": defaultdict(list), "frames": {}})
     for chunk in reader.stream().to_chunks():
         entity = chunk.entity_path.lstrip("/")
         rb = chunk.to_record_batch()
-        names = [n for n in rb.schema.names if n not in ("rerun.controls.RowId", "step", "sim_time")]
+        names = [n for n in rb.schema.names if n not in ("rerun.controls.RowId", recording.TIMELINE)]
         if chunk.is_static:
             for n in names:
                 out[entity]["static"][n] = rb.column(n).to_pylist()[-1]
             continue
-        steps = rb.column("step").to_pylist()
+        steps = [round(ns * 1e-9 / dt) for ns in rb.column(recording.TIMELINE).cast(pa.int64()).to_pylist()]
         if "Image:buffer" in names:
             formats = rb.column("Image:format").to_pylist()
             buffers = rb.column("Image:buffer")
@@ -116,10 +119,13 @@ def test_entities_and_row_counts(recorded):
     for g in ("attack", "weights"):
         for s in SENSORS:
             assert data[f"{p}/plots/{g}/{s}"]["static"]["SeriesLines:colors"] == colours[s]
-    # No wall-clock timeline.
+    # One timeline, in seconds since the reset; no wall clock, no step numbers.
     reader = rr.chunk.RrdReader(summary.path)
-    timelines = {t for c in reader.stream().to_chunks() for t in c.timeline_names}
-    assert timelines == {"step", "sim_time"}
+    chunks = [c for c in reader.stream().to_chunks() if not c.is_static]
+    assert {t for c in chunks for t in c.timeline_names} == {"sim_time"}
+    assert {str(c.to_record_batch().schema.field("sim_time").type) for c in chunks} == {"duration[ns]"}
+    # Without the spacing feedback the defender's own weights are the fused ones: no series of their own.
+    assert not any(e.startswith(f"{p}/plots/policy_weights") for e in data)
 
 
 def test_logged_values_equal_the_env_trajectory(recorded):
@@ -137,7 +143,6 @@ def test_logged_values_equal_the_env_trajectory(recorded):
             assert scalar(data, f"{p}/readings/{s}", k) == pytest.approx(info["readings"][j], abs=1e-12)
             assert scalar(data, f"{p}/attack/{s}", k) == pytest.approx(info["attack"][j], abs=1e-12)
             assert scalar(data, f"{p}/weights/{s}", k) == pytest.approx(info["weights"][j], abs=1e-12)
-            assert scalar(data, f"{p}/policy_weights/{s}", k) == pytest.approx(info["weights"][j], abs=1e-12)  # no feedback
     # The switching attacker really attacks something, so the comparison above is not all zeros.
     assert any(abs(v) > 0 for s in SENSORS for v in series(data, f"{p}/attack/{s}").values())
     # Road view: leader rear at the spacing, target (ghost follower) front at the deviation.
@@ -183,6 +188,138 @@ def test_blueprint_and_events(recorded):
     texts = [r["TextLog:text"][0] for rows in data["events"]["rows"].values() for r in rows]
     assert any("start [round 1]" in t and f"defender {DEFENDER} vs attacker {ATTACKER}" in t for t in texts), texts
     assert any(" end [round 1]" in t and "no collision" in t for t in texts), texts
+
+
+def read_blueprint(path):
+    """The saved default blueprint: {"views": {view id: {"class", "name", "origin", "legend_corner",
+    "legend_visible", "time_range": (start, end) [ns], "y_range"}}, "time_panel": {"timeline", "state"}}."""
+    reader = rr.chunk.RrdReader(path)
+    [store] = reader.blueprints()
+    views, panel = defaultdict(dict), {}
+
+    def one(rb, column):
+        return rb.column(column).to_pylist()[-1][0] if column in rb.schema.names else None
+
+    for chunk in reader.stream(store=store).to_chunks():
+        rb, parts = chunk.to_record_batch(), chunk.entity_path.strip("/").split("/")
+        if parts[0] == "time_panel":
+            panel = {"timeline": one(rb, "TimePanelBlueprint:timeline"), "state": one(rb, "TimePanelBlueprint:state")}
+        if parts[0] != "view":
+            continue
+        view = views[parts[1]]
+        if len(parts) == 2:
+            view.update({"class": one(rb, "ViewBlueprint:class_identifier"), "name": one(rb, "ViewBlueprint:display_name"),
+                         "origin": one(rb, "ViewBlueprint:space_origin")})
+        elif parts[2] == "PlotLegend":
+            view.update({"legend_corner": one(rb, "PlotLegend:corner"), "legend_visible": one(rb, "PlotLegend:visible")})
+        elif parts[2] == "TimeAxis":
+            r = one(rb, "TimeAxis:view_range")
+            view["time_range"] = (r["start"], r["end"])
+        elif parts[2] == "ScalarAxis":
+            view["y_range"] = tuple(one(rb, "ScalarAxis:range"))
+    return {"views": dict(views), "time_panel": panel}
+
+
+def rgb(packed):
+    """A colour as logged (0xRRGGBBAA) -> (r, g, b)."""
+    return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
+
+
+RIGHT_TOP = rr.blueprint.Corner2D.RightTop.value
+
+
+def check_plots(path, data, plots, prefix="episode_0"):
+    """Every plot of ``plots`` (recording.follow_plots / platoon_plots) is in the blueprint; its
+    legend lists the series' logged names: none for one series (the title names it), else in the
+    right top corner, past the data, in the share of the plot a box of its longest name takes."""
+    bp = read_blueprint(path)
+    assert bp["time_panel"]["timeline"] == recording.TIMELINE == "sim_time"  # the axes count seconds
+    series = {v["origin"]: v for v in bp["views"].values() if v["class"] == "TimeSeries"}
+    assert sorted(series) == sorted(f"{prefix}/plots/{group}" for group, _, _ in plots)
+    last = max(max(d["rows"]) for e, d in data.items() if e.startswith(f"{prefix}/plots/") and d["rows"]) * SCENARIO.dt
+    ends = set()
+    for group, title, labels in plots:
+        view = series[f"{prefix}/plots/{group}"]
+        assert view["name"] == title
+        origin = view["origin"]
+        logged = [d["static"]["SeriesLines:names"][0] for e, d in data.items()
+                  if (e == origin or e.startswith(origin + "/")) and "SeriesLines:names" in d["static"]]
+        if group == "readings":
+            logged.append(data[f"{prefix}/plots/speed/leader"]["static"]["SeriesLines:names"][0])
+        assert sorted(logged) == sorted(labels), group
+        start, end = view["time_range"]
+        assert start == 0
+        ends.add(end)
+        if len(labels) == 1:
+            assert view["legend_visible"] is False, group
+            continue
+        assert view["legend_visible"] in (None, True) and view["legend_corner"] == RIGHT_TOP, group
+        box = recording.LEGEND_BASE_PX + recording.LEGEND_CHAR_PX * max(len(label) for label in labels)
+        free = (end * 1e-9 - last) / (end * 1e-9) * recording.PLOT_WIDTH_PX  # [px] right of the last sample
+        assert free >= box, (group, free, box)
+    assert len(ends) == 1  # one time axis: the cursor is at the same place in every plot
+
+
+def test_blueprint_legends_past_the_data_and_seconds_on_the_time_axis(recorded):
+    summary, data, _ = recorded
+    check_plots(summary.path, data, recording.follow_plots(SCENARIO))
+    plots = {g: labels for g, _, labels in recording.follow_plots(SCENARIO)}
+    assert len(plots["deviation"]) == len(plots["regret"]) == 1 and len(plots["readings"]) == 5
+    names = [v["name"] for v in read_blueprint(summary.path)["views"].values()]
+    # the spacing feedback is off: no panel for the defender's own weights
+    assert "policy_weights" not in plots and not any("own weights" in n for n in names if n)
+    assert "weights" in names
+
+
+def test_road_labels_never_lie_on_a_box(recorded):
+    """The viewer writes a box's label under it (+y), up to ROAD_LABEL_HEIGHT tall and a little wider
+    than the box: at no step does that strip meet another box."""
+    _, data, _ = recorded
+    half_l, half_w = recording.CAR_LENGTH / 2, recording.CAR_WIDTH / 2
+    boxes = {e: {k: rows[0]["Boxes2D:centers"][0] for k, rows in data[f"episode_0/{e}"]["rows"].items()} for e in ROAD}
+    steps = sorted(boxes["road/follower"])
+    assert steps == list(range(SCENARIO.steps + 1))
+    for k in steps:
+        for a in ROAD:
+            (ax, ay) = boxes[a][k]
+            label = (ax - half_l - 1.0, ax + half_l + 1.0, ay + half_w, ay + half_w + recording.ROAD_LABEL_HEIGHT)
+            for b in ROAD:
+                if b == a:
+                    continue
+                (bx, by) = boxes[b][k]
+                overlap_x = min(label[1], bx + half_l) - max(label[0], bx - half_l)
+                overlap_y = min(label[3], by + half_w) - max(label[2], by - half_w)
+                assert overlap_x <= 0 or overlap_y <= 0, (k, a, b)
+    # and the ghosts do ride their own rows (a label strip under a car would meet them otherwise)
+    assert {round(c[1], 6) for e in ROAD for c in boxes[e].values()} == {-recording.ROAD_ROW, 0.0, recording.ROAD_ROW}
+
+
+def test_platoon_followers_have_a_colour_each_in_plots_road_and_picture(tmp_path):
+    from hwattack.envs.follow import FOLLOWER_COLOR, LEADER_COLOR
+    from hwattack.players import spec_factory
+
+    scenario = ScenarioConfig(duration=1.0, platoon={"followers": 4, "attacked": [2]})
+    summary = recording.record_episodes(tmp_path / "p.rrd", scenario, spec_factory("median", "defender"),
+                                        spec_factory("constant:beacon", "attacker"), 1, 3, frame_every=5)
+    data = read_rrd(summary.path)
+    colors = [rgb(data[f"episode_0/plots/deviation/follower_{k}"]["static"]["SeriesLines:colors"][0]) for k in range(1, 5)]
+    assert colors[1] == recording.ATTACKED_MARK and len(set(colors)) == 4
+    marks = [LEADER_COLOR, recording.ATTACKED_MARK, recording.CRASH_COLOR[:3]]
+    for i, c in enumerate(colors):
+        if i != 1:  # apart from the leader's, the attacked and the crash colours, and from one another
+            assert min(np.linalg.norm(np.subtract(c, m)) for m in marks) >= 90, c
+            assert min(np.linalg.norm(np.subtract(c, o)) for o in colors[:i] + colors[i + 1:]) >= 70, c
+        for group in ("speed", "regret", "estimation_error"):
+            assert rgb(data[f"episode_0/plots/{group}/follower_{i + 1}"]["static"]["SeriesLines:colors"][0]) == c
+        assert rgb(data[f"episode_0/road/follower_{i + 1}"]["rows"][0][0]["Boxes2D:colors"][0]) == c
+    # the highway-env picture: each follower in its own colour, none in the pair's follower green
+    picture = data["episode_0/frame"]["frames"][0]
+    for c in colors:
+        assert np.all(picture == c, axis=-1).sum() > 50, c
+    assert not np.all(picture == FOLLOWER_COLOR, axis=-1).any()
+    check_plots(summary.path, data, recording.platoon_plots(scenario))
+    # eight followers, one attacked: eight colours, seven of the palette
+    assert len(set(recording.platoon_colors(8, {0}))) == 8 and recording.platoon_colors(8, {0})[0] == recording.ATTACKED_MARK
 
 
 def test_rrd_verify_and_atomic_write(recorded):
@@ -263,6 +400,10 @@ def test_with_the_spacing_feedback_the_own_weights_are_a_series_and_a_png_panel(
         np.testing.assert_allclose(fused, info["weights"], atol=1e-12)
         differ += not np.allclose(own, fused)
     assert differ > 10
+    # the feedback is on: its own weights have a panel beside the fused ones
+    plots = [g for g, _, _ in recording.follow_plots(scenario)]
+    assert plots[-2:] == ["weights", "policy_weights"]
+    check_plots(path, data, recording.follow_plots(scenario))
     small = imread(recording.write_png_summary(tmp_path / "plain.png", recorded_trace_without_feedback(tmp_path)))
     big = imread(recording.write_png_summary(tmp_path / "fb.png", summary.traces[0]))
     assert big.shape[0] > small.shape[0]  # the extra panel
@@ -294,6 +435,19 @@ def test_cli_record_baselines_with_png(tmp_path):
     assert sorted(data["episode_0/frame"]["frames"]) == [0, 7, 14, 20]  # every 7 steps and the last one
     infos = env_trajectory(ScenarioConfig(duration=2.0), "median", "constant:beacon", 5)
     assert series(data, "episode_0/plots/deviation")[20] == pytest.approx(infos[20]["deviation"], abs=1e-12)
+
+
+def test_cli_png_of_a_platoon_is_refused_before_recording(tmp_path, monkeypatch):
+    def no_recording(*args, **kwargs):
+        raise AssertionError("recorded before refusing --png")
+
+    monkeypatch.setattr(recording, "record_episodes", no_recording)
+    out = tmp_path / "p.rrd"
+    res = CliRunner().invoke(app(), ["record", "--scenario", "platoon", "--defender", "median", "--attacker", "none",
+                                     "--png", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "--png draws one pair's episode" in res.output and res.output.strip().count("\n") == 0, res.output
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize(

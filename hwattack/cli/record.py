@@ -56,6 +56,8 @@ def record(
             cfg = resolve_train_config(scenario or "follow", None, set_)
         except ConfigError as e:
             cli.fail(str(e))
+    if png and cfg.scenario.platoon.followers > 1:  # refused before anything is loaded or played
+        cli.fail("--png draws one pair's episode; a platoon's recording has no such summary (open the .rrd)")
     defender = defender or LEARNED
     attacker = attacker or LEARNED
 
@@ -113,8 +115,6 @@ def record(
         highlight=False,
         soft_wrap=True,
     )
-    if png and not summary.traces:
-        cli.fail("--png draws one pair's episode; a platoon's recording has no such summary (open the .rrd)")
     if png:
         png_path = recording.write_png_summary(summary.path.with_suffix(".png"), summary.traces[0])
         cli.console.print(f"wrote {png_path}", highlight=False, soft_wrap=True)
