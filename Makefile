@@ -22,8 +22,11 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 install: $(STAMP)
 
+# SEED=N trains with that seed (the README's key table names the seed it came from)
+SEED ?=
+
 train: $(STAMP)
-	$(BIN)/hwattack train --scenario follow
+	$(BIN)/hwattack train --scenario follow $(if $(SEED),--seed $(SEED))
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" -q

@@ -79,7 +79,7 @@ def scan_seed(eval_seed: int, threat: str) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", nargs="+", type=Path, help="run folders (defender.zip, config.yaml)")
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (defender.pt, config.yaml)")
     parser.add_argument("--report", action="store_true", help="print the saved results of the runs side by side")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per cell (default 20)")
     parser.add_argument("--scan-episodes", type=int, default=10, help="episodes per scripted attack of the (d) scan")
@@ -133,8 +133,8 @@ def main() -> None:
 
         args.no_scan, results = True, CANDIDATE_RESULTS
         for run in args.runs:
-            if not sorted((run / CANDIDATES).glob("step_*.zip")):
-                parser.error(f"{run}: no candidates/step_*.zip; train it with --set validation.keep_candidates=true")
+            if not sorted((run / CANDIDATES).glob("step_*.pt")):
+                parser.error(f"{run}: no candidates/step_*.pt; train it with --set validation.keep_candidates=true")
     if args.report:
         loaded = [json.loads((run / results).read_text()) for run in args.runs]
         if args.candidates:
@@ -167,7 +167,7 @@ def measure_candidates(run: Path, args) -> dict:
 
     validation = read_json(run / "metrics.json").get("validation") or {}
     scores = {int(step): score for step, score in validation.get("history", [])}
-    paths = sorted((run / CANDIDATES).glob("step_*.zip"), key=lambda p: int(p.stem.removeprefix("step_")))
+    paths = sorted((run / CANDIDATES).glob("step_*.pt"), key=lambda p: int(p.stem.removeprefix("step_")))
     rows, baseline_rows = [], {}
     for path in paths:
         step = int(path.stem.removeprefix("step_"))
@@ -193,7 +193,7 @@ def report_candidates(result: dict) -> None:
 
 
 def measure(run: Path, args, model_path: Path | None = None, alternation: bool = False, baseline_rows: dict | None = None) -> dict:
-    """The cells and targets of the defender in ``model_path`` (default RUN/defender.zip); with
+    """The cells and targets of the defender in ``model_path`` (default RUN/defender.pt); with
     ``alternation`` also alternate and seesaw attacks on every sensor pair. ``baseline_rows`` caches the
     baselines' rows between calls on one run."""
     from rich.progress import Progress
@@ -206,12 +206,12 @@ def measure(run: Path, args, model_path: Path | None = None, alternation: bool =
     from hwattack.evaluation import evaluate, evaluate_batched, summarize
     from hwattack.players import FixedBiasAttack, ModelPlayer, model_factory, spec_factories, spec_factory
     from hwattack.scan import SEARCH, best_response_scan
-    from hwattack.training import best_response_config, load_model
+    from hwattack.training import best_response_config, load_model, load_run_model
 
     started = time.perf_counter()
     cfg = override_config(RunFolder.open(run).config(), args.set)
     if args.defender is None:
-        model = load_model(cfg.defender.algo, model_path or run / "defender.zip")
+        model = load_model(cfg, "defender", model_path) if model_path else load_run_model(run, cfg, "defender")
         learned, learned_factory = ModelPlayer(model, "defender", name="learned"), model_factory(model, "defender")
     else:  # a baseline in the learned slot: every cell and best response scores it as "learned"
         learned, learned_factory = None, spec_factory(args.defender, "defender")

@@ -3,6 +3,7 @@ held-out episodes, string stability under a beacon attack, and what a platoon st
 
     python benchmarks/platoon.py RUN_DIR [RUN_DIR ...]    # run folders of `hwattack train --scenario platoon`
     python benchmarks/platoon.py --cost                   # a platoon step (N = 8) / a follow step, and training, side by side
+    python benchmarks/platoon.py --train-cost             # hwattack's training of both scenarios, validation included
 
 Every cell plays --episodes (default 20) seeded episodes from seed 2,000,000 (used neither in
 training nor in a run's own evaluation); every defender plays the same episodes. The attacks: a full
@@ -38,12 +39,19 @@ def main() -> None:
     parser.add_argument("--followers", type=int, default=8, help="--cost: the platoon's length")
     parser.add_argument("--steps", type=int, default=3000, help="--cost: steps per measurement")
     parser.add_argument("--train-steps", type=int, default=16384, help="--cost: env steps of each training measurement (0: none)")
+    parser.add_argument("--train-cost", action="store_true",
+                        help="time hwattack's training (validation included) of follow and platoon on one budget")
+    parser.add_argument("--timesteps", type=int, default=20_000, help="--train-cost: the budget (hwattack train --timesteps)")
+    parser.add_argument("--repeats", type=int, default=2, help="--train-cost: runs of each scenario, interleaved; the best counts")
+    parser.add_argument("--seed", type=int, default=1, help="--train-cost: the training seed")
     args = parser.parse_args()
     from hwattack.compute import use_one_thread
 
     use_one_thread()
     if args.cost:
         cost(args.followers, args.steps, args.train_steps)
+    if args.train_cost:
+        train_cost(args.timesteps, args.repeats, args.seed)
     baselines: dict[str, list] = {}  # the baselines' rows per scenario: the same episodes for every run
     for run in args.runs:
         (beyond if args.beyond else quality)(run, args.episodes, baselines)
@@ -192,6 +200,49 @@ def cost(followers: int, steps: int, train_steps: int = 0, repeats: int = 3) -> 
         print(f"training (RecurrentPPO defaults, {train_steps} env steps, best of {repeats}): follow {best['train follow']:,.0f} "
               f"env-steps/s, platoon of 4 {best['train platoon']:,.0f} follower-steps/s "
               f"({best['train platoon'] / best['train follow']:.2f} of the pair's; target >= 1)")
+
+
+def train_cost(timesteps: int, repeats: int, seed: int) -> None:
+    """``hwattack train``'s training of ``follow`` and of ``platoon`` on the same ``--timesteps``
+    budget and seed (the schedule scaled by scale_schedule, validation and its reference included;
+    no recording, no final evaluation), interleaved, best of ``repeats``. Follow's throughput is in
+    env steps per second; the platoon's in follower-steps per second: a defender step is one
+    follower's, an attacker step (its view drives a whole platoon) counts N. Prints both, the
+    defender phases' rates and the ratio (target >= 0.8). Every run computes its own validation
+    reference, as a fresh ``hwattack train`` process does."""
+    import tempfile
+
+    from hwattack import training
+    from hwattack.config import resolve_train_config
+
+    def run(scenario: str) -> dict:
+        cfg = training.scale_schedule(resolve_train_config(scenario, None, ["recording.enabled=false"]), timesteps)
+        cfg.seed = seed
+        training._VALIDATION_REFERENCE.clear()
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            result = training.train(cfg, Path(tmp), seed, log=lambda line: None)
+            seconds = time.perf_counter() - start
+        n = cfg.scenario.platoon.followers
+        steps = sum(p["steps"] * (n if p["role"] == "attacker" else 1) for p in result.phases)
+        phases = {t["phase"]: t for t in result.timings}
+        return {"seconds": seconds, "steps": steps, "rate": steps / seconds, "phases": phases}
+
+    best: dict[str, dict] = {}
+    for _ in range(repeats):
+        for scenario in ("follow", "platoon"):
+            out = run(scenario)
+            if scenario not in best or out["seconds"] < best[scenario]["seconds"]:
+                best[scenario] = out
+    follow, platoon = best["follow"], best["platoon"]
+    print(f"training on --timesteps {timesteps} (seed {seed}, validation included, best of {repeats}):")
+    for name, unit in (("follow", "env steps"), ("platoon", "follower-steps")):
+        r = best[name]
+        rounds = ", ".join(f"{p} {t['seconds']:.1f} s ({t['env_steps_per_s']} env-steps/s)"
+                           for p, t in r["phases"].items() if "defender" in p)
+        print(f"  {name}: {r['steps']} {unit} in {r['seconds']:.1f} s, {r['rate']:,.0f}/s; {rounds}")
+    print(f"platoon follower-steps/s / follow env-steps/s: {platoon['rate'] / follow['rate']:.2f} (target >= 0.8); "
+          f"the same schedule's wall time, follow / platoon: {follow['seconds'] / platoon['seconds']:.2f}")
 
 
 if __name__ == "__main__":

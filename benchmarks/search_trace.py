@@ -44,7 +44,7 @@ def main() -> None:
     from hwattack.players import ModelPlayer
     from hwattack.runs import RunFolder
     from hwattack.search import describe, wave_attack
-    from hwattack.training import load_model
+    from hwattack.training import load_run_model
 
     use_one_thread()
     results = args.run / "defender_quality.json"
@@ -58,7 +58,7 @@ def main() -> None:
         sys.exit(f"error: no search attack for threat {args.threat!r} in {results}; searched: {sorted(search)}")
     params = search[args.threat]["params"]
     cfg = RunFolder.open(args.run).config()
-    defender = ModelPlayer(load_model(cfg.defender.algo, args.run / "defender.zip"), "defender")
+    defender = ModelPlayer(load_run_model(args.run, cfg, "defender"), "defender")
     env = make_eval_env(cfg.scenario)
     dt = cfg.scenario.dt
     print(f"{args.run}: {describe(params)} ({args.threat} threat)")
@@ -88,7 +88,7 @@ def trace_member(args, saved: dict) -> None:
     from hwattack.runs import RunFolder
     from defender_quality import scan_seed
     from hwattack.scan import member_config, member_seed, parse_member
-    from hwattack.training import best_response_config, load_model, train_best_response
+    from hwattack.training import best_response_config, load_run_model, train_best_response
 
     names = [parse_member(m).name for m in saved.get("scan") or []]
     member = parse_member(args.member)
@@ -97,7 +97,7 @@ def trace_member(args, saved: dict) -> None:
     if args.threat not in saved.get("strongest", {}):
         sys.exit(f"error: no scan for threat {args.threat!r} in {args.run}; scanned: {sorted(saved.get('strongest', {}))}")
     cfg = RunFolder.open(args.run).config()
-    model = load_model(cfg.defender.algo, args.run / "defender.zip")
+    model = load_run_model(args.run, cfg, "defender")
     br_cfg = best_response_config(cfg, args.threat)
     seed = member_seed(scan_seed(saved["eval_seed"], args.threat), names.index(member.name))  # as the benchmark trained it
     attacker = train_best_response(member_config(br_cfg, member), model_factory(model, "defender"), saved["br_steps"], seed, seed + 1)

@@ -33,12 +33,12 @@ def main() -> None:
     from hwattack.game import SENSORS
     from hwattack.players import model_factory, spec_factory
     from hwattack.runs import RunFolder
-    from hwattack.training import load_model
+    from hwattack.training import load_run_model
 
     use_one_thread()
 
     cfg = RunFolder.open(args.run).config()
-    model = load_model(cfg.defender.algo, args.run / "defender.zip")
+    model = load_run_model(args.run, cfg, "defender")
     traces = {}
 
     def observe(defender: str, attacker: str, seed: int) -> TraceObserver:

@@ -71,6 +71,15 @@ class Job:
         return f"{self.setting}/{self.defender}/seed{self.seed}"
 
     @property
+    def work(self) -> int:
+        """The job's work in env steps, for a progress bar's ETA: its training, the scan's learned
+        attackers and, at a tenth of the cost (batched episodes), the search's proposals and the
+        evaluation. A weight, not a promise: a trained job takes far longer than a baseline's."""
+        episode_steps = 1000  # a 100-s episode at T = 0.1 s
+        played = (self.search_trials + 8) * self.episodes * episode_steps // 10
+        return self.timesteps + len(self.scan) * self.br_timesteps + played
+
+    @property
     def slug(self) -> str:
         return re.sub(r"[^A-Za-z0-9_.-]+", "-", f"{self.setting}__{self.defender}__seed{self.seed}")
 
@@ -135,7 +144,7 @@ def plan(
     """The grid of jobs, after checking every name and that every config resolves (and, with
     ``check``, that every model can be built) before anything runs."""
     from hwattack.players import validate_spec
-    from hwattack.training import best_response_config, check_constructible
+    from hwattack.training import best_response_config, check_constructible, check_hyperparams
 
     algos = [algo_name(a) for a in algos]
     unknown = [a for a in algos if a not in ALGOS]
@@ -176,6 +185,9 @@ def plan(
         checked.add(key)
         try:
             cfg = job_config(job)
+            for role in ("defender", "attacker"):  # what the run refuses, a dry run refuses too (no model built)
+                agent = getattr(cfg, role)
+                check_hyperparams(agent.algo, agent.hyperparams, role, agent.n_envs)
             if check:
                 check_constructible(cfg)
                 if job.setting not in checked_scan:
@@ -203,7 +215,7 @@ def run_job(job: Job) -> dict:
     from hwattack import evaluation, runs
     from hwattack.compute import use_one_thread
     from hwattack.players import model_factory, spec_factories, spec_factory
-    from hwattack.training import best_response_config, phase_seed, train
+    from hwattack.training import best_response_config, phase_seed, save_run_models, train
 
     use_one_thread()
     started = time.perf_counter()
@@ -217,7 +229,7 @@ def run_job(job: Job) -> dict:
                                        argv=_train_command(job, cfg), replace=True)
         run.set_status("running")
         result = train(cfg, run.path, job.seed, log=lambda message: None)
-        run.save_models(result.defender, result.attacker)
+        save_run_models(run.path, cfg, result.defender, result.attacker)
         train_seconds = time.perf_counter() - started
         run.write_training(result, job.seed, train_seconds)
         run.set_status("finished")

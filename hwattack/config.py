@@ -51,6 +51,16 @@ class _Strict(BaseModel):
 
     @model_validator(mode="before")
     @classmethod
+    def _numbers_are_not_booleans(cls, data):
+        # pydantic reads true as 1 for an int field; a YAML boolean where a count belongs is a mistake
+        if isinstance(data, dict):
+            for name, field in cls.model_fields.items():
+                if isinstance(data.get(name), bool) and _takes_numbers_only(field.annotation):
+                    raise ValueError(f"{name} = {str(data[name]).lower()}: a boolean, where a number belongs")
+        return data
+
+    @model_validator(mode="before")
+    @classmethod
     def _drop_retired(cls, data):
         if not cls._retired or not isinstance(data, dict) or not any(k in data for k in cls._retired):
             return data
@@ -61,6 +71,16 @@ class _Strict(BaseModel):
                 if kept is not _ANY and value != kept:
                     raise ValueError(f"{key} = {value!r} is no longer a setting: the code always behaves as {key} = {kept!r}")
         return data
+
+
+def _takes_numbers_only(annotation) -> bool:
+    """``int``, ``float`` or an optional one: no bool among the types it accepts."""
+    import types
+    import typing
+
+    union = typing.get_origin(annotation) in (typing.Union, types.UnionType)
+    accepted = [t for t in typing.get_args(annotation) if t is not type(None)] if union else [annotation]
+    return bool(accepted) and all(t in (int, float) for t in accepted)
 
 
 def _per_sensor(default: dict[str, float]):
@@ -491,7 +511,7 @@ class ValidationConfig(_Strict):
     # The checkpoints that may be kept: all (the warm-up's too), or rounds (only those that have met a
     # learned attacker; with no rounds nothing is validated and the last defender is kept)
     candidates: Literal["all", "rounds"] = "all"
-    # also save every validated defender to candidates/step_<env steps>.zip in the run folder, so that
+    # also save every validated defender to candidates/step_<env steps>.pt in the run folder, so that
     # which one a score keeps can be checked afterwards (defender_quality.py --candidates)
     keep_candidates: bool = False
     # a later candidate whose score is within this fraction of the lowest so far is kept instead

@@ -6,6 +6,7 @@ are kept apart from the training seeds. Metrics are computed from the env's own 
 
 from __future__ import annotations
 
+import signal
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Protocol
 
@@ -14,10 +15,11 @@ import torch
 
 from hwattack import theory
 from hwattack.config import ScenarioConfig
-from hwattack.envs.batched import BatchedPairs, batchable
+from hwattack.envs.batched import INFO_KEYS, batchable, check_batchable
 from hwattack.envs.follow import FollowEnv
 from hwattack.envs.platoon import Platoon
-from hwattack.game import N_SENSORS
+from hwattack.game import N_SENSORS, Defence
+from hwattack.interrupt import StopFlag
 from hwattack.players import ModelPlayer, Player
 from hwattack.tables import Column, Table, number, text
 
@@ -90,71 +92,154 @@ def run_platoon_episode(
     attacker_name: str,
     observer=None,
 ) -> PlatoonEpisodeResult:
-    """One seeded episode of ``platoon``: ``defenders[k]`` drives follower k+1 (learned players of
-    one model move in one batched forward, each with its own LSTM state), a fresh ``attacker()`` on
-    each attacked follower. Stops at the first collision anywhere."""
-    platoon.set_attackers([attacker])
-    obs = platoon.reset(seed)
-    pairs = platoon.pairs
-    if observer is not None:  # sees every follower's info: [info of follower 1, ...]
-        observer.on_reset([platoon.batch.info(i) for i in range(len(pairs))])
-    for defender, pair in zip(defenders, pairs):
-        defender.reset(pair)
-    batched = all(isinstance(d, ModelPlayer) and d.batch_key == defenders[0].batch_key for d in defenders)
-    n = len(pairs)
-    abs_sum, square_sum, peak, regret = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-    collision_time = collision_follower = None
-    while True:
-        if batched:
-            moves = ModelPlayer.act_batched(defenders, pairs, platoon.batch.observe("defender", defenders[0].steps))
-        else:
-            moves = [d.act(p) for d, p in zip(defenders, pairs)]
-        obs, _, terminated, truncated, infos = platoon.step(moves)
-        deviation = platoon.batch.deviation
-        abs_sum += np.abs(deviation)
-        square_sum += deviation**2
-        peak = np.maximum(peak, np.abs(deviation))
-        regret += theory.regret(deviation)
-        if terminated.any():
-            collision_follower = int(np.flatnonzero(terminated)[0]) + 1
-            collision_time = infos[0]["time"]
-        done = bool(terminated.any() or truncated.any())
-        if observer is not None:
-            observer.on_step(infos, done)
-        if done:
-            break
-    steps = pairs[0].step_count
-    stability = string_stability(abs_sum, square_sum, peak, steps)
-    return PlatoonEpisodeResult(
-        defender_name, attacker_name, seed, steps,
-        mean_abs_deviation=float(np.mean(stability["follower_mean_abs_deviation"])),
-        final_abs_deviation=float(np.max(np.abs(deviation))),
-        mean_regret=float(np.mean(regret / steps)),
-        collided=collision_time is not None,
-        follower_mean_regret=(regret / steps).tolist(),
-        first_collision_time=collision_time,
-        first_collision_follower=collision_follower,
-        **stability,
-    )
+    """One seeded episode of ``platoon`` (one string, ``count`` 1): ``defenders[k]`` drives follower
+    k+1 (learned players of one model move in one batched forward, each with its own LSTM state), a
+    fresh ``attacker()`` on each attacked follower. Stops at the first collision anywhere. The
+    episode loop of :func:`play_batch`, for one string."""
+    return play_batch(platoon, [(defender_name, attacker_name, attacker, seed)], players=defenders, observer=observer)[0]
 
 
-def _platoon_episodes(scenario: ScenarioConfig, defenders: dict, attackers: dict, episodes: int, seed: int,
-                      progress: Callable[[int], None] | None) -> list[PlatoonEpisodeResult]:
-    """:func:`evaluate`'s episodes for a platoon, in its order: each defender factory gives one player
-    per follower (a learned one shares its model, each follower with its own recurrent state)."""
-    platoon = Platoon(scenario, "defender")
-    out = []
+#: One episode of :func:`play_batch`: (defender name, attacker name, attacker factory, episode seed).
+BatchJob = tuple[str, str, Callable[[], Player], int]
+
+
+def stop_in_force() -> StopFlag | None:
+    """The :class:`~hwattack.interrupt.StopFlag` whose handler SIGTERM has now (one is in force
+    inside its ``with`` block), or None."""
+    owner = getattr(signal.getsignal(signal.SIGTERM), "__self__", None)
+    return owner if isinstance(owner, StopFlag) else None
+
+
+def play_batch(
+    platoon: Platoon,
+    jobs: list[BatchJob],
+    players: list[Player] | None = None,
+    learned: ModelPlayer | None = None,
+    observer=None,
+    progress: Callable[[int], None] | None = None,
+) -> list[EpisodeResult]:
+    """The episode loop of the batched engine: string j of ``platoon`` (``count`` = len(jobs) strings
+    of N = ``followers`` pairs; N = 1: a follow pair) plays job j to its end, a collision anywhere in
+    it or the episode's length, all strings in one numpy step (step for step the episodes one
+    string alone plays: each pair has its own random stream; tests/test_platoon.py checks it).
+
+    The defenders: ``players`` (one per pair, batch order: string j's pairs j N .. j N + N - 1, front
+    to back; learned ones of one model move in one forward), or ``learned``, one model for every
+    pair with one batched policy forward per step and an LSTM state per pair. Job j's attacker is a
+    fresh ``attacker()`` on each attacked follower of string j, ``none`` on the others.
+
+    Returns one result per job, in order: an :class:`EpisodeResult` for N = 1, else a
+    :class:`PlatoonEpisodeResult`. ``observer`` (string 0 only) hears the infos of string 0's pairs
+    at its reset and every step; ``progress(n)`` hears every step and the n >= 0 episodes it ended
+    (a caller may poll its own stop flag there); then the :class:`~hwattack.interrupt.StopFlag` in
+    force (:func:`stop_in_force`) is polled (Interrupted, "evaluation"). A string that has ended is
+    retired (BatchedPairs.retire): its defenders and attackers make no more moves, its numbers no
+    longer count, and the LSTM state of a ``learned`` defender keeps only the pairs still playing."""
+    batch = platoon.batch
+    if len(jobs) != platoon.count:
+        raise ValueError(f"play_batch: {len(jobs)} jobs for {platoon.count} strings")
+    for j, (_, _, attacker, _) in enumerate(jobs):
+        platoon.set_attackers([attacker], j=j)
+    platoon.reset_strings([seed for *_, seed in jobs])
+    keys, batch.step_info_keys = batch.step_info_keys, INFO_KEYS if observer is not None else ()  # none read: none built
     try:
-        for attacker_name, attacker in attackers.items():
-            for defender_name, factory in defenders.items():
-                for i in range(episodes):
-                    players = [factory() for _ in range(platoon.followers)]
-                    out.append(run_platoon_episode(platoon, players, attacker, seed + i, defender_name, attacker_name))
-                    if progress is not None:
-                        progress(1)
+        return _play_batch(platoon, jobs, players, learned, observer, progress)
     finally:
-        platoon.close()
-    return out
+        batch.step_info_keys = keys
+
+
+def _play_batch(platoon: Platoon, jobs: list[BatchJob], players, learned, observer, progress) -> list[EpisodeResult]:
+    n, count, batch = platoon.followers, platoon.count, platoon.batch
+    views, size = batch.views, batch.size
+    if observer is not None:
+        observer.on_reset(batch.infos()[:n])
+    if learned is not None:
+        learned.reset(views[0])  # the model's history length; the LSTM state is kept below
+        state, start = None, torch.ones(size)
+    else:
+        for player, view in zip(players, views):
+            player.reset(view)
+        shared = all(isinstance(p, ModelPlayer) and p.batch_key == players[0].batch_key for p in players)
+    stop = stop_in_force()
+    dt = batch.params.dt
+    abs_sum, square_sum, peak, regret = np.zeros(size), np.zeros(size), np.zeros(size), np.zeros(size)
+    results: list[EpisodeResult | None] = [None] * count
+    alive = np.ones(count, dtype=bool)  # the strings still playing
+    playing, everyone = np.arange(size), True  # their pairs; everyone: all pairs (then basic indexing)
+    idle = Defence(np.full(N_SENSORS, 1.0 / N_SENSORS))  # the move of an ended string's pairs
+    while alive.any():
+        if stop is not None:
+            stop.check("evaluation")
+        rows, observed = (slice(None), None) if everyone else (playing, playing)
+        if learned is not None:
+            actions, state = learned.forward(batch.observe("defender", learned.steps, observed), state, start)
+            start = torch.zeros(len(actions))
+            if learned.table is None:  # a continuous policy's actions go to the batch whole (one softmax: game_move's map)
+                moves = actions
+                if not everyone:
+                    moves = np.zeros((size, actions.shape[1]), dtype=actions.dtype)
+                    moves[playing] = actions
+            else:
+                moves = [idle] * size
+                for i, a in zip(playing.tolist(), actions):
+                    moves[i] = learned.game_move(views[i], a)
+        elif shared:
+            moves = [idle] * size
+            acting = [players[i] for i in playing.tolist()]
+            for i, move in zip(playing.tolist(), ModelPlayer.act_batched(acting, [views[i] for i in playing.tolist()],
+                                                                         batch.observe("defender", acting[0].steps, observed))):
+                moves[i] = move
+        elif everyone:
+            moves = [p.act(v) for p, v in zip(players, views)]
+        else:
+            moves = [idle] * size
+            for i in playing.tolist():
+                moves[i] = players[i].act(views[i])
+        _, _, _, _, infos = platoon.step(moves)
+        deviation = batch.deviation
+        played = deviation[rows]
+        magnitude = np.abs(played)
+        abs_sum[rows] += magnitude
+        square_sum[rows] += played**2
+        peak[rows] = np.maximum(peak[rows], magnitude)
+        regret[rows] += theory.regret(played)
+        crashed = batch.crashed
+        ended = alive & (crashed.reshape(count, n).any(axis=1) | (batch.step_count[::n] >= batch.max_steps))
+        if observer is not None:
+            observer.on_step(infos[:n], bool(ended[0]))
+        if progress is not None:
+            progress(int(ended.sum()))
+        if not ended.any():
+            continue
+        alive &= ~ended
+        batch.retire(np.flatnonzero(np.repeat(ended, n)))
+        still = np.repeat(alive, n)[playing]  # which of the pairs played on play on
+        playing, everyone = playing[still], False
+        if learned is not None and state is not None:  # the LSTM state of the pairs that play on
+            keep = torch.as_tensor(still)
+            state, start = tuple(s[:, keep] for s in state), torch.zeros(len(playing))
+        for j in np.flatnonzero(ended).tolist():
+            defender_name, attacker_name, _, seed = jobs[j]
+            lo, hi = j * n, (j + 1) * n
+            steps = int(batch.step_count[lo])
+            if n == 1:
+                results[j] = EpisodeResult(defender_name, attacker_name, seed, steps, abs_sum[lo] / steps,
+                                           abs(float(deviation[lo])), regret[lo] / steps, bool(crashed[lo]))
+                continue
+            stability = string_stability(abs_sum[lo:hi], square_sum[lo:hi], peak[lo:hi], steps)
+            hit = np.flatnonzero(crashed[lo:hi])
+            results[j] = PlatoonEpisodeResult(
+                defender_name, attacker_name, seed, steps,
+                mean_abs_deviation=float(np.mean(stability["follower_mean_abs_deviation"])),
+                final_abs_deviation=float(np.max(np.abs(deviation[lo:hi]))),
+                mean_regret=float(np.mean(regret[lo:hi] / steps)),
+                collided=len(hit) > 0,
+                follower_mean_regret=(regret[lo:hi] / steps).tolist(),
+                first_collision_time=float(steps * dt) if len(hit) else None,
+                first_collision_follower=int(hit[0]) + 1 if len(hit) else None,
+                **stability,
+            )
+    return results
 
 
 def make_eval_env(scenario: ScenarioConfig) -> FollowEnv:
@@ -265,7 +350,7 @@ def run_lockstep(
     if not jobs:
         return []
     if observe is None and batchable(scenario):
-        return run_pairs(scenario, defender.name, None, jobs, progress, learned=defender)
+        return run_pairs(scenario, [(defender.name, None, a, attacker, s) for a, attacker, s in jobs], progress, learned=defender)
     envs = [make_eval_env(scenario) for _ in jobs]
     tallies = []
     steps = None
@@ -279,8 +364,11 @@ def run_lockstep(
     alive = np.ones(len(jobs), dtype=bool)
     state, start = None, torch.ones(len(jobs))
     obs = np.stack([env.observe("defender", steps) for env in envs])
+    stop = stop_in_force()
     try:
         while alive.any():
+            if stop is not None:
+                stop.check("evaluation")
             actions, state = defender.forward(obs, state, start)
             start = torch.zeros(len(jobs))
             for i in np.flatnonzero(alive):
@@ -301,56 +389,29 @@ def run_lockstep(
     return results
 
 
+#: One episode of :func:`run_pairs`: (defender name, defender factory, attacker name, attacker factory, seed).
+PairJob = tuple[str, "Callable[[], Player] | None", str, Callable[[], Player], int]
+
+
 def run_pairs(
     scenario: ScenarioConfig,
-    defender_name: str,
-    defender_factory: Callable[[], Player],
-    jobs: list[tuple[str, Callable[[], Player], int]],
+    jobs: list[PairJob],
     progress: Callable[[int], None] | None = None,
     learned: ModelPlayer | None = None,
 ) -> list[EpisodeResult]:
-    """A defender's episodes ``jobs`` = [(attacker name, attacker factory, seed)] as the pairs of one
-    batched engine (hwattack.envs.batched: FollowEnv's step for arrays, step for step the same
-    episodes as :func:`run_episode`; a test checks it): one numpy step for all of them. A scripted
-    defender (``defender_factory``) acts per pair; a ``learned`` one with one batched policy forward
-    per step, keeping an LSTM state per pair. No observer: a watched episode plays on a FollowEnv."""
+    """The episodes ``jobs`` as the pairs of one batched engine (hwattack.envs.batched: FollowEnv's
+    step for arrays, step for step the same episodes as :func:`run_episode`; a test checks it), or
+    for a platoon (scenario.platoon.followers = N > 1) as N chained pairs each, the defender on
+    every follower: one numpy step for all of them (:func:`play_batch`). A scripted defender (a
+    job's factory) acts per pair, a fresh one on each; a ``learned`` one plays every job (the
+    factories unused) with one batched policy forward per step, keeping an LSTM state per pair. No
+    observer: a watched pair's episode plays on a FollowEnv, a watched platoon's on
+    :func:`run_platoon_episode`."""
     if not jobs:
         return []
-    pairs = BatchedPairs(scenario, [-1] * len(jobs), "defender")
-    for i, (_, attacker, _) in enumerate(jobs):
-        pairs.set_opponents(i, [attacker])
-    pairs.reset(range(len(jobs)), [s for _, _, s in jobs])
-    if learned is None:
-        defenders = [defender_factory() for _ in jobs]
-        for defender, view in zip(defenders, pairs.views):
-            defender.reset(view)
-    else:
-        learned.reset(pairs.views[0])  # the model's history length; the LSTM state is kept below
-        state, start = None, torch.ones(len(jobs))
-    abs_sum, regret_sum = np.zeros(len(jobs)), np.zeros(len(jobs))
-    results: list[EpisodeResult | None] = [None] * len(jobs)
-    alive = np.ones(len(jobs), dtype=bool)
-    while alive.any():
-        # a finished pair's defender keeps moving (the batch steps every pair); its numbers are not counted
-        if learned is None:
-            moves = [d.act(v) for d, v in zip(defenders, pairs.views)]
-        else:
-            actions, state = learned.forward(pairs.observe("defender", learned.steps), state, start)
-            start = torch.zeros(len(jobs))
-            # a continuous policy's actions go to the batch whole (one softmax for all pairs: game_move's map)
-            moves = actions if learned.table is None else [learned.game_move(v, a) for v, a in zip(pairs.views, actions)]
-        pairs.step(moves)
-        deviation = pairs.deviation
-        abs_sum[alive] += np.abs(deviation[alive])
-        regret_sum[alive] += theory.regret(deviation[alive])
-        for i in np.flatnonzero(alive & (pairs.crashed | (pairs.step_count >= pairs.max_steps))):
-            alive[i] = False
-            n = int(pairs.step_count[i])
-            results[i] = EpisodeResult(defender_name, jobs[i][0], jobs[i][2], n, abs_sum[i] / n, abs(float(deviation[i])),
-                                       regret_sum[i] / n, bool(pairs.crashed[i]))
-            if progress is not None:
-                progress(1)
-    return results
+    platoon = Platoon(scenario, "defender", count=len(jobs))
+    players = None if learned is not None else [factory() for _, factory, *_ in jobs for _ in range(platoon.followers)]
+    return play_batch(platoon, [(d, a, attacker, s) for d, _, a, attacker, s in jobs], players, learned, progress=progress)
 
 
 def evaluate_batched(
@@ -359,10 +420,12 @@ def evaluate_batched(
     attackers: dict[str, Callable[[], Player]],
     episodes: int,
     seed: int,
+    progress: Callable[[int], None] | None = None,
 ) -> list[EpisodeResult]:
     """A learned defender against each attacker on ``episodes`` seeded episodes (seeds seed, seed+1,
-    ...), in lockstep (:func:`run_lockstep`)."""
-    return run_lockstep(scenario, defender, [(name, a, seed + i) for name, a in attackers.items() for i in range(episodes)])
+    ...), in lockstep (:func:`run_lockstep`): a pair's, or a platoon's, all in one batch."""
+    jobs = [(name, a, seed + i) for name, a in attackers.items() for i in range(episodes)]
+    return run_lockstep(scenario, defender, jobs, progress=progress)
 
 
 def mean_abs_deviation_batched(
@@ -374,11 +437,7 @@ def mean_abs_deviation_batched(
 ) -> dict[str, float]:
     """Mean |deviation| of a learned defender against each attacker (:func:`evaluate_batched`):
     validation during training calls it."""
-    if scenario.platoon.followers > 1:
-        factory = lambda: ModelPlayer(defender.model, "defender", defender.name, defender.deterministic)  # noqa: E731
-        results = evaluate(scenario, {defender.name: factory}, attackers, episodes, seed)
-    else:
-        results = evaluate_batched(scenario, defender, attackers, episodes, seed)
+    results = evaluate_batched(scenario, defender, attackers, episodes, seed)
     return {name: float(np.mean([r.mean_abs_deviation for r in results if r.attacker == name])) for name in attackers}
 
 
@@ -394,18 +453,21 @@ def evaluate(
 ) -> list[EpisodeResult]:
     """Every defender against every attacker on ``episodes`` seeded episodes (seeds seed, seed+1,
     ...), in the order attacker, defender, episode. The one episode engine of every command and
-    benchmark: with ``batched``, each defender plays all its episodes as the pairs of one batched
-    engine (:func:`run_pairs`; a learned one with one policy forward per step), else one by one on a
-    FollowEnv, as do episodes with an observer (``observe``) and what the engine does not play. A
-    platoon (scenario.platoon.followers > 1) plays every defender on every follower
-    (:func:`run_platoon_episode`), with no observer."""
-    if scenario.platoon.followers > 1:
+    benchmark: with ``batched``, the episodes of every scripted defender are the pairs of one
+    batched engine (:func:`run_pairs`) and each learned defender plays all its episodes as another
+    (one policy forward per step), else one by one on a FollowEnv, as do episodes with an observer
+    (``observe``) and what the engine does not play. A platoon (scenario.platoon.followers > 1)
+    plays every defender on every follower, always batched, with no observer. ``progress(n)``
+    hears n episodes that end (from the batched engine at every step, n >= 0)."""
+    platoon = scenario.platoon.followers > 1
+    if platoon:
+        check_batchable(scenario)
         if observe is not None:
             raise ValueError("evaluate: episode observers (recordings, traces) watch one pair, not a platoon")
-        by_cell = {(r.attacker, r.defender, r.seed): r for r in _platoon_episodes(scenario, defenders, attackers, episodes, seed, progress)}
-        return [by_cell[a, d, seed + i] for a in attackers for d in defenders for i in range(episodes)]
+    batched = batched or platoon
     results: dict[tuple[str, str, int], EpisodeResult] = {}
-    env = make_eval_env(scenario)
+    scripted: list[PairJob] = []  # the scripted defenders' episodes: one batch after the loop
+    env = None
     try:
         for defender_name, defender_factory in defenders.items():
             learned = defender_factory()
@@ -416,10 +478,10 @@ def evaluate(
                     results[a, defender_name, s] = res
                 continue
             if batched and observe is None and batchable(scenario):
-                jobs = [(a, attackers[a], seed + i) for a in attackers for i in range(episodes)]
-                for (a, _, s), res in zip(jobs, run_pairs(scenario, defender_name, defender_factory, jobs, progress)):
-                    results[a, defender_name, s] = res
+                scripted += [(defender_name, defender_factory, a, attackers[a], seed + i) for a in attackers for i in range(episodes)]
                 continue
+            if env is None:
+                env = make_eval_env(scenario)
             for attacker_name, attacker in attackers.items():
                 for i in range(episodes):
                     defender = defender_factory()
@@ -430,8 +492,11 @@ def evaluate(
                     results[attacker_name, defender_name, seed + i] = res
                     if progress is not None:
                         progress(1)
+        for (d, _, a, _, s), res in zip(scripted, run_pairs(scenario, scripted, progress)):
+            results[a, d, s] = res
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     return [results[a, d, seed + i] for a in attackers for d in defenders for i in range(episodes)]
 
 

@@ -464,10 +464,10 @@ class Hooks:
 
 def train_experiment(label: str, cfg: TrainConfig, run: Path, seed: int, hooks: Hooks, record: dict | None = None):
     """Train one experiment into ``run``: the bundle and artefacts of a ``hwattack train`` run folder
-    (config.yaml, command.txt, run.json, status.json, defender.zip, attacker.zip, metrics.json,
+    (config.yaml, command.txt, run.json, status.json, defender.pt, attacker.pt, metrics.json,
     timings.json), so that ``hwattack evaluate`` and ``hwattack record`` accept it. ``record`` goes
     into run.json as its ``reproduce`` entry (the pass's law and overrides)."""
-    from hwattack.training import train
+    from hwattack.training import save_run_models, train
 
     cfg = cfg.model_copy(update={"seed": seed})
     folder = runs.RunFolder.create_at(run, cfg.model_dump(mode="json"), seed,
@@ -479,7 +479,7 @@ def train_experiment(label: str, cfg: TrainConfig, run: Path, seed: int, hooks: 
     result = train(cfg, run, seed, advance=advance, log=hooks.log,
                    set_total=lambda n: hooks.retotal(description, max(1, n)), stop=hooks.stop)
     seconds = time.perf_counter() - started
-    folder.save_models(result.defender, result.attacker)
+    save_run_models(run, cfg, result.defender, result.attacker)
     metrics = folder.write_training(result, seed, seconds)
     folder.set_status("finished")
     return result, metrics, seconds

@@ -62,6 +62,19 @@ def atomic_target(path: str | Path, suffix: str = ".tmp"):
             raise
 
 
+#: The names atomic_target gives its temporary files: ".<target name>.<mkstemp's 8 characters><suffix>".
+_TEMPORARY = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.[A-Za-z0-9]+$")
+
+
+def remove_stale_temporaries(folder: str | Path) -> list[Path]:
+    """Remove the temporary files a killed writer left under ``folder`` (its writer lock held: no
+    other process is writing there); returns them."""
+    stale = [p for p in Path(folder).rglob(".*") if _TEMPORARY.match(p.name) and (p.is_file() or p.is_symlink())]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     with atomic_target(path) as tmp:
         with open(tmp, "wb") as f:
@@ -85,13 +98,6 @@ def _json_default(o):
     if hasattr(o, "item"):
         return o.item()
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
-
-
-def atomic_save_model(model, path: str | Path) -> Path:
-    """``model.save`` to a temporary zip, then renamed over ``path``."""
-    with atomic_target(path, suffix=".zip") as tmp:  # SB3 adds .zip to a name without it
-        model.save(tmp)
-    return Path(path)
 
 
 def cpu() -> str:
@@ -183,8 +189,54 @@ def write_bundle(run: Path, config: dict, seed: int, argv: list[str] | None = No
 STATUS = "status.json"
 
 
+def _flock_holder(folder: Path) -> int | None:
+    """The PID holding a flock on ``folder``: the kernel's table (/proc/locks, on Linux), else the
+    ``pid`` a run's status.json names."""
+    inode = os.stat(folder).st_ino
+    try:
+        with open("/proc/locks", encoding="ascii") as table:
+            for line in table:
+                fields = line.split()  # "1: FLOCK  ADVISORY  WRITE 4242 08:01:1234 0 EOF"
+                if len(fields) > 5 and fields[1] == "FLOCK" and fields[5].rsplit(":", 1)[-1] == str(inode):
+                    return int(fields[4])
+    except (OSError, ValueError):
+        pass
+    try:
+        pid = read_status(folder).get("pid") if (folder / STATUS).is_file() else None
+    except Exception:  # a damaged status.json: the lock still refuses, without a name
+        pid = None
+    return pid if isinstance(pid, int) else None
+
+
+@contextmanager
+def writer_lock(folder: str | Path, what: str = "run folder"):
+    """Hold the one writer's lock on ``folder`` while the block runs: an OS lock (flock) on the
+    folder itself, which the kernel releases when the process ends however it ends, so a killed
+    writer never leaves a stale lock and no lock file is left behind. A second writer gets a
+    one-line ConfigError naming the holder's PID. Readers never take it."""
+    import fcntl
+
+    from hwattack.config import ConfigError
+
+    folder = Path(folder)
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _flock_holder(folder)
+            by = f"process {holder}" if holder is not None else "another process"
+            raise ConfigError(f"{what} {str(folder)!r} is being written by {by}; wait for it to end, or stop it "
+                              "(Ctrl-C or kill), then try again") from None
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
+
+
 def write_status(run: Path, state: str, **details) -> None:
-    """The run's marker: running, interrupted (with where it stopped) or finished."""
+    """The run's marker: running (with the writer's PID), interrupted (with where it stopped) or finished."""
+    if state == "running":
+        details = {"pid": os.getpid(), **details}
     atomic_write_json(run / STATUS, {"state": state, **details})
 
 
@@ -294,6 +346,10 @@ class RunFolder:
     def status(self) -> dict:
         return read_status(self.path)
 
+    def writer_lock(self):
+        """The one-writer lock of this folder (:func:`writer_lock`), for ``with``."""
+        return writer_lock(self.path)
+
     def set_status(self, state: str, **details) -> None:
         write_status(self.path, state, **details)
 
@@ -302,10 +358,6 @@ class RunFolder:
 
     def has_metrics(self) -> bool:
         return (self / "metrics.json").is_file()
-
-    def save_models(self, defender, attacker) -> None:
-        atomic_save_model(defender, self / "defender.zip")
-        atomic_save_model(attacker, self / "attacker.zip")
 
     def write_training(self, result, seed: int, train_seconds: float, metrics: dict | None = None,
                        timings: dict | None = None) -> dict:

@@ -12,12 +12,14 @@ inside the env (the RARL / ATLA pattern):
 from __future__ import annotations
 
 import copy
+import difflib
 import functools
 import hashlib
 import inspect
 import json
 import math
 import os
+import re
 import shutil
 import time
 import warnings
@@ -45,7 +47,8 @@ from hwattack import seeds
 from hwattack.symmetry import FEATURES_EXTRACTORS
 from hwattack.compute import DEVICE, trim_sb3_overhead, use_one_thread
 from hwattack.interrupt import StopFlag
-from hwattack.runs import atomic_save_model, atomic_write_bytes, naming, read_json
+from hwattack import model_files
+from hwattack.runs import atomic_write_bytes, naming, read_json
 
 DEFAULT_POLICY = {"recurrent_ppo": "MlpLstmPolicy", "paper_dqn": "LstmHistoryPolicy"}
 
@@ -130,11 +133,145 @@ def check_hyperparams(algo: str, hyperparams: dict, role: str, n_envs: int = 1) 
                           f"{n_steps * n_envs} transitions; at most {MAX_ROLLOUT}")
     check_widths(hyperparams.get("policy_kwargs"), role)
     cls = algo_class(algo)
-    valid = sorted(p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "env"))
+    signature = inspect.signature(cls.__init__).parameters
+    valid = sorted(p for p in signature if p not in ("self", "env"))
     valid = [p for p in valid if p not in ("seed", "tensorboard_log", "device", "verbose", "_init_setup_model")]
     unknown = sorted(set(hyperparams) - set(valid))
     if unknown:
         raise ConfigError(f"{role}.hyperparams: unknown {algo} hyperparameter(s) {unknown}; valid hyperparameters: {valid}")
+    for key, value in hyperparams.items():
+        if key == "policy" or (key == "learning_rate" and isinstance(value, str)):  # a name; lin_<x>: checked above
+            continue
+        check_type(f"{role}.hyperparams.{key}", value, signature[key].annotation)
+    policy = hyperparams.get("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
+    if not isinstance(policy, str) or policy not in cls.policy_aliases:
+        raise ConfigError(f"{role}.hyperparams.policy = {quote(policy)}; valid for {algo}: {sorted(cls.policy_aliases)}")
+    policy_kwargs = hyperparams.get("policy_kwargs")
+    if isinstance(policy_kwargs, dict):
+        accepted = _init_parameters(cls.policy_aliases[policy])
+        given = resolve_policy_classes(policy_kwargs, role)
+        fixed = ("self", "observation_space", "action_space", "lr_schedule")  # the algorithm passes these
+        valid = sorted(p for p in accepted if p not in fixed)
+        unknown = sorted(set(given) - set(valid))
+        if unknown:
+            raise ConfigError(f"{role}.hyperparams.policy_kwargs: unknown {policy} argument(s) {unknown}; valid: {valid}")
+        for key, value in given.items():
+            check_type(f"{role}.hyperparams.policy_kwargs.{key}", value, accepted[key].annotation)
+        # the keyword arguments the policy passes on to a class of its own: the same checks, one level down
+        for kwargs_key, class_key in (("optimizer_kwargs", "optimizer_class"), ("features_extractor_kwargs", "features_extractor_class")):
+            kwargs = given.get(kwargs_key)
+            klass = given.get(class_key, accepted[class_key].default if class_key in accepted else None)
+            if not isinstance(kwargs, dict) or not isinstance(klass, type):
+                continue
+            taken = _init_parameters(klass)
+            valid = sorted(set(taken) - {"self", "params", "observation_space", "layout"})  # passed by SB3 or build_model
+            unknown = sorted(set(kwargs) - set(valid))
+            if unknown:
+                raise ConfigError(f"{role}.hyperparams.policy_kwargs.{kwargs_key}: unknown {klass.__name__} argument(s) "
+                                  f"{unknown}; valid: {valid}")
+            for key, value in kwargs.items():
+                check_type(f"{role}.hyperparams.policy_kwargs.{kwargs_key}.{key}", value, taken[key].annotation)
+
+
+def _init_parameters(policy_class) -> dict[str, inspect.Parameter]:
+    """The keyword arguments a policy class takes: its ``__init__``'s, and where that passes
+    ``**kwargs`` on, its bases' too."""
+    accepted: dict[str, inspect.Parameter] = {}
+    for klass in policy_class.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        params = inspect.signature(klass.__init__).parameters
+        accepted |= {k: p for k, p in params.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD) and k not in accepted}
+        if not any(p.kind == p.VAR_KEYWORD for p in params.values()):
+            break
+    return accepted
+
+
+def check_type(key: str, value, annotation) -> None:
+    """``value`` (a YAML value) is one of the types ``annotation`` (of an SB3 signature) names, or a
+    ConfigError that names ``key``: SB3 itself fails later with a TypeError that names none."""
+    if _fits(annotation, value) is False:
+        wanted = re.sub(r"\b(?:[a-z_][a-z0-9_]*\.)+(?=[A-Za-z_])", "", inspect.formatannotation(annotation))
+        hint = ""
+        if isinstance(value, str) and _fits(annotation, 0.5):
+            try:
+                float(value)
+                hint = f" (YAML reads {value} as text: write it with a dot, e.g. 1.0e-5)"
+            except ValueError:
+                pass
+        raise ConfigError(f"{key} = {quote(value)}; it must be of type {wanted}{hint}")
+
+
+def _fits(annotation, value) -> bool | None:
+    """Whether a YAML value is of the type ``annotation`` (a union: of one of its members); None
+    where the annotation is a form this does not read: the constructor decides."""
+    import collections.abc
+    import types
+    import typing
+
+    if annotation in (inspect.Parameter.empty, typing.Any):
+        return True
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        fits = [_fits(a, value) for a in args]
+        return True if True in fits else (None if None in fits else False)
+    simple = {type(None): lambda v: v is None, bool: lambda v: isinstance(v, bool), str: lambda v: isinstance(v, str),
+              int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+              float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)}
+    if annotation in simple:
+        return simple[annotation](value)
+    if annotation is dict or origin is dict:
+        fits = [_fits(args[1], v) for v in value.values()] if isinstance(value, dict) and len(args) == 2 else []
+        return isinstance(value, dict) and False not in fits
+    if origin in (list, tuple) or annotation in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            return False
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            pairs = list(zip(args, value)) if len(args) == len(value) else None
+        else:
+            pairs = [(args[0], v) for v in value] if args else []
+        return pairs is not None and False not in [_fits(a, v) for a, v in pairs]
+    if origin is type:
+        return isinstance(value, type)
+    if origin is collections.abc.Callable or annotation is collections.abc.Callable:
+        return callable(value)
+    if isinstance(annotation, type):  # a class of SB3's or torch's: no YAML value is one
+        return isinstance(value, annotation)
+    return None
+
+
+#: Classes policy_kwargs may name in YAML, as rl-baselines3-zoo reads them ("ReLU", "nn.ReLU" or
+#: "torch.nn.ReLU"; "Adam", "optim.Adam" or "torch.optim.Adam").
+POLICY_CLASSES = {"activation_fn": "torch.nn", "optimizer_class": "torch.optim"}
+
+
+def resolve_policy_classes(policy_kwargs: dict, role: str) -> dict:
+    """``policy_kwargs`` with the class names of POLICY_CLASSES (and features_extractor_class) given
+    as strings replaced by the classes; an unknown name is a ConfigError with the valid ones."""
+    import torch
+
+    resolved = dict(policy_kwargs)
+    for key, module in POLICY_CLASSES.items():
+        name = resolved.get(key)
+        if not isinstance(name, str):
+            continue
+        owner = torch.nn if module == "torch.nn" else torch.optim
+        base = torch.nn.Module if module == "torch.nn" else torch.optim.Optimizer
+        valid = sorted(n for n in dir(owner) if isinstance(getattr(owner, n), type) and issubclass(getattr(owner, n), base)
+                       and (module != "torch.nn" or getattr(owner, n).__module__ == "torch.nn.modules.activation"))
+        short = name.removeprefix("torch.").removeprefix(module.split(".")[1] + ".")
+        if short not in valid:
+            hint = difflib.get_close_matches(short, valid, n=1, cutoff=0.5) or [n for n in valid if n.lower() == short.lower()]
+            did = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise ConfigError(f"{role}.hyperparams.policy_kwargs.{key} = {quote(name)}{did}; valid: {valid}")
+        resolved[key] = getattr(owner, short)
+    extractor = resolved.get("features_extractor_class")
+    if isinstance(extractor, str):
+        if extractor not in FEATURES_EXTRACTORS:
+            raise ConfigError(f"{role}.hyperparams.policy_kwargs.features_extractor_class = {extractor!r}; "
+                              f"valid: {sorted(FEATURES_EXTRACTORS)}")
+        resolved["features_extractor_class"] = FEATURES_EXTRACTORS[extractor]
+    return resolved
 
 
 def check_widths(policy_kwargs, role: str) -> None:
@@ -183,12 +320,12 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     policy = hp.pop("policy", DEFAULT_POLICY.get(algo, "MlpPolicy"))
     if "learning_rate" in hp:
         hp["learning_rate"] = parse_schedule("learning_rate", hp["learning_rate"], "hyperparams")
+    if isinstance(hp.get("train_freq"), list):  # YAML has no tuples: [4, step] is SB3's (4, "step")
+        hp["train_freq"] = tuple(hp["train_freq"])
     policy_kwargs = hp.get("policy_kwargs")
     extractor = policy_kwargs.get("features_extractor_class") if isinstance(policy_kwargs, dict) else None
-    if isinstance(extractor, str):  # YAML names a class: resolve it, as the zoo does for activation_fn
-        if extractor not in FEATURES_EXTRACTORS:
-            raise ConfigError(f"policy_kwargs.features_extractor_class = {extractor!r}; valid: {sorted(FEATURES_EXTRACTORS)}")
-        policy_kwargs["features_extractor_class"] = FEATURES_EXTRACTORS[extractor]
+    if isinstance(policy_kwargs, dict):  # YAML names classes: resolve them, as the zoo does
+        policy_kwargs = hp["policy_kwargs"] = resolve_policy_classes(policy_kwargs, "hyperparams")
     # these decode the observation by the env's own layout
     if policy == "LstmHistoryPolicy" or (isinstance(extractor, str) and "layout" in inspect.signature(FEATURES_EXTRACTORS[extractor]).parameters):
         kwargs = hp.setdefault("policy_kwargs", {}).setdefault("features_extractor_kwargs", {})
@@ -207,15 +344,58 @@ def build_model(algo: str, hyperparams: dict, env, seed: int, tensorboard_log: s
     return model
 
 
-def load_model(algo: str, path: str | Path):
-    """Load a saved SB3 model. SB3 zips hold pickles: load only files you trust."""
+def load_model(cfg: TrainConfig, role: str, path: str | Path, env=None, trust_pickle: bool = False):
+    """``role``'s model saved at ``path``, rebuilt from the validated agent config its file names on
+    ``cfg``'s scenario (``env``: the VecEnv it trains in; None: a one-env copy, for playing only).
+    No object is unpickled (hwattack.model_files); ``trust_pickle`` also takes an SB3 ``.zip``
+    (with cfg's algorithm for ``role``), whose loading runs the code it holds."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"model file {str(path)!r} does not exist")
-    try:
-        return algo_class(algo).load(path, device=DEVICE)
-    except Exception as e:  # a truncated or foreign zip: say which file and why
-        raise ConfigError(f"cannot load {algo} model from {str(path)!r}: {type(e).__name__}: {e}") from None
+    if trust_pickle and (path.suffix == ".zip" or model_files.is_sb3_zip(path)):
+        kwargs = {} if env is None else {"env": env}
+        model = model_files.load_sb3_zip(algo_class(getattr(cfg, role).algo), path, **kwargs)
+    else:
+        state = model_files.read_model_file(path, role)
+        agent = model_files.agent_of(state, path)
+        built = cfg.model_copy(update={role: agent})
+        play_env = make_role_env(built, role, 1, 0) if env is None else env
+        try:
+            seed = state["attributes"].get("seed")
+            with warnings.catch_warnings():  # e.g. PPO's batch-size hint, about a one-env copy
+                warnings.simplefilter("ignore", UserWarning)
+                model = build_model(agent.algo, agent.hyperparams, play_env, seed if isinstance(seed, int) else 0, None)
+            model_files.restore(model, state, path)
+        finally:
+            if env is None:
+                play_env.close()
+        if env is None:
+            model.env = None  # as an SB3 model loaded without an env: it plays, it does not learn
+        return model
+    if TRIM_SB3_OVERHEAD:
+        trim_sb3_overhead(model)
+    return model
+
+
+def save_model(cfg: TrainConfig, role: str, model, path: str | Path) -> Path:
+    """``role``'s model to ``path`` (a ``.pt`` file of hwattack.model_files), atomically."""
+    return model_files.save_model(model, path, role, getattr(cfg, role))
+
+
+def save_run_models(run: str | Path, cfg: TrainConfig, defender, attacker) -> None:
+    """A run folder's trained models: ``defender.pt`` and ``attacker.pt``."""
+    save_model(cfg, "defender", defender, model_files.model_path(run, "defender"))
+    save_model(cfg, "attacker", attacker, model_files.model_path(run, "attacker"))
+
+
+def load_run_model(run: str | Path, cfg: TrainConfig, role: str, trust_pickle: bool = False):
+    """A run folder's trained model of ``role``: ``role.pt``; an earlier version's SB3 ``role.zip``
+    only with ``trust_pickle`` (its loading runs the code it holds)."""
+    path, legacy = model_files.model_path(run, role), Path(run) / f"{role}.zip"
+    if not path.is_file() and legacy.is_file():
+        if not trust_pickle:
+            raise ConfigError(f"{legacy} is an SB3 model file of an earlier version, whose loading unpickles (runs) "
+                              "the code it holds; pass --trust-pickle to load it, only if you trust where it came from")
+        return load_model(cfg, role, legacy, trust_pickle=True)
+    return load_model(cfg, role, path)
 
 
 def role_env_config(cfg: TrainConfig, role: str) -> dict:
@@ -340,10 +520,11 @@ def schedule_plan(cfg: TrainConfig) -> list[PlannedPhase]:
 
 
 def scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
-    """The schedule scaled to ``timesteps`` env steps, give or take one defender rollout, in whole
-    rollouts (so that what is asked is what trains): the rounds' phases keep their share, rounded
-    to whole rollouts, and the warm-up takes the rest. Every phase keeps at least one rollout, so
-    a ``timesteps`` below one rollout per phase trains that minimum (the schedule line says so)."""
+    """The schedule scaled to ``timesteps`` env steps, give or take one rollout, in whole rollouts
+    (so that what is asked is what trains): the rounds' phases keep their share, rounded to whole
+    rollouts, and the warm-up takes the rest. Every phase keeps at least one rollout; where that
+    (or rounds without a warm-up to take the rest) cannot come within one rollout of
+    ``timesteps``, it is a ConfigError that says by how much, not a silently larger run."""
     s = cfg.schedule
     total = s.total_steps
     if total == 0:
@@ -367,9 +548,24 @@ def scale_schedule(cfg: TrainConfig, timesteps: int) -> TrainConfig:
             per_round["defender_steps"] = max(1, round(share / d)) * d
     update = {"warmup_steps": warmup, **per_round}
     try:
-        return TrainConfig.model_validate({**cfg.model_dump(), "schedule": {**s.model_dump(), **update}})
+        scaled = TrainConfig.model_validate({**cfg.model_dump(), "schedule": {**s.model_dump(), **update}})
     except ValidationError as e:
         raise ConfigError(f"--timesteps {timesteps}: {format_validation_error(e)}") from None
+    taken, slack = schedule_env_steps(scaled), max(d, a if s.rounds and s.attacker_steps else 0)
+    if abs(taken - timesteps) > slack:
+        least = (d if s.warmup_steps else 0) + s.rounds * ((a if s.attacker_steps else 0) + (d if s.defender_steps else 0))
+        why = (f"every phase takes at least one rollout ({'a warm-up and ' if s.warmup_steps else ''}schedule.rounds = "
+               f"{s.rounds} round(s) of {'attacker + ' if s.attacker_steps else ''}defender; rollouts of {d} defender"
+               f"{f' and {a} attacker' if s.attacker_steps else ''} env steps), so the least it trains is {least}")
+        if taken < least + slack and s.warmup_steps:
+            hint = f"give --timesteps >= {least} or fewer schedule.rounds"
+        else:
+            why = (f"without a warm-up to take the rest, each of the {s.rounds} round(s) trains whole defender rollouts "
+                   f"of {d} env steps, {taken} in all")
+            hint = f"give --timesteps {taken} or a schedule.warmup_steps > 0"
+        raise ConfigError(f"--timesteps {timesteps}: {why}: {abs(taken - timesteps)} env steps "
+                          f"{'more' if taken > timesteps else 'fewer'} than asked; {hint}")
+    return scaled
 
 
 def phase_seed(seed: int, index: int) -> int:
@@ -417,7 +613,7 @@ def effective_steps(model, steps: int) -> int:
 
 CHECKPOINT = "checkpoint"
 MANIFEST = "manifest.json"
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3  # 3: model files without pickles (hwattack.model_files)
 
 
 class Checkpoint:
@@ -437,12 +633,12 @@ class Checkpoint:
         self.dir = run / CHECKPOINT  # the symlink to the current unit
         self.manifest = self.dir / MANIFEST
         #: the best validated defender so far, written in the middle of a phase (each unit keeps a copy)
-        self.best_path = run / "defender_best.zip"
+        self.best_path = model_files.model_path(run, "defender_best")
 
     def exists(self) -> bool:
         return self.manifest.is_file()
 
-    def save(self, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
+    def save(self, cfg: TrainConfig, completed: int, defender, attacker, phases: list[dict], timings: list[dict],
              snapshots: list[Path], validation: dict | None = None, searched: list[dict] | None = None) -> None:
         unit = self.run / f"{CHECKPOINT}-{completed}"
         current = self._current_unit()
@@ -451,9 +647,10 @@ class Checkpoint:
         unit.mkdir()
         try:
             for role, model in (("defender", defender), ("attacker", attacker)):
-                self._write(unit / f"{role}.zip", model.save)
+                self._write(model_files.model_path(unit, role), functools.partial(save_model, cfg, role, model))
                 if getattr(model, "replay_buffer", None) is not None:
-                    self._write(unit / f"{role}_replay.pkl", model.save_replay_buffer)
+                    self._write(unit / f"{role}_replay{model_files.REPLAY_SUFFIX}",
+                                functools.partial(model_files.save_replay_buffer, model))
             if self.best_path.is_file():
                 self._write(unit / self.best_path.name, lambda path: shutil.copyfile(self.best_path, path))
             state = {
@@ -539,17 +736,14 @@ class Checkpoint:
         self._prune(keep=unit.name)
         models = {}
         for role, env in (("defender", defender_env), ("attacker", attacker_env)):
-            algo = getattr(cfg, role).algo
-            path = unit / f"{role}.zip"
+            path = model_files.model_path(unit, role)
             try:
-                models[role] = algo_class(algo).load(path, env=env, device=DEVICE)
-            except Exception as e:
-                raise ConfigError(f"cannot resume: {path} does not load ({type(e).__name__}: {one_line(e, 200)})") from None
-            replay = unit / f"{role}_replay.pkl"
-            if replay.is_file():
-                models[role].load_replay_buffer(replay)
-            if TRIM_SB3_OVERHEAD:
-                trim_sb3_overhead(models[role])
+                models[role] = load_model(cfg, role, path, env=env)
+                replay = unit / f"{role}_replay{model_files.REPLAY_SUFFIX}"
+                if replay.is_file():
+                    model_files.load_replay_buffer(models[role], replay)
+            except ConfigError as e:
+                raise ConfigError(f"cannot resume: {e}") from None
         # the best defender as it was at the boundary, not one the interrupted phase saved later
         best = unit / self.best_path.name
         if best.is_file():
@@ -578,10 +772,10 @@ def _fsync_dir(path: Path) -> None:
 CANDIDATES = "candidates"  # the run folder's validated defenders with validation.keep_candidates
 
 
-def keep_candidate(run: Path, model, step: int) -> Path:
-    """Save a validated defender as ``run/candidates/step_<step>.zip``."""
+def keep_candidate(cfg: TrainConfig, run: Path, model, step: int) -> Path:
+    """Save a validated defender as ``run/candidates/step_<step>.pt``."""
     (run / CANDIDATES).mkdir(exist_ok=True)
-    return atomic_save_model(model, run / CANDIDATES / f"step_{step}.zip")
+    return save_model(cfg, "defender", model, model_files.model_path(run / CANDIDATES, f"step_{step}"))
 
 
 def train(
@@ -622,8 +816,8 @@ def train(
         attacker = build_model(cfg.attacker.algo, cfg.attacker.hyperparams, attacker_env, seed + seeds.ATTACKER_MODEL, tb)
         completed, phases, timings, snapshot_paths, searched = 0, [], [], [], []
         state = {}
-        checkpoint.save(0, defender, attacker, phases, timings, snapshot_paths)
-    attacker_snapshots = [algo_class(cfg.attacker.algo).load(p, device=DEVICE) for p in snapshot_paths]
+        checkpoint.save(cfg, 0, defender, attacker, phases, timings, snapshot_paths)
+    attacker_snapshots = [load_model(cfg, "attacker", p) for p in snapshot_paths]
 
     best_path = checkpoint.best_path
     selector = None
@@ -636,13 +830,13 @@ def train(
     if cfg.validation.every > 0:
         selector = BestDefenderCallback(
             score=score,
-            save=lambda model: atomic_save_model(model, best_path),
+            save=functools.partial(save_model, cfg, "defender", path=best_path),
             every=cfg.validation.every,
             # on resume, the best score of the last completed phase (a better model saved in the
             # interrupted phase stays on disk and is only replaced by a better one)
             state=state.get("validation"),
             report=on_validation,
-            keep=functools.partial(keep_candidate, run) if cfg.validation.keep_candidates else None,
+            keep=functools.partial(keep_candidate, cfg, run) if cfg.validation.keep_candidates else None,
             prefer_later_within=cfg.validation.prefer_later_within,
         )
 
@@ -697,11 +891,11 @@ def train(
 
     for phase in plan[completed:]:
         if phase.role == "attacker":
-            frozen = _freeze(defender, cfg.defender.algo, snapshots_dir / f"defender_round{phase.round}.zip")
+            frozen = _freeze(cfg, "defender", defender, model_files.model_path(snapshots_dir, f"defender_round{phase.round}"))
             set_pool(attacker_env, [frozen_player(frozen, "defender", f"defender@round{phase.round}")])
             learn(attacker, phase)
-            path = snapshots_dir / f"attacker_round{phase.round}.zip"
-            attacker_snapshots.append(_freeze(attacker, cfg.attacker.algo, path))
+            path = model_files.model_path(snapshots_dir, f"attacker_round{phase.round}")
+            attacker_snapshots.append(_freeze(cfg, "attacker", attacker, path))
             snapshot_paths.append(path)
         else:
             if phase.steps == 0:
@@ -719,7 +913,7 @@ def train(
                                                       searched_attackers(cfg, searched), sched.search_probability))
             learn(defender, phase)
             record(phase.round)
-        checkpoint.save(phase.index + 1, defender, attacker, phases, timings, snapshot_paths,
+        checkpoint.save(cfg, phase.index + 1, defender, attacker, phases, timings, snapshot_paths,
                         selector.state_dict() if selector is not None else None, searched)
 
     defender_env.close()
@@ -736,7 +930,7 @@ def train(
             log(f"warning: the kept defender's mean |deviation| under {worst} is {selector.best_score:.2f}x the best "
                 f"reference's on the validation episodes: it is weak there; a longer run (--timesteps) or "
                 f"another --seed may not be")
-        defender = algo_class(cfg.defender.algo).load(best_path, device=DEVICE)
+        defender = load_model(cfg, "defender", best_path)
     return TrainResult(defender, attacker, attacker.num_timesteps, phases, timings, snapshot_paths, validation,
                        [{k: v for k, v in x.items() if k != "seconds"} for x in searched])
 
@@ -775,18 +969,29 @@ WEAK_VALIDATION = 1.5
 def validation_score(cfg: TrainConfig, model, worst: list | None = None) -> float:
     """The defender's validation score (``validation.aggregate``): the mean over ``validation.attacks``
     of its mean |deviation| [m] on the validation seeds, or its worst ratio to the best reference
-    (then ``worst``, when given, receives that cell's (name, ratio))."""
-    from hwattack.evaluation import mean_abs_deviation_batched
+    (then ``worst``, when given, receives that cell's (name, ratio)).
+
+    The evaluation engine polls the StopFlag in force at every step: once it is set (before or
+    during the validation) nothing more is played and the score is +inf, which keeps no model; the
+    training then drops the phase in progress at its own stop check (:func:`train`)."""
+    from hwattack.evaluation import mean_abs_deviation_batched, stop_in_force
+    from hwattack.interrupt import Interrupted
 
     v = cfg.validation
-    if v.aggregate == "mean":
-        attackers = spec_factories(v.attacks, "attacker")
-        scores = mean_abs_deviation_batched(cfg.scenario, ModelPlayer(model, "defender"), attackers, v.episodes, v.seed)
-        return float(np.mean(list(scores.values())))
-    learned = ModelPlayer(model, "defender")
-    scores = {name: value for scenario, attackers in validation_cells(cfg)
-              for name, value in mean_abs_deviation_batched(scenario, learned, attackers, v.episodes, v.seed).items()}
-    reference = _validation_reference(cfg)
+    stop = stop_in_force()
+    if stop is not None and stop():
+        return math.inf
+    try:
+        if v.aggregate == "mean":
+            attackers = spec_factories(v.attacks, "attacker")
+            scores = mean_abs_deviation_batched(cfg.scenario, ModelPlayer(model, "defender"), attackers, v.episodes, v.seed)
+            return float(np.mean(list(scores.values())))
+        learned = ModelPlayer(model, "defender")
+        scores = {name: value for scenario, attackers in validation_cells(cfg)
+                  for name, value in mean_abs_deviation_batched(scenario, learned, attackers, v.episodes, v.seed).items()}
+        reference = _validation_reference(cfg)
+    except Interrupted:
+        return math.inf
     name, ratio = max(((name, scores[name] / reference[name]) for name in scores), key=lambda cell: cell[1])
     if worst is not None:
         worst.append((name, ratio))
@@ -885,7 +1090,7 @@ def searched_attackers(cfg: TrainConfig, searched: list[dict]) -> list[Callable[
     return [functools.partial(wave_attack, x["params"], f"searched@round{x['round']}", most) for x in searched]
 
 
-def _freeze(model, algo: str, path: Path):
-    """An independent, frozen copy of ``model`` (saved to ``path`` as a snapshot artefact)."""
-    atomic_save_model(model, path)
-    return algo_class(algo).load(path, device=DEVICE)
+def _freeze(cfg: TrainConfig, role: str, model, path: Path):
+    """An independent, frozen copy of ``role``'s ``model`` (saved to ``path`` as a snapshot artefact)."""
+    save_model(cfg, role, model, path)
+    return load_model(cfg, role, path)

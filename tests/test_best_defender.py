@@ -106,10 +106,10 @@ def test_train_keeps_the_best_validated_defender_and_reports_it(tmp_path, monkey
     state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
     assert state["validation"]["best_score"] == 1.0
     # keep_candidates: every validated defender, as it was validated, under its step
-    kept = sorted((tmp_path / training.CANDIDATES).glob("step_*.zip"), key=lambda p: int(p.stem[5:]))
+    kept = sorted((tmp_path / training.CANDIDATES).glob("step_*.pt"), key=lambda p: int(p.stem[5:]))
     assert [int(p.stem[5:]) for p in kept] == [step for step, _ in v["history"]]
     for path, params in zip(kept, seen):
-        loaded = training.load_model(cfg.defender.algo, path)
+        loaded = training.load_model(cfg, "defender", path)
         assert all(torch.equal(a, b) for a, b in zip(loaded.policy.parameters(), params))
 
 

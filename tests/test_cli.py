@@ -30,7 +30,7 @@ for role in ("defender", "attacker"):
     ]
 TINY = TINY_COMMON + TINY_ROLE["defender"] + TINY_ROLE["attacker"]
 
-ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.zip", "attacker.zip", "metrics.json",
+ARTEFACTS = ["config.yaml", "command.txt", "run.json", "defender.pt", "attacker.pt", "metrics.json",
              "timings.json", "status.json", "evaluation.md", "evaluation.csv"]
 DEFENDERS = {"learned", "inverse_variance", "spacing_rate_gated", "median", "kalman_gated", "static:camera", "oracle"}
 ATTACKS = {"none", "constant:beacon", "switching", "constant:camera+radar", "constant", "flip:beacon", "learned"}
@@ -140,12 +140,21 @@ def test_a_new_run_never_overwrites_an_existing_folder(tmp_path):
     (["train", "--set", "scenario.attack.tau.beacon=0"], "tau of beacon is 0.0"),
     (["train", "--algo", "dqnn"], "unknown algorithm 'dqnn'"),
     (["train", "--set", "defender.hyperparams.n_stepz=3"], "unknown recurrent_ppo hyperparameter(s) ['n_stepz']"),
-    (["train", "--set", "defender.hyperparams.policy_kwargs.lstm_size=3"], "unexpected keyword argument 'lstm_size'"),
+    (["train", "--set", "defender.hyperparams.policy_kwargs.lstm_size=3"], "unknown MlpLstmPolicy argument(s) ['lstm_size']"),
+    (["train", "--set", "defender.hyperparams.n_steps=1.5"], "defender.hyperparams.n_steps = 1.5; it must be of type int"),
+    (["train", "--set", "defender.hyperparams.policy_kwargs.activation_fn=relu"],
+     "defender.hyperparams.policy_kwargs.activation_fn = 'relu' (did you mean 'ReLU'?)"),
+    (["train", "--set", "defender.hyperparams.normalize_advantage=3"], "normalize_advantage = 3; it must be of type bool"),
+    (["train", "--seed", "abc"], "Invalid value for '--seed'"),
+    (["train", "--bogus"], "No such option: --bogus"),
+    (["compare", "--dry-run", "--algos", "sac", "--set", "sac:defender.hyperparams.gamma=2"],
+     "defender.hyperparams.gamma = 2; it must be a number in [0, 1]"),
     (["train", "--set", "attacker.hyperparams.batch_size=0"], "attacker.hyperparams.batch_size = 0; it must be a number >= 1"),
     (["train", "--set", "defender.hyperparams.gamma=1.5"], "defender.hyperparams.gamma = 1.5; it must be a number in [0, 1]"),
     (["evaluate", "/nonexistent/run"], "does not exist"),
     (["evaluate", "--defender", "oracle:beacon"], "takes no sensor target"),
-    (["evaluate", "--defender", "a.zip", "--defender", "b.zip"], "--defender takes one model file per run, got 2"),
+    (["evaluate", "--defender", "a.pt", "--defender", "b.pt"], "--defender takes one model file per run, got 2"),
+    (["evaluate", "--defender", "model.zip"], "pass --trust-pickle to load it"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, pattern):
     if args[0] == "train":
@@ -155,6 +164,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, pattern):
     assert pattern in result.stderr
     assert "Traceback" not in result.output
     assert result.stderr.count("error:") == 1
+    assert len([ln for ln in result.stderr.splitlines() if ln.strip()]) == 1, "one line, no usage box"
     if args[0] == "train":
         assert not any(tmp_path.iterdir()), "a rejected config must not leave a run folder"
 
@@ -163,12 +173,12 @@ def test_truncated_model_file_gives_a_clear_error(trained_run, tmp_path):
     run, _ = trained_run
     broken = tmp_path / "run"
     broken.mkdir()
-    for name in ("config.yaml", "attacker.zip"):
+    for name in ("config.yaml", "attacker.pt"):
         (broken / name).write_bytes((run / name).read_bytes())
-    (broken / "defender.zip").write_bytes((run / "defender.zip").read_bytes()[:200])
+    (broken / "defender.pt").write_bytes((run / "defender.pt").read_bytes()[:200])
     result = runner.invoke(app, ["evaluate", str(broken)])
     assert result.exit_code == 2
-    assert "cannot load recurrent_ppo model from" in result.stderr
+    assert "defender.pt is not a model file of this package" in result.stderr
     assert not (Path(broken) / "metrics.json").exists()
 
 
@@ -199,9 +209,12 @@ def test_foreign_model_file_gives_a_clear_error(tmp_path):
     foreign = tmp_path / "model.zip"
     with zipfile.ZipFile(foreign, "w") as z:
         z.writestr("hello.txt", "not a model")
-    result = runner.invoke(app, ["evaluate", "--defender", str(foreign), "--episodes", "1"])
+    result = runner.invoke(app, ["evaluate", "--defender", str(foreign), "--episodes", "1", "--trust-pickle"])
     assert result.exit_code == 2
-    assert "cannot load recurrent_ppo model from" in result.stderr and "Traceback" not in result.output
+    assert "cannot load the SB3 model" in result.stderr and "Traceback" not in result.output
+    (tmp_path / "model.pt").write_bytes(b"not a model")
+    result = runner.invoke(app, ["evaluate", "--defender", str(tmp_path / "model.pt"), "--episodes", "1"])
+    assert result.exit_code == 2 and "is not a model file of this package" in result.stderr
 
 
 @pytest.mark.parametrize("algo,hyper", [
@@ -221,7 +234,7 @@ def test_other_sb3_algorithms_train_as_the_defender(tmp_path, algo, hyper):
     cfg = (run / "config.yaml").read_text()
     assert f"algo: {algo}" in cfg
     if algo == "sac":  # off-policy checkpoints keep the replay buffer, so a resume continues it
-        assert (run / "checkpoint" / "defender_replay.pkl").is_file()
+        assert (run / "checkpoint" / "defender_replay.npz").is_file()
     result = run_cli("evaluate", str(run), "--json")
     assert result.exit_code == 0 and json.loads(result.stdout)
 
@@ -290,13 +303,42 @@ def test_timesteps_train_what_is_asked_give_or_take_one_rollout(asked):
     assert min(s.warmup_steps, s.attacker_steps, s.defender_steps) > 0  # no phase emptied
 
 
-def test_timesteps_below_one_rollout_per_phase_train_that_minimum():
-    result = run_cli("train", "--timesteps", "4096", "--dry-run")
-    assert result.exit_code == 0
+@pytest.mark.parametrize("args, says", [
+    (["--timesteps", "4096"], "the least it trains is 8192: 4096 env steps more than asked; give --timesteps >= 8192"),
+    (["--timesteps", "4096", "--set", "schedule.rounds=10000"], "30717952 env steps more than asked"),
+    (["--timesteps", "6000", "--set", "schedule.warmup_steps=0", "--set", "schedule.rounds=5"],
+     "each of the 5 round(s) trains whole defender rollouts of 2048 env steps, 15360 in all: 9360 env steps more"),
+])
+def test_timesteps_that_cannot_be_met_within_one_rollout_are_refused_with_by_how_much(tmp_path, args, says):
+    result = run_cli("train", *args, "--out", str(tmp_path / "runs"))
+    assert result.exit_code == 2
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and says in lines[0], lines
+    assert not (tmp_path / "runs").exists(), "refused before any run folder exists"
+
+
+def test_timesteps_within_one_rollout_of_the_least_schedule_train_it():
     from hwattack.config import resolve_train_config
     from hwattack.training import scale_schedule, schedule_env_steps
 
-    assert schedule_env_steps(scale_schedule(resolve_train_config("follow"), 4096)) == 2048 + 2 * (1024 + 2048)
+    cfg = resolve_train_config("follow")
+    assert schedule_env_steps(scale_schedule(cfg, 8192 - 2048)) == 8192  # one defender rollout short: the least
+    assert schedule_env_steps(scale_schedule(cfg, 8192)) == 8192
+
+
+@pytest.mark.parametrize("setting", ["schedule.rounds=true", "schedule.warmup_steps=false", "defender.n_envs=yes",
+                                     "scenario.duration=true"])
+def test_a_yaml_boolean_is_not_a_number(setting):
+    result = run_cli("train", "--set", setting, "--dry-run")
+    key = setting.split("=")[0].rsplit(".", 1)[-1]
+    assert result.exit_code == 2 and f"{key} = " in result.stderr and "a boolean" in result.stderr, result.stderr
+
+
+def test_an_empty_out_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = run_cli("train", "--out", "", *TINY)
+    assert result.exit_code == 2 and "--out" in result.stderr, result.stderr
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_eval_episodes_sets_the_evaluation_of_a_small_run():
@@ -314,5 +356,5 @@ def test_the_schedule_line_says_why_only_when_timesteps_were_too_few():
 
     cfg = resolve_train_config("follow")
     assert schedule_line(cfg, None).endswith("264192 env steps in whole rollouts (asked: 260000)")  # phases round up
-    assert schedule_line(scale_schedule(cfg, 4096), 4096).endswith("(asked: 4096; the least that gives every phase one rollout)")
+    assert schedule_line(scale_schedule(cfg, 7000), 7000).endswith("8192 env steps in whole rollouts (asked: 7000)")
     assert "asked" not in schedule_line(scale_schedule(cfg, 10240), 10240)

@@ -107,7 +107,7 @@ def test_cells_are_computed_from_the_raw_episodes(local_grid):
         assert m["worst_case"] == max(m["worst_scripted"], m["best_response"])
     # the trained runs are real run folders with their own reproducibility bundle
     run = Path(jobs[0]["run_dir"])
-    for name in ("config.yaml", "command.txt", "run.json", "defender.zip"):
+    for name in ("config.yaml", "command.txt", "run.json", "defender.pt"):
         assert (run / name).is_file()
     assert (run / "command.txt").read_text().startswith("hwattack train --scenario beacon_only --algo ppo --seed")
 

@@ -54,7 +54,7 @@ def test_candidates_scores_every_saved_validated_defender(tmp_path):
     proc = subprocess.run(train, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run,) = out.iterdir()
-    saved = sorted(int(p.stem.removeprefix("step_")) for p in (run / "candidates").glob("step_*.zip"))
+    saved = sorted(int(p.stem.removeprefix("step_")) for p in (run / "candidates").glob("step_*.pt"))
     history = json.loads((run / "metrics.json").read_text())["validation"]
     assert saved == [step for step, _ in history["history"]] and len(saved) >= 2
 

@@ -56,7 +56,7 @@ def test_signal_saves_the_last_round_and_resume_matches_an_uninterrupted_run(tmp
     assert status["signal"] == signal.Signals(sig).name
     interrupted = json.loads((run / "metrics.json").read_text())
     assert [p["phase"] for p in interrupted["phases"]] == ["warm-up", "round 1 attacker"]
-    assert (run / "defender.zip").stat().st_size > 0 and (run / "attacker.zip").stat().st_size > 0
+    assert (run / "defender.pt").stat().st_size > 0 and (run / "attacker.pt").stat().st_size > 0
     assert not list(run.glob(".*tmp*")), "no temporary files left behind"
 
     resumed = subprocess.run([sys.executable, "-m", "hwattack", "train", "--resume", str(run)],

@@ -172,7 +172,7 @@ def assert_refused(run: Path, names: str | None = None) -> None:
 # resumed by the next. (target, n-th call in that process): the resumed process's own call count.
 # The slow sweep below kills at every call of the checkpoint's functions instead.
 CHAIN = [
-    (WRITE, 6),  # first process: save 1 (after the warm-up), between defender.zip and attacker.zip
+    (WRITE, 6),  # first process: save 1 (after the warm-up), between defender.pt and attacker.pt
     (PRUNE, 3),  # resume: after the rename of save 1, before its old unit is deleted
     (STEP, 40),  # resume: in the middle of round 1 defender
     (COMMIT, 1),  # resume: save 3's files and manifest are written, the rename not done

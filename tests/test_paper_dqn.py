@@ -16,7 +16,7 @@ from hwattack.envs.follow import FollowEnv
 from hwattack.observation import READINGS_BLOCKS, ObservationLayout
 from hwattack.paper_dqn import DiscreteGameActions, HistoryLSTM, PaperDQN, action_table
 from hwattack.players import Defence, ModelPlayer, make_player
-from hwattack.training import build_model, load_model, make_role_env
+from hwattack.training import build_model, load_model, make_role_env, save_model
 
 
 @pytest.mark.parametrize("resolution", [1, 2, 4, 6])
@@ -132,8 +132,8 @@ def test_a_trained_model_plays_as_an_embedded_opponent_with_its_own_history(tmp_
     model = build_model("paper_dqn", cfg.defender.hyperparams, env, seed=0, tensorboard_log=None)
     assert isinstance(model, PaperDQN)
     model.learn(200)
-    model.save(tmp_path / "dqn.zip")
-    loaded = load_model("paper_dqn", tmp_path / "dqn.zip")
+    save_model(cfg, "defender", model, tmp_path / "dqn.pt")
+    loaded = load_model(cfg, "defender", tmp_path / "dqn.pt")
 
     # the attacker's env observes 1 step of history; the embedded defender reads its 66
     attacker_view = FollowEnv(config={**cfg.scenario.model_dump(), "player": "attacker", "opponent": "equal"})

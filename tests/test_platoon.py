@@ -338,3 +338,65 @@ def test_a_training_batch_gives_what_training_reads_of_the_full_infos(role):
             assert {k: a[k] for k in TRAINING_INFO_KEYS} == {k: b[k] for k in TRAINING_INFO_KEYS}
             assert a["TimeLimit.truncated"] == b["TimeLimit.truncated"]
     assert ended
+
+
+def test_a_batch_of_strings_plays_each_platoon_episode_as_the_string_alone_does():
+    """evaluate plays every (defender, attacker, seed) string of a platoon in one batch
+    (evaluation.play_batch); each is the episode run_platoon_episode plays with that string alone,
+    to the last digit for scripted defenders, strings that end early on a collision included."""
+    from hwattack.evaluation import evaluate
+    from hwattack.players import model_factory, spec_factories
+
+    sc = ScenarioConfig(duration=30.0, platoon={"followers": 3, "attacked": [1, 2]}, leader={"braking_rate": 0.2, "braking_decel": 6.0})
+    defenders = spec_factories(["static:beacon", "oracle", "kalman_gated"], "defender")
+    attackers = spec_factories(["constant:beacon", "switching", "none"], "attacker")
+    batched = evaluate(sc, defenders, attackers, 2, 40)
+    alone = [run_platoon_episode(Platoon(sc), [defenders[d]() for _ in range(3)], attackers[a], 40 + i, d, a)
+             for a in attackers for d in defenders for i in range(2)]
+    assert batched == alone
+    assert 0 < sum(r.collided for r in batched) < len(batched)
+
+    cfg = TrainConfig(scenario=sc, recording={"enabled": False})
+    model = build_model("recurrent_ppo", {"policy": "MlpLstmPolicy", "n_steps": 8, "batch_size": 24,
+                                          "policy_kwargs": {"lstm_hidden_size": 8}}, make_role_env(cfg, "defender", 3, 0), 0, None)
+    learned = evaluate(sc, {"learned": model_factory(model, "defender")}, attackers, 2, 40)
+    for r, (a, i) in zip(learned, [(a, i) for a in attackers for i in range(2)]):
+        one = run_platoon_episode(Platoon(sc), [ModelPlayer(model, "defender") for _ in range(3)], attackers[a], 40 + i, "learned", a)
+        assert (r.steps, r.collided, r.first_collision_follower) == (one.steps, one.collided, one.first_collision_follower)
+        assert r.follower_mean_abs_deviation == pytest.approx(one.follower_mean_abs_deviation, rel=1e-6)
+
+
+def test_sigterm_during_a_platoon_validation_stops_training_within_ten_seconds(tmp_path):
+    """Validation polls the stop flag at every step of its batch: a SIGTERM in the middle of it
+    ends `hwattack train` within seconds as interrupted during the phase it validates (exit 143),
+    the last completed phase saved; played to its end, the validation would take tens of seconds."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from test_cli import TINY_ROLE
+    from test_interrupt import completed_phases
+
+    # one rollout per phase; the validation and its reference play 2-follower strings of 100 s, 10 per cell: tens of seconds
+    settings = ["scenario.platoon.followers=2", "schedule.rounds=1", "schedule.warmup_steps=32", "schedule.attacker_steps=32",
+                "schedule.defender_steps=32", "schedule.search_trials=0", "validation.episodes=10", "evaluation.episodes=1"]
+    cmd = [sys.executable, "-m", "hwattack", "train", "--scenario", "platoon", "--seed", "3", "--out", str(tmp_path), "--no-record",
+           *TINY_ROLE["defender"], *TINY_ROLE["attacker"], *(a for s in settings for a in ("--set", s))]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = tmp_path / "platoon_1"
+    deadline = time.monotonic() + 120
+    while completed_phases(run) < 2:  # warm-up and round-1 attacker done: the round-1 defender's 32 steps, then validation
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline, "training did not reach the round-1 defender"
+        time.sleep(0.05)
+    time.sleep(4.0)  # past the defender's two rollouts: inside the validation
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert time.monotonic() - sent < 10.0, stderr[-2000:]
+    assert proc.returncode == 143, stderr[-2000:]
+    status = json.loads((run / "status.json").read_text())
+    assert status["state"] == "interrupted" and status["stopped_during"] == "round 1 defender", status
+    assert status["signal"] == "SIGTERM" and status["completed_phases"] == 2

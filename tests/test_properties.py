@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -346,3 +347,138 @@ def test_an_accepted_schedule_trains_to_the_end(tmp_path_factory, choice):
     else:
         (run,) = out.iterdir()
         assert json.loads((run / "status.json").read_text())["state"] == "finished"
+
+
+# ------------------------------------------------------------------ hyperparameters and the other commands' flags
+
+HYPERPARAMS = ["n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "learning_rate", "ent_coef", "clip_range",
+               "normalize_advantage", "max_grad_norm", "target_kl", "use_sde", "policy", "bogus",
+               "policy_kwargs.net_arch", "policy_kwargs.activation_fn", "policy_kwargs.ortho_init",
+               "policy_kwargs.lstm_hidden_size", "policy_kwargs.optimizer_class", "policy_kwargs.optimizer_kwargs",
+               "policy_kwargs.enable_critic_lstm", "policy_kwargs.bogus"]
+# small numbers: a valid width or rollout of 10^5 builds (slowly) a model of gigabytes
+small = st.one_of(st.none(), st.booleans(), st.integers(-3, 256), st.floats(-2, 300, allow_nan=False), st.text(max_size=8))
+hyper_values = st.one_of(small, st.lists(small, max_size=3), st.dictionaries(st.sampled_from(["pi", "vf", "qf", "x"]), small, max_size=2),
+                         st.sampled_from(["ReLU", "nn.Tanh", "relu", "torch.optim.Adam", "Adam", "MlpLstmPolicy",
+                                                  "lin_1e-3", "[64, 64]", "{pi: [8], vf: [8]}", "[a]", "1.5", "true"]))
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(role=st.sampled_from(["defender", "attacker"]), key=st.sampled_from(HYPERPARAMS), value=hyper_values)
+def test_generated_hyperparameters_build_or_fail_in_one_line_naming_the_key(tmp_path_factory, role, key, value):
+    """Checked against the algorithm's (and its policy's) signature and types before any run folder:
+    never SB3's TypeError, which names no key."""
+    out = tmp_path_factory.mktemp("runs")
+    text = value if isinstance(value, str) else yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+    result = _invoke("--out", str(out), "--set", f"{role}.hyperparams.{key}={text}")
+    assert result.exit_code in (0, 2), result.output
+    if result.exit_code == 2:
+        _assert_one_line_error(result, key)
+        assert "TypeError" not in result.stderr, result.stderr
+    assert not any(out.iterdir())
+
+
+def _runs_or_refuses_in_one_line(args: list[str]):
+    result = runner.invoke(app, args)
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
+    assert result.exit_code in (0, 2), result.output
+    if result.exit_code == 2:
+        _assert_one_line_error(result)
+    return result
+
+
+def _flag_values(*choices):
+    return st.one_of(st.sampled_from(list(choices)), st.integers(-3, 300).map(str), st.sampled_from(["10000000", "99999"]),
+                     st.text(max_size=8),
+                     st.sampled_from(["", "-1", "0", "1e9", "nan", "abc", "2.5", "[]", "sac:defender.gamma=2"]))
+
+
+COMPARE_FLAGS = {
+    "--algos": _flag_values("ppo", "sac,td3", "recurrent-ppo", "dqnn", ",", "ppo,ppo"),
+    "--attacks": _flag_values("beacon", "all,switching", "platoon", "lidar"),
+    "--baselines": _flag_values("oracle", "median,kalman", "oracle:beacon", ""),
+    "--seeds": _flag_values("1", "2"),
+    "--timesteps": _flag_values("300", "64"),
+    "--br-timesteps": _flag_values("16"),
+    "--scan": _flag_values("ppo", "recurrent_ppo:gamma=0.9", "ppo:bogus=1", "dqn"),
+    "--search-trials": _flag_values("0", "8"),
+    "--episodes": _flag_values("1"),
+    "--set": _flag_values("scenario.duration=2", "ppo:defender.hyperparams.gamma=2", "sac:defender.hyperparams.n_steps=1.5",
+                          "defender.hyperparams.policy_kwargs.activation_fn=relu", "bogus=1"),
+    "--backend": _flag_values("local", "ray", "dask"),
+    "--workers": _flag_values("1", "2"),
+}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(flags=st.dictionaries(st.sampled_from(sorted(COMPARE_FLAGS)), st.just(None), min_size=1, max_size=4).flatmap(
+    lambda keys: st.fixed_dictionaries({k: COMPARE_FLAGS[k] for k in keys})))
+def test_generated_compare_flags_plan_or_fail_in_one_line(tmp_path_factory, flags):
+    """compare --dry-run refuses what the run would refuse, in one line, and writes nothing."""
+    out = tmp_path_factory.mktemp("cmp") / "out"
+    args = ["compare", "--dry-run", "--out", str(out), "--algos", "ppo", "--attacks", "beacon", "--seeds", "1",
+            "--baselines", "oracle"]
+    for flag, value in flags.items():
+        args += [flag, value]
+    result = _runs_or_refuses_in_one_line(args)
+    assert not out.exists(), "a dry run or a refusal writes nothing"
+
+
+TUNE_FLAGS = {
+    "--algo": _flag_values("ppo", "sac", "recurrent-ppo", "dqnn"),
+    "--scenario": _flag_values("follow", "switching", "nope"),
+    "--trials": _flag_values("1", "16"),
+    "--timesteps": _flag_values("50000", "4096", "64"),
+    "--set": _flag_values("scenario.duration=3", "schedule.rounds=true", "defender.hyperparams.gamma=2"),
+    "--seed": _flag_values("0", "7"),
+    "--tie-within": _flag_values("0.01", "0.5", "2"),
+    "--storage": _flag_values("missing.journal"),
+}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(flags=st.dictionaries(st.sampled_from(sorted(TUNE_FLAGS)), st.just(None), max_size=4).flatmap(
+    lambda keys: st.fixed_dictionaries({k: TUNE_FLAGS[k] for k in keys})))
+def test_generated_tune_flags_check_or_fail_in_one_line(tmp_path_factory, flags):
+    out = tmp_path_factory.mktemp("tune") / "out"
+    args = ["tune", "--dry-run", "--out", str(out), *(["--algo", "ppo"] if "--algo" not in flags else [])]
+    for flag, value in flags.items():
+        args += [flag, value]
+    result = _runs_or_refuses_in_one_line(args)
+    assert not out.exists(), "a dry run or a refusal makes no study folder"
+
+
+RECORD_FLAGS = {
+    "--defender": _flag_values("kalman", "oracle", "static:camera", "learned", "oracle:beacon", "model.pt", "model.zip"),
+    "--attacker": _flag_values("switching", "constant:beacon", "flip:radar", "learned", "seesaw:camera+camera"),
+    "--scenario": _flag_values("follow", "platoon", "nope"),
+    "--set": _flag_values("scenario.duration=1", "scenario.duration=0", "scenario.dt=2.5", "bogus=1"),
+    "--episodes": _flag_values("1"),
+    "--seed": _flag_values("0", "5"),
+    "--frame-every": _flag_values("0", "50"),
+    "--out": _flag_values("x.rrd", "x.txt", "."),
+}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(flags=st.dictionaries(st.sampled_from(sorted(RECORD_FLAGS)), st.just(None), max_size=4).flatmap(
+    lambda keys: st.fixed_dictionaries({k: RECORD_FLAGS[k] for k in keys})))
+def test_generated_record_flags_record_or_fail_in_one_line(tmp_path_factory, flags):
+    folder = tmp_path_factory.mktemp("rec")
+    flags = dict(flags)
+    flags.setdefault("--defender", "kalman")
+    flags.setdefault("--attacker", "switching")
+    flags.setdefault("--frame-every", "0")
+    if flags.get("--out") in ("x.rrd", "x.txt"):
+        flags["--out"] = str(folder / flags["--out"])
+    args = ["record", "--set", "scenario.duration=1", "--episodes", "1"]
+    for flag, value in flags.items():
+        args += [flag, value]
+    here = os.getcwd()
+    os.chdir(folder)  # the default --out is recordings/ of the working directory
+    try:
+        result = _runs_or_refuses_in_one_line(args)
+    finally:
+        os.chdir(here)
+    if result.exit_code == 2:
+        assert not [p for p in folder.rglob("*") if p.suffix == ".rrd"], "a refusal writes no recording"

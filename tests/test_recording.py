@@ -472,22 +472,22 @@ def test_cli_record_run_folder(tmp_path):
     import yaml
 
     from hwattack.config import TrainConfig
-    from hwattack.runs import atomic_save_model
-    from hwattack.training import build_model, make_role_env
+    from hwattack.training import build_model, make_role_env, save_model
 
+    hp = {"n_steps": 8, "batch_size": 8}
     cfg = TrainConfig.model_validate(
-        {"scenario": {"duration": 2.0}, "defender": {"algo": "ppo", "n_envs": 1}, "attacker": {"algo": "ppo", "n_envs": 1},
-         "evaluation": {"seed": 77}}
+        {"scenario": {"duration": 2.0}, "defender": {"algo": "ppo", "n_envs": 1, "hyperparams": hp},
+         "attacker": {"algo": "ppo", "n_envs": 1, "hyperparams": hp}, "evaluation": {"seed": 77}}
     )
     run = tmp_path / "follow_1"
     run.mkdir()
     (run / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
     for role in ("defender", "attacker"):
-        model = build_model("ppo", {"n_steps": 8, "batch_size": 8}, make_role_env(cfg, role, 1, 0), 0, None)
-        atomic_save_model(model, run / f"{role}.zip")
+        model = build_model("ppo", hp, make_role_env(cfg, role, 1, 0), 0, None)
+        save_model(cfg, role, model, run / f"{role}.pt")
     res = CliRunner().invoke(app(), ["record", str(run), "--frame-every", "0"])
     assert res.exit_code == 0, res.output
-    assert "pickles" in res.output  # the pickle warning
+    assert "pickles" not in res.output  # model files of this package load without unpickling: no warning
     [rrd] = (run / "recordings").glob("*.rrd")
     assert rrd.name == "learned_vs_learned_seed77.rrd"
     data = read_rrd(rrd)

@@ -165,8 +165,8 @@ STATE_FILES = {  # file -> the command that reads it
     "status.json": "resume",
     "checkpoint/manifest.json": "resume",
     "checkpoint/state.json": "resume",
-    "checkpoint/defender.zip": "resume",
-    "checkpoint/defender_best.zip": "resume",
+    "checkpoint/defender.pt": "resume",
+    "checkpoint/defender_best.pt": "resume",
 }
 
 

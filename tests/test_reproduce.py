@@ -36,7 +36,7 @@ for _role in ("defender", "attacker"):
         "--set", f"{_role}.hyperparams.policy_kwargs.net_arch=[8]",
     ]
 SEED = 7
-RUN_FILES = ["config.yaml", "command.txt", "run.json", "status.json", "defender.zip", "attacker.zip",
+RUN_FILES = ["config.yaml", "command.txt", "run.json", "status.json", "defender.pt", "attacker.pt",
              "metrics.json", "timings.json", "traces.npz"]
 
 runner = CliRunner()
@@ -138,13 +138,13 @@ def test_numbers_are_finite_and_each_cell_is_the_mean_of_its_episodes(reproduced
 
 @pytest.mark.parametrize("law", LAWS)
 def test_an_episode_replayed_from_the_saved_models_gives_the_reported_numbers(reproduced, law):
-    """The learned defender against the learned attacker, first seed, from defender.zip and
-    attacker.zip, scored here from the env's own infos."""
+    """The learned defender against the learned attacker, first seed, from defender.pt and
+    attacker.pt, scored here from the env's own infos."""
     out, results = reproduced
     run = out / law / "att2beacon"
     cfg = TrainConfig.model_validate(load_yaml(run / "config.yaml"))
-    defender = ModelPlayer(load_model(cfg.defender.algo, run / "defender.zip"), "defender")
-    attacker_model = load_model(cfg.attacker.algo, run / "attacker.zip")
+    defender = ModelPlayer(load_model(cfg, "defender", run / "defender.pt"), "defender")
+    attacker_model = load_model(cfg, "attacker", run / "attacker.pt")
     env = evaluation.make_eval_env(cfg.scenario)
     env.set_opponents([lambda: ModelPlayer(attacker_model, "attacker")])
     _, info = env.reset(seed=1_000_000)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 import sys
 
@@ -22,6 +23,30 @@ class _Boundary(typer.core.TyperGroup):
     the program itself (HWATTACK_TRACEBACK=1 shows its traceback), 130 / 143 for SIGINT / SIGTERM.
     The signals raise inside the command (interrupt.signals_raise), so its ``finally`` blocks end
     child processes and remove temp files first."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        """A bad flag or value is one line too (``error: ... (see 'hwattack train --help')``, exit 2),
+        not click's usage box: the box stays for ``--help`` and for a bare ``hwattack``."""
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        # typer's click (vendored as typer._click) is reached through its public bases only
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except typer.Abort:
+            console.print("aborted", highlight=False)
+            sys.exit(1)
+        except BrokenPipeError:  # `hwattack ... | head`: the reader has gone, nothing is left to say
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            sys.exit(1)
+        except typer.TyperException as e:
+            if type(e).__name__ == "NoArgsIsHelpError":  # `hwattack` alone: the help, as click shows it
+                e.show()
+                sys.exit(e.exit_code)
+            ctx = getattr(e, "ctx", None)  # a usage error (a bad flag or value) knows its command
+            hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            print_error(f"{e.format_message()}{hint}")
+            sys.exit(getattr(e, "exit_code", 2))
+        sys.exit(code if isinstance(code, int) else 0)
 
     def invoke(self, ctx):
         with signals_raise():
@@ -85,6 +110,17 @@ def _single_torch_thread(
 
 for command in (train, evaluate, record, compare, reproduce, tune, scenarios):
     command.register(app)
+
+
+def _reflow(doc: str) -> str:
+    """A docstring's paragraphs each on one line: rich wraps them to the terminal, and a line break
+    kept from the source would leave a word alone on a line."""
+    return "\n\n".join(" ".join(p.split()) for p in inspect.cleandoc(doc).split("\n\n"))
+
+
+for info in app.registered_commands:
+    if info.help is None and info.callback is not None and info.callback.__doc__:
+        info.help = _reflow(info.callback.__doc__)
 
 __all__ = ["app", "common", "main"]
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -20,11 +21,19 @@ from hwattack.config import ConfigError, TrainConfig, one_line
 #: ENOSPC and EDQUOT: the machine, not the input, is at fault (exit 1, not 2).
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
-# Logs and pipes get a wide table instead of rich's 80-column default.
-console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
-out = Console(width=None if sys.stdout.isatty() else 120)
+def _width(stream) -> int | None:
+    """A terminal's own width, or COLUMNS where it is set (rich reads it); logs and pipes without
+    it get 120 columns instead of rich's 80."""
+    return None if stream.isatty() or os.environ.get("COLUMNS", "").isdigit() else 120
 
-PICKLE_WARNING = "SB3 model files are pickles: load only files you trust."
+
+# messages on stderr are log lines, never wrapped mid-sentence (a table or a bar still fits the width)
+console = Console(stderr=True, width=_width(sys.stderr), soft_wrap=True)
+out = Console(width=_width(sys.stdout))
+
+PICKLE_WARNING = "warning: SB3 .zip model files are pickles, and loading one runs the code it holds: load only files you trust"
+#: The one flag that lets a command unpickle an SB3 .zip (hwattack.model_files).
+TRUST_PICKLE_HELP = "Also load SB3 .zip model files (an earlier version's run folders, models from elsewhere): they are pickles, and loading one runs the code it holds."
 
 
 def print_error(message: str) -> None:
@@ -122,10 +131,26 @@ def print_rows(rows, as_json: bool, title: str) -> None:
         out.print(evaluation.to_rich_table(rows, title=title))
 
 
-def load_model(algo: str, path: Path):
+def load_model(cfg: TrainConfig, role: str, path: Path, trust_pickle: bool = False):
+    """``role``'s model file at ``path`` rebuilt on ``cfg``'s scenario; a file that is not one of this
+    package's (an SB3 .zip without ``trust_pickle``, a planted pickle, a damaged file) is one line."""
     from hwattack.training import load_model as load
 
+    if trust_pickle and path.suffix == ".zip":
+        console.print(f"loading {path} ({PICKLE_WARNING})", highlight=False, soft_wrap=True)
     try:
-        return load(algo, path)
+        return load(cfg, role, path, trust_pickle=trust_pickle)
+    except ConfigError as e:
+        fail(str(e))
+
+
+def load_run_model(run_dir: Path, cfg: TrainConfig, role: str, trust_pickle: bool = False):
+    """A run folder's trained model of ``role`` (an earlier version's SB3 .zip with ``trust_pickle``)."""
+    from hwattack.training import load_run_model as load
+
+    if trust_pickle and not (run_dir / f"{role}.pt").is_file():
+        console.print(f"loading {run_dir / f'{role}.zip'} ({PICKLE_WARNING})", highlight=False, soft_wrap=True)
+    try:
+        return load(run_dir, cfg, role, trust_pickle)
     except ConfigError as e:
         fail(str(e))

@@ -6,6 +6,7 @@ attacks, including a fresh best-response attacker per defender (exploitability).
 
 from __future__ import annotations
 
+import shlex
 import time
 from datetime import datetime
 from pathlib import Path
@@ -17,6 +18,8 @@ from hwattack import seeds
 from hwattack.scan import DEFAULT_MEMBERS
 
 DEFAULT_ALGOS = "recurrent-ppo,ppo,a2c,sac,td3,tqc,paper-dqn"
+#: Far past any grid a machine runs, low enough that planning one is instant.
+MAX_SEEDS = 1000
 
 
 def _split(text: str) -> list[str]:
@@ -30,7 +33,7 @@ def compare(
         "equal,inverse_variance,kalman,median,kalman_gated,oracle", "--baselines",
         help="Baseline defenders scored on the same episodes (empty: none).",
     ),
-    seeds: int = typer.Option(3, "--seeds", min=1, help="Training seeds 0..N-1 per algorithm and setting."),
+    seeds: int = typer.Option(3, "--seeds", min=1, max=MAX_SEEDS, help="Training seeds 0..N-1 per algorithm and setting."),
     timesteps: int = typer.Option(50_000, "--timesteps", "-n", min=1, help="Training env steps per run (the schedule is scaled to it)."),
     br_timesteps: int = typer.Option(20_000, "--br-timesteps", min=1, help="Env steps of each learned attacker of the best-response scan."),
     scan: str = typer.Option(
@@ -39,13 +42,13 @@ def compare(
     ),
     search_trials: int = typer.Option(32, "--search-trials", help="Proposals of the scan's search-based attacker (0: none)."),
     bootstrap_reps: Optional[int] = typer.Option(None, "--bootstrap-reps", min=1, help="Bootstrap resamples of the confidence intervals (default 2000)."),
-    episodes: int = typer.Option(10, "--episodes", min=1, help="Evaluation episodes per attack and defender."),
+    episodes: int = typer.Option(10, "--episodes", min=1, max=100_000, help="Evaluation episodes per attack and defender."),
     eval_seed: int = typer.Option(seeds.COMPARE, "--eval-seed", min=0, help="First evaluation episode seed (apart from training seeds)."),
     set_: list[str] = typer.Option([], "--set", help="Override for every run, or `ALGO:key=value` for one algorithm's runs (repeatable)."),
     backend: str = typer.Option("local", "--backend", help="local (a process pool) or ray (tasks on a running cluster)."),
     address: Optional[str] = typer.Option(None, "--address", help="With --backend ray: the cluster, e.g. 127.0.0.1:6379."),
-    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local processes (default: one per core)."),
-    out_dir: Optional[Path] = typer.Option(None, "--out", help="Output folder (default runs/compare-DATE); re-running reuses its finished jobs."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, max=256, help="Local processes (default: one per core)."),
+    out_dir: Optional[str] = typer.Option(None, "--out", help="Output folder (default runs/compare-DATE); re-running reuses its finished jobs."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List the runs it would make, and exit."),
 ) -> None:
     """Compare defender algorithms and baselines under the same attacks: scripted attacks and a
@@ -53,7 +56,7 @@ def compare(
     (rliable) and mean ± std over seeds, in OUT/compare.md."""
     from hwattack import compare as cmp
     from hwattack import runs
-    from hwattack.cli.common import PICKLE_WARNING, console, fail, out, progress
+    from hwattack.cli.common import console, fail, out, progress
     from hwattack.config import ConfigError
     from hwattack.interrupt import exit_code
 
@@ -66,7 +69,9 @@ def compare(
             cmp.check_reachable(address)
         except ConfigError as e:
             fail(str(e))
-    out_path = out_dir or Path("runs") / f"compare-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    if out_dir is not None and not out_dir.strip():
+        fail("--out is empty; give the folder of the comparison, e.g. --out runs/comparison")
+    out_path = Path(out_dir) if out_dir is not None else Path("runs") / f"compare-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     if out_path.exists() and not out_path.is_dir():
         fail(f"--out {str(out_path)!r} is a file; give a folder")
     try:
@@ -86,7 +91,7 @@ def compare(
 
         t = Table(title=f"{len(jobs)} runs ({len(finished)} finished already) into {out_path}")
         for column in ("run", "trains", "train steps", "best-response scan", "episodes per attack", "status"):
-            t.add_column(column)
+            t.add_column(column, overflow="fold", no_wrap=False)  # a run's name whole: its seed tells runs apart
         for i, job in enumerate(jobs):
             members = f"{len(job.scan)} x {job.br_timesteps} steps" + (f" + search {job.search_trials}" if job.search_trials else "")
             t.add_row(job.name, "yes" if job.trained else "baseline", str(job.timesteps), members,
@@ -96,74 +101,80 @@ def compare(
 
     command = runs.command_line()
     (out_path / "jobs").mkdir(parents=True, exist_ok=True)
-    runs.atomic_write_text(out_path / "command.txt", command + "\n")
-    runs.atomic_write_json(out_path / "run.json", {"command": command, "versions": runs.versions(),
-                                                   "backend": backend, "address": address})
-    todo = [job for i, job in enumerate(jobs) if i not in finished]
-    n_workers = 1 if backend == "ray" else (workers or cmp.default_workers(len(todo)))
-    console.print(
-        f"{len(jobs)} runs into [bold]{out_path}[/] ({len(finished)} finished already); backend {backend}"
-        + (f" at {address}" if backend == "ray" else f", {n_workers} process(es)")
-        + f". {PICKLE_WARNING}",
-        highlight=False,
-    )
+    with runs.writer_lock(out_path, "compare folder"):  # one writer at a time; finished jobs stay either way
+        runs.atomic_write_text(out_path / "command.txt", command + "\n")
+        runs.atomic_write_json(out_path / "run.json", {"command": command, "versions": runs.versions(),
+                                                       "backend": backend, "address": address})
+        todo = [job for i, job in enumerate(jobs) if i not in finished]
+        n_workers = 1 if backend == "ray" else (workers or cmp.default_workers(len(todo)))
+        console.print(
+            f"{len(jobs)} runs into [bold]{out_path}[/] ({len(finished)} finished already); backend {backend}"
+            + (f" at {address}" if backend == "ray" else f", {n_workers} process(es)"),
+            highlight=False,
+        )
 
-    started = time.perf_counter()
-    with progress() as bar:
-        task = bar.add_task("compare", total=len(jobs), completed=len(finished))
+        started = time.perf_counter()
+        with progress() as bar:
+            # the bar counts work (env steps), not runs: a baseline's run is far shorter than a trained one
+            work = {job.name: job.work for job in jobs}
+            runs_done = [len(finished)]
+            task = bar.add_task(f"compare: {len(finished)}/{len(jobs)} runs", total=sum(work.values()),
+                                completed=sum(work[j.name] for i, j in enumerate(jobs) if i in finished))
 
-        def done(job, result) -> None:
-            runs.atomic_write_json(cmp.job_file(out_path, job), result)
-            m = cmp.job_metrics(result)
-            bar.console.print(
-                f"{job.name}: worst case |dev| {m['worst_case']:.3g} m (strongest of the scan {m['best_response']:.3g} m), "
-                f"{result['seconds']['total']:.0f} s",
-                highlight=False,
-            )
-            bar.advance(task, 1)
+            def done(job, result) -> None:
+                runs.atomic_write_json(cmp.job_file(out_path, job), result)
+                m = cmp.job_metrics(result)
+                bar.console.print(
+                    f"{job.name}: worst case |dev| {m['worst_case']:.3g} m (strongest of the scan {m['best_response']:.3g} m), "
+                    f"{result['seconds']['total']:.0f} s",
+                    highlight=False,
+                )
+                runs_done[0] += 1
+                bar.update(task, advance=work[job.name], description=f"compare: {runs_done[0]}/{len(jobs)} runs")
 
-        try:
-            new = cmp.run_grid(todo, backend=backend, workers=workers, address=address, on_done=done)
-        except ConfigError as e:
-            fail(str(e))
-        except KeyboardInterrupt as e:  # SIGINT or SIGTERM; run_grid has ended the workers
-            console.print(
-                f"[bold yellow]{getattr(e, 'signal_name', 'SIGINT')}[/]: stopped; the finished runs are saved in "
-                f"{out_path / 'jobs'} and the same command continues from them",
-                highlight=False,
-            )
-            raise typer.Exit(code=exit_code(e)) from None
-    wall = time.perf_counter() - started
+            try:
+                new = cmp.run_grid(todo, backend=backend, workers=workers, address=address, on_done=done)
+            except ConfigError as e:
+                fail(str(e))
+            except KeyboardInterrupt as e:  # SIGINT or SIGTERM; run_grid has ended the workers
+                again = command if out_dir is not None else f"{command} --out {shlex.quote(str(out_path))}"
+                console.print(
+                    f"[bold yellow]{getattr(e, 'signal_name', 'SIGINT')}[/]: stopped; the finished runs are saved in "
+                    f"{out_path / 'jobs'}; continue with: {again}",
+                    highlight=False, soft_wrap=True,
+                )
+                raise typer.Exit(code=exit_code(e)) from None
+        wall = time.perf_counter() - started
 
-    by_name = {r["name"]: r for r in [*finished.values(), *new]}
-    results = [by_name[job.name] for job in jobs]
-    rows = cmp.table(jobs, results)
-    caption = cmp.caption(jobs, wall, command, results, resumed=len(finished))
-    console.print("statistics: rliable's stratified bootstrap ...", highlight=False)
-    stats = cmp.setting_statistics(jobs, results, bootstrap_reps)
-    plots = [cmp.plot_curves(jobs, results, rows, out_path / f"curves-{s}.png", s) for s in dict.fromkeys(j.setting for j in jobs)]
-    plots = [p for p in plots if p is not None] + cmp.plot_statistics(stats, out_path, bootstrap_reps)
-    document = cmp.document(jobs, results, rows, stats, caption, plots)
-    runs.atomic_write_text(out_path / "compare.md", document)
-    runs.atomic_write_text(out_path / "compare.csv", cmp.to_csv(rows))
-    trained = {j.defender: j.trained for j in jobs}
-    runs.atomic_write_text(out_path / "statistics.csv", cmp.statistics_table(stats, trained).csv())
-    runs.atomic_write_json(out_path / "compare.json", {
-        "command": command,
-        "caption": caption,
-        "wall_seconds": round(wall, 1),
-        "table": [{"setting": r.setting, "defender": r.defender, "trained": r.trained, "seeds": r.seeds,
-                   "episodes": r.episodes, "attacks": r.attacks, "values": r.values} for r in rows],
-        "statistics": [{"setting": st.setting, "estimates": st.estimates, "probability_of_improvement": st.improvement}
-                       for st in stats],
-        "jobs": results,
-    })
-    out.print(document, highlight=False, markup=False)
-    console.print(
-        f"wrote {out_path / 'compare.md'}, compare.csv, statistics.csv, compare.json"
-        + "".join(f", {p.name}" for p in plots),
-        highlight=False,
-    )
+        by_name = {r["name"]: r for r in [*finished.values(), *new]}
+        results = [by_name[job.name] for job in jobs]
+        rows = cmp.table(jobs, results)
+        caption = cmp.caption(jobs, wall, command, results, resumed=len(finished))
+        console.print("statistics: rliable's stratified bootstrap ...", highlight=False)
+        stats = cmp.setting_statistics(jobs, results, bootstrap_reps)
+        plots = [cmp.plot_curves(jobs, results, rows, out_path / f"curves-{s}.png", s) for s in dict.fromkeys(j.setting for j in jobs)]
+        plots = [p for p in plots if p is not None] + cmp.plot_statistics(stats, out_path, bootstrap_reps)
+        document = cmp.document(jobs, results, rows, stats, caption, plots)
+        runs.atomic_write_text(out_path / "compare.md", document)
+        runs.atomic_write_text(out_path / "compare.csv", cmp.to_csv(rows))
+        trained = {j.defender: j.trained for j in jobs}
+        runs.atomic_write_text(out_path / "statistics.csv", cmp.statistics_table(stats, trained).csv())
+        runs.atomic_write_json(out_path / "compare.json", {
+            "command": command,
+            "caption": caption,
+            "wall_seconds": round(wall, 1),
+            "table": [{"setting": r.setting, "defender": r.defender, "trained": r.trained, "seeds": r.seeds,
+                       "episodes": r.episodes, "attacks": r.attacks, "values": r.values} for r in rows],
+            "statistics": [{"setting": st.setting, "estimates": st.estimates, "probability_of_improvement": st.improvement}
+                           for st in stats],
+            "jobs": results,
+        })
+        out.print(document, highlight=False, markup=False)
+        console.print(
+            f"wrote {out_path / 'compare.md'}, compare.csv, statistics.csv, compare.json"
+            + "".join(f", {p.name}" for p in plots),
+            highlight=False,
+        )
 
 
 def register(app: typer.Typer) -> None:

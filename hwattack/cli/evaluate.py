@@ -7,21 +7,23 @@ from typing import Optional
 
 import typer
 
-from hwattack.cli.common import PICKLE_WARNING, caption, console, evaluate_cells, fail, load_model, print_rows
-from hwattack.config import override_config, resolve_train_config
+from hwattack.cli.common import (TRUST_PICKLE_HELP, caption, console, evaluate_cells, fail, load_model, load_run_model,
+                                 print_rows)
+from hwattack.config import ALGOS, override_config, resolve_train_config
 
 
 def evaluate(
     run_dir: Optional[Path] = typer.Argument(None, help="A run folder written by `hwattack train`."),
     scenario: str = typer.Option("follow", "--scenario", "-s", help="Scenario, when no run folder is given."),
-    defender: list[str] = typer.Option([], "--defender", help="Baseline spec (repeatable) or one model .zip."),
-    attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec (repeatable) or one model .zip."),
-    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of model files given with --defender/--attacker: recurrent_ppo, ppo, a2c, sac, td3, tqc, ddpg, paper_dqn (or recurrent-ppo, paper-dqn)."),
+    defender: list[str] = typer.Option([], "--defender", help="Baseline spec (repeatable) or one model file (.pt; .zip with --trust-pickle)."),
+    attacker: list[str] = typer.Option([], "--attacker", help="Scripted spec (repeatable) or one model file (.pt; .zip with --trust-pickle)."),
+    algo: str = typer.Option("recurrent_ppo", "--algo", help="Algorithm of SB3 .zip files given with --defender/--attacker (a .pt file names its own): recurrent_ppo, ppo, a2c, sac, td3, tqc, ddpg, paper_dqn (or recurrent-ppo, paper-dqn)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="Episodes per cell."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="First evaluation seed."),
     set_: list[str] = typer.Option([], "--set", help="Override a dotted key (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print the table as JSON."),
     replay: bool = typer.Option(False, "--replay", help="Play a run folder's episodes again instead of printing its saved table."),
+    trust_pickle: bool = typer.Option(False, "--trust-pickle", help=TRUST_PICKLE_HELP),
 ) -> None:
     """Print the evaluation table of a run folder (the saved one unless --replay or other players,
     episodes or settings are asked for), or of named defenders and attackers."""
@@ -59,14 +61,21 @@ def evaluate(
         if not specs:
             continue
         named[role] = []
-        model_files = [spec for spec in specs if spec.endswith(".zip")]
+        model_files = [spec for spec in specs if spec.endswith((".zip", ".pt"))]
         if len(model_files) > 1:  # the table has one "learned" row per role
             fail(f"--{role} takes one model file per run, got {len(model_files)} ({', '.join(model_files)}); "
                  "evaluate them one at a time")
         for spec in specs:
-            if spec.endswith(".zip"):
-                console.print(f"loading {spec} ({PICKLE_WARNING})")
-                models[role] = load_model(algo.replace("-", "_"), Path(spec))
+            if spec.endswith((".zip", ".pt")):
+                if spec.endswith(".zip") and not trust_pickle:
+                    fail(f"--{role} {spec}: an SB3 .zip model file is a pickle, and loading it runs the code it holds; "
+                         "pass --trust-pickle to load it, only if you trust where it came from")
+                if spec.endswith(".zip"):
+                    if algo.replace("-", "_") not in ALGOS:
+                        fail(f"--algo {algo!r}; valid choices: {list(ALGOS)}")
+                    role_cfg = getattr(cfg, role).model_copy(update={"algo": algo.replace("-", "_")})
+                    cfg = cfg.model_copy(update={role: role_cfg})
+                models[role] = load_model(cfg, role, Path(spec), trust_pickle)
                 continue
             try:
                 validate_spec(spec, role)
@@ -74,9 +83,8 @@ def evaluate(
                 fail(str(e))
             named[role].append(spec)
     if run_dir is not None and not defender and not attacker:
-        console.print(f"loading the run's defender.zip and attacker.zip ({PICKLE_WARNING})")
-        models["defender"] = load_model(cfg.defender.algo, run_dir / "defender.zip")
-        models["attacker"] = load_model(cfg.attacker.algo, run_dir / "attacker.zip")
+        models["defender"] = load_run_model(run_dir, cfg, "defender", trust_pickle)
+        models["attacker"] = load_run_model(run_dir, cfg, "attacker", trust_pickle)
     rows, _, _ = evaluate_cells(cfg, models.get("defender"), models.get("attacker"), named["defender"], named["attacker"])
     print_rows(rows, as_json, caption(cfg, trained))
 

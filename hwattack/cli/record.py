@@ -17,10 +17,10 @@ LEARNED = "learned"
 def record(
     run_dir: Optional[Path] = typer.Argument(None, help="A run folder written by `hwattack train` (plays its models)."),
     defender: Optional[str] = typer.Option(
-        None, "--defender", help="Baseline defender spec, e.g. kalman_gated; `learned` is the run's defender.zip."
+        None, "--defender", help="Baseline defender spec, e.g. kalman_gated; `learned` is the run's trained defender."
     ),
     attacker: Optional[str] = typer.Option(
-        None, "--attacker", help="Scripted attacker spec, e.g. constant:beacon; `learned` is the run's attacker.zip."
+        None, "--attacker", help="Scripted attacker spec, e.g. constant:beacon; `learned` is the run's trained attacker."
     ),
     scenario: Optional[str] = typer.Option(None, "--scenario", "-s", help="Scenario when no run folder is given (default follow)."),
     set_: list[str] = typer.Option([], "--set", help="Override a dotted key, e.g. scenario.duration=20 (repeatable)."),
@@ -30,6 +30,7 @@ def record(
     frame_every: int = typer.Option(10, "--frame-every", min=0, help="Log the highway-env picture every K steps (0: never)."),
     png: bool = typer.Option(False, "--png", help="Also write a PNG summary of the first episode next to the .rrd."),
     label: Optional[str] = typer.Option(None, "--label", help="A label for the events, e.g. `round 2` (default: the run folder's name)."),
+    trust_pickle: bool = typer.Option(False, "--trust-pickle", help="Also load an earlier version's SB3 .zip models: they are pickles, and loading one runs the code it holds."),
 ) -> None:
     """Record seeded episodes into one .rrd file for the Rerun viewer (no display needed)."""
     from hwattack import recording
@@ -64,9 +65,7 @@ def record(
     factories = {}
     for role, spec in (("defender", defender), ("attacker", attacker)):
         if spec == LEARNED:
-            algo = getattr(cfg, role).algo
-            cli.console.print(f"loading {run_dir / f'{role}.zip'} ({cli.PICKLE_WARNING})", highlight=False, soft_wrap=True)
-            model = cli.load_model(algo, run_dir / f"{role}.zip")
+            model = cli.load_run_model(run_dir, cfg, role, trust_pickle)
             factories[role] = learned_player(cfg, model, role, LEARNED)
         else:
             try:

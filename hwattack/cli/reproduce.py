@@ -56,59 +56,60 @@ def reproduce(
         cli.console.print(f"drew seed [bold]{seed}[/] (repeat with --seed {seed})")
     args = rp.Args(out=out_dir, seed=seed, episodes=episodes, timesteps=timesteps, overrides=list(set_), algo=algo, laws=laws)
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs.atomic_write_text(out_dir / "command.txt", runs.command_line() + "\n")
-    cli.console.print(f"reproducing into [bold]{out_dir}[/]  seed [bold]{seed}[/]  (warning: {cli.PICKLE_WARNING})")
-    for law_name, law_configs in configs.items():
-        for name, cfg in law_configs.items():
-            s = cfg.schedule
-            cli.console.print(
-                f"{law_name}/{name} ({rp.EXPERIMENTS[name]}): defender {cfg.defender.algo}, attacker {cfg.attacker.algo}; warm-up "
-                f"{s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender {s.defender_steps} steps; "
-                f"{episodes} episode(s) of {cfg.scenario.duration:g} s per cell",
-                highlight=False,
-            )
-
-    started = time.perf_counter()
-    with StopFlag() as stop:
-        try:
-            with cli.progress() as bar:
-                tasks: dict[str, int] = {}
-
-                def task(description: str, total: int):
-                    tasks[description] = bar.add_task(description, total=total)
-
-                    def advance(n: int) -> None:
-                        bar.advance(tasks[description], n)
-                        stop.check(description)
-
-                    return advance
-
-                hooks = rp.Hooks(
-                    log=bar.console.print,
-                    task=task,
-                    retotal=lambda description, total: bar.update(tasks[description], total=total),
-                    stop=stop,
+    with runs.writer_lock(out_dir, "reproduce folder"):  # one writer at a time
+        runs.atomic_write_text(out_dir / "command.txt", runs.command_line() + "\n")
+        cli.console.print(f"reproducing into [bold]{out_dir}[/]  seed [bold]{seed}[/]")
+        for law_name, law_configs in configs.items():
+            for name, cfg in law_configs.items():
+                s = cfg.schedule
+                cli.console.print(
+                    f"{law_name}/{name} ({rp.EXPERIMENTS[name]}): defender {cfg.defender.algo}, attacker {cfg.attacker.algo}; warm-up "
+                    f"{s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender {s.defender_steps} steps; "
+                    f"{episodes} episode(s) of {cfg.scenario.duration:g} s per cell",
+                    highlight=False,
                 )
-                results = rp.run(args, configs, hooks)
-        except Interrupted as e:
-            for law_name, law_configs in configs.items():
-                for name in law_configs:
-                    run = out_dir / law_name / name
-                    if runs.read_status(run).get("state") == "running":
-                        runs.write_status(run, "interrupted", stopped_during=e.where, signal=e.signal_name)
-            cli.console.print(
-                f"[bold yellow]{e.signal_name}[/] during {e.where}: stopped; {out_dir} holds what was finished. "
-                "reproduce does not resume: run it again into a new folder.",
-                highlight=False,
-            )
-            raise typer.Exit(code=130 if e.signal_name == "SIGINT" else 143)
-        except (ConfigError, ValueError, OSError) as e:
-            cli.fail(str(e))
-    rows = rp.headline(results)
-    for law_name in results["laws"]:  # one table per law: eleven columns fit no wider terminal
-        cli.out.print(_table([r for r in rows if r["law"] == law_name], results, law_name))
-    cli.out.print(_claim_table(results["claim_10m"]))
-    cli.console.print(f"done in {time.perf_counter() - started:.0f} s; results in [bold]{out_dir / 'results.json'}[/]")
+
+        started = time.perf_counter()
+        with StopFlag() as stop:
+            try:
+                with cli.progress() as bar:
+                    tasks: dict[str, int] = {}
+
+                    def task(description: str, total: int):
+                        tasks[description] = bar.add_task(description, total=total)
+
+                        def advance(n: int) -> None:
+                            bar.advance(tasks[description], n)
+                            stop.check(description)
+
+                        return advance
+
+                    hooks = rp.Hooks(
+                        log=bar.console.print,
+                        task=task,
+                        retotal=lambda description, total: bar.update(tasks[description], total=total),
+                        stop=stop,
+                    )
+                    results = rp.run(args, configs, hooks)
+            except Interrupted as e:
+                for law_name, law_configs in configs.items():
+                    for name in law_configs:
+                        run = out_dir / law_name / name
+                        if runs.read_status(run).get("state") == "running":
+                            runs.write_status(run, "interrupted", stopped_during=e.where, signal=e.signal_name)
+                cli.console.print(
+                    f"[bold yellow]{e.signal_name}[/] during {e.where}: stopped; {out_dir} holds what was finished. "
+                    "reproduce does not resume: run it again into a new folder.",
+                    highlight=False,
+                )
+                raise typer.Exit(code=130 if e.signal_name == "SIGINT" else 143)
+            except (ConfigError, ValueError, OSError) as e:
+                cli.fail(str(e))
+        rows = rp.headline(results)
+        for law_name in results["laws"]:  # one table per law: eleven columns fit no wider terminal
+            cli.out.print(_table([r for r in rows if r["law"] == law_name], results, law_name))
+        cli.out.print(_claim_table(results["claim_10m"]))
+        cli.console.print(f"done in {time.perf_counter() - started:.0f} s; results in [bold]{out_dir / 'results.json'}[/]")
 
 
 def _table(rows: list[dict], results: dict, law: str):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Optional
@@ -9,7 +10,7 @@ from typing import Optional
 import typer
 import yaml
 
-from hwattack.cli.common import PICKLE_WARNING, caption, console, evaluate_cells, fail, os_error, out, progress
+from hwattack.cli.common import caption, console, evaluate_cells, fail, os_error, out, progress
 from hwattack.config import ConfigError, TrainConfig, one_line, resolve_train_config
 
 def train(
@@ -19,7 +20,7 @@ def train(
     timesteps: Optional[int] = typer.Option(None, "--timesteps", "-n", min=1, help="Total env steps, give or take one rollout; the schedule is scaled to it."),
     eval_episodes: Optional[int] = typer.Option(None, "--eval-episodes", min=1, help="Evaluation episodes per cell (default: evaluation.episodes, 5)."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**31 - 1, help="Seed; drawn and printed when not given."),
-    out_dir: Path = typer.Option(Path("runs"), "--out", help="Parent folder of the numbered run folder."),
+    out_dir: str = typer.Option("runs", "--out", help="Parent folder of the numbered run folder."),
     algo: Optional[str] = typer.Option(None, "--algo", help="Defender algorithm: recurrent_ppo (default), ppo, a2c, sac, td3, tqc, ddpg, paper_dqn (or recurrent-ppo, paper-dqn)."),
     no_record: bool = typer.Option(False, "--no-record", help="Write no Rerun recordings during training."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run folder with its own config."),
@@ -33,98 +34,106 @@ def train(
     """
     from hwattack import evaluation, runs
     from hwattack.interrupt import Interrupted, StopFlag
-    from hwattack.training import Checkpoint, check_constructible, rollout_size, scale_schedule
+    from hwattack.training import Checkpoint, check_constructible, rollout_size, save_run_models, scale_schedule
     from hwattack.training import train as run_training
 
-    if resume is not None:
-        given = [name for name, v in (("--config", config), ("--set", set_), ("--timesteps", timesteps),
-                                      ("--eval-episodes", eval_episodes), ("--seed", seed), ("--algo", algo),
-                                      ("--no-record", no_record)) if v]
-        if given:
-            fail(f"--resume continues a run with its own config.yaml and seed; drop {', '.join(given)}")
-        folder = runs.RunFolder.open(resume)
-        cfg = folder.config()
-        status = folder.status()
-        if status.get("state") == "finished":
-            fail(f"{str(resume)!r} finished already; nothing to resume")
-        Checkpoint(resume).verify()  # a damaged or partial checkpoint is refused before anything is written
-        run, seed = folder, cfg.seed
-        console.print(f"resuming [bold]{run}[/] (seed {seed}, stopped during {status.get('stopped_during', '?')})")
-    else:
-        extra: dict = {"defender": {"algo": algo}} if algo else {}
-        if no_record:
-            extra["recording"] = {"enabled": False}
-        if eval_episodes is not None:
-            extra["evaluation"] = {"episodes": eval_episodes}
-        cfg = resolve_train_config(scenario, config, set_, extra)
-        if timesteps is not None:
-            cfg = scale_schedule(cfg, timesteps)
-        check_constructible(cfg)
-        if dry_run:
-            out.print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="", highlight=False)
-            return
-        if seed is None:
-            seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
-        cfg.seed = seed
-        run = _new_run(out_dir, scenario, cfg, seed)
-        console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]  (warning: {PICKLE_WARNING})")
+    with contextlib.ExitStack() as held:  # the run folder's writer lock, from when the folder is known
+        if resume is not None:
+            given = [name for name, v in (("--config", config), ("--set", set_), ("--timesteps", timesteps),
+                                          ("--eval-episodes", eval_episodes), ("--seed", seed), ("--algo", algo),
+                                          ("--no-record", no_record)) if v]
+            if given:
+                fail(f"--resume continues a run with its own config.yaml and seed; drop {', '.join(given)}")
+            folder = runs.RunFolder.open(resume)
+            cfg = folder.config()
+            status = folder.status()
+            if status.get("state") == "finished":
+                fail(f"{str(resume)!r} finished already; nothing to resume")
+            held.enter_context(folder.writer_lock())  # a second writer is refused before it reads the checkpoint
+            completed = Checkpoint(resume).verify()[1]["completed"]  # a damaged checkpoint is refused before any write
+            run, seed = folder, cfg.seed
+            removed = runs.remove_stale_temporaries(run.path)
+            console.print(f"resuming [bold]{run}[/] (seed {seed}, {_how_it_stopped(cfg, status, completed)}"
+                          + (f"; removed {len(removed)} temporary file(s) it left" if removed else "") + ")",
+                          soft_wrap=True)
+        else:
+            if not out_dir.strip():
+                fail("--out is empty; give the folder the run folders go in, e.g. --out runs")
+            extra: dict = {"defender": {"algo": algo}} if algo else {}
+            if no_record:
+                extra["recording"] = {"enabled": False}
+            if eval_episodes is not None:
+                extra["evaluation"] = {"episodes": eval_episodes}
+            cfg = resolve_train_config(scenario, config, set_, extra)
+            check_constructible(cfg)  # the hyperparameters first: the rollouts the budget is counted in are theirs
+            if timesteps is not None:
+                cfg = scale_schedule(cfg, timesteps)
+            if dry_run:
+                out.print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="", highlight=False)
+                return
+            if seed is None:
+                seed = cfg.seed if cfg.seed is not None else int(time.time_ns() % (2**31 - 1))
+            cfg.seed = seed
+            run = _new_run(Path(out_dir), scenario, cfg, seed)
+            held.enter_context(run.writer_lock())
+            console.print(f"run folder [bold]{run}[/]  seed [bold]{seed}[/]")
 
-    for role in ("defender", "attacker"):
-        a = getattr(cfg, role)
-        details = f", {a.hyperparams}" if verbose else f", rollouts of {rollout_size(a)} env steps"
-        console.print(f"{role}: {a.algo}, n_envs={a.n_envs}{details}", highlight=False)
-    s = cfg.schedule
-    console.print(schedule_line(cfg, timesteps if resume is None else None), highlight=False)
+        for role in ("defender", "attacker"):
+            a = getattr(cfg, role)
+            details = f", {a.hyperparams}" if verbose else f", rollouts of {rollout_size(a)} env steps"
+            console.print(f"{role}: {a.algo}, n_envs={a.n_envs}{details}", highlight=False)
+        s = cfg.schedule
+        console.print(schedule_line(cfg, timesteps if resume is None else None), highlight=False)
 
-    run.set_status("running")
-    started = time.perf_counter()
-    stage = "training"
-    try:
-        with StopFlag() as stop:
-            with progress() as bar:
-                task = bar.add_task("training", total=max(1, s.total_steps))
-                result = run_training(
-                    cfg,
-                    run.path,
-                    seed,
-                    advance=lambda n: bar.advance(task, n),
-                    log=bar.console.print,
-                    set_total=lambda n: bar.update(task, total=max(1, n)),
-                    stop=stop,
-                    resume=resume is not None,
-                )
-            train_seconds = time.perf_counter() - started
-            stage = "saving the models"
-            run.save_models(result.defender, result.attacker)
-            trained_attacker = result.attacker if result.attacker_steps else None
-            stage = "evaluation"
-            rows, episodes, eval_seconds = evaluate_cells(cfg, result.defender, trained_attacker, stop=stop)
-        stage = "writing the results"
-        total_steps = sum(p["steps"] for p in result.phases)
-        title = caption(cfg, total_steps)
-        write_results(run, rows, title)
-        run.write_training(result, seed, train_seconds, timings={"eval_seconds": round(eval_seconds, 2)}, metrics={
-            "validation": result.validation,
-            **({"searched_attacks": result.searched} if result.searched else {}),
-            "evaluation": evaluation.as_dicts(rows),
-            "evaluation_episodes": evaluation.as_dicts(episodes),
-        })
-        run.set_status("finished")
-    except Interrupted as e:
-        _stop_cleanly(run, seed, e)
-    except typer.Exit:
-        raise
-    except Exception as e:  # the boundary prints the line; the status says where it stopped
-        _release(e)
-        _mark_stopped(run, cfg, stage, "failed", error=_error_text(e))
-        raise
-    except KeyboardInterrupt as e:  # a second signal: no graceful stop, the checkpoint still holds
-        _mark_stopped(run, cfg, stage, "interrupted", signal=getattr(e, "signal_name", "SIGINT"))
-        raise
-    short = evaluation.summary(rows)
-    out.print(evaluation.to_summary_rich_table(short, title=title) if short else evaluation.to_rich_table(rows, title=title))
-    console.print(f"the full table (every baseline, regret, final deviation): {run / 'evaluation.md'}")
-    console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
+        run.set_status("running")
+        started = time.perf_counter()
+        stage = "training"
+        try:
+            with StopFlag() as stop:
+                with progress() as bar:
+                    task = bar.add_task("training", total=max(1, s.total_steps))
+                    result = run_training(
+                        cfg,
+                        run.path,
+                        seed,
+                        advance=lambda n: bar.advance(task, n),
+                        log=bar.console.print,
+                        set_total=lambda n: bar.update(task, total=max(1, n)),
+                        stop=stop,
+                        resume=resume is not None,
+                    )
+                train_seconds = time.perf_counter() - started
+                stage = "saving the models"
+                save_run_models(run.path, cfg, result.defender, result.attacker)
+                trained_attacker = result.attacker if result.attacker_steps else None
+                stage = "evaluation"
+                rows, episodes, eval_seconds = evaluate_cells(cfg, result.defender, trained_attacker, stop=stop)
+            stage = "writing the results"
+            total_steps = sum(p["steps"] for p in result.phases)
+            title = caption(cfg, total_steps)
+            write_results(run, rows, title)
+            run.write_training(result, seed, train_seconds, timings={"eval_seconds": round(eval_seconds, 2)}, metrics={
+                "validation": result.validation,
+                **({"searched_attacks": result.searched} if result.searched else {}),
+                "evaluation": evaluation.as_dicts(rows),
+                "evaluation_episodes": evaluation.as_dicts(episodes),
+            })
+            run.set_status("finished")
+        except Interrupted as e:
+            _stop_cleanly(run, seed, e)
+        except typer.Exit:
+            raise
+        except Exception as e:  # the boundary prints the line; the status says where it stopped
+            _release(e)
+            _mark_stopped(run, cfg, stage, "failed", error=_error_text(e))
+            raise
+        except KeyboardInterrupt as e:  # a second signal: no graceful stop, the checkpoint still holds
+            _mark_stopped(run, cfg, stage, "interrupted", signal=getattr(e, "signal_name", "SIGINT"))
+            raise
+        short = evaluation.summary(rows)
+        out.print(evaluation.to_summary_rich_table(short, title=title) if short else evaluation.to_rich_table(rows, title=title))
+        console.print(f"the full table (every baseline, regret, final deviation): {run / 'evaluation.md'}")
+        console.print(f"done in {train_seconds + eval_seconds:.0f} s; artefacts in [bold]{run}[/]")
 
 
 def _new_run(out_dir: Path, scenario: str, cfg: TrainConfig, seed: int):
@@ -139,6 +148,18 @@ def _new_run(out_dir: Path, scenario: str, cfg: TrainConfig, seed: int):
     except OSError as e:
         os_error(e, f"--out {str(out_dir)!r}")
     return runs.RunFolder.with_bundle(path, cfg.model_dump(mode="json"), seed)
+
+
+def _how_it_stopped(cfg: TrainConfig, status: dict, completed: int) -> str:
+    """Where the previous process of a run stopped: what its status says, or, when it died without
+    a word (SIGKILL, a crash, a power cut: status ``running``), the phase after its checkpoint."""
+    from hwattack.training import schedule_plan
+
+    if status.get("stopped_during"):
+        return f"stopped during {status['stopped_during']}"
+    plan = schedule_plan(cfg)
+    phase = plan[completed].name if completed < len(plan) else "the evaluation"
+    return f"its process died during {phase}, after {completed} completed phase(s)"
 
 
 def _release(e: BaseException) -> None:
@@ -187,7 +208,7 @@ def _stop_cleanly(run, seed: int, e) -> None:
 
     unit, state = Checkpoint(run.path).verify()
     for role in ("defender", "attacker"):
-        runs.atomic_write_bytes(run / f"{role}.zip", (unit / f"{role}.zip").read_bytes())
+        runs.atomic_write_bytes(run / f"{role}.pt", (unit / f"{role}.pt").read_bytes())
     runs.atomic_write_json(
         run / "metrics.json",
         {"seed": seed, "interrupted": {"signal": e.signal_name, "during": e.where}, "phases": state["phases"]},
@@ -203,16 +224,15 @@ def _stop_cleanly(run, seed: int, e) -> None:
 
 def schedule_line(cfg: TrainConfig, timesteps: int | None) -> str:
     """What the schedule trains, in whole rollouts, and what was asked when that differs: the
-    schedule's own total, or ``--timesteps`` (which it trains give or take one rollout, unless
-    that is below one rollout per phase)."""
-    from hwattack.training import rollout_size, schedule_env_steps
+    schedule's own total, or ``--timesteps`` (which it trains give or take one rollout:
+    training.scale_schedule refuses anything else)."""
+    from hwattack.training import schedule_env_steps
 
     s = cfg.schedule
     taken = schedule_env_steps(cfg)
     asked = s.total_steps if timesteps is None else timesteps
-    floor = "; the least that gives every phase one rollout" if timesteps is not None and taken > asked + rollout_size(cfg.defender) else ""
     return (f"schedule: warm-up {s.warmup_steps}, {s.rounds} round(s) of attacker {s.attacker_steps} + defender "
-            f"{s.defender_steps} steps; {taken} env steps in whole rollouts" + (f" (asked: {asked}{floor})" if taken != asked else ""))
+            f"{s.defender_steps} steps; {taken} env steps in whole rollouts" + (f" (asked: {asked})" if taken != asked else ""))
 
 
 def write_results(run, rows, title: str) -> None:

@@ -27,7 +27,7 @@ from hwattack.config import ConfigError, ScenarioConfig
 from hwattack.envs.follow import (OBS_CLIP, averages_observed, finite_vector as _finite, game_constants, observation_layout,
                                   reading_reference)
 from hwattack.observation import FEATURES_PER_STEP, ObservationLayout
-from hwattack.players import Defence, ModelPlayer, Player, spec_factory
+from hwattack.players import Defence, ModelPlayer, NoAttack, Player, spec_factory
 
 ROLES = ("defender", "attacker")
 #: FollowEnv._info's keys, in its order.
@@ -85,6 +85,7 @@ class BatchedPairs:
         self.pool_probs: list = [None] * b
         self.opponents: list[Player | None] = [None] * b
         self._learned_opponent = [False] * b  # isinstance(opponent, ModelPlayer) at each draw, not per step (an ABC check)
+        self._idle_opponent = np.zeros(b, dtype=bool)  # a NoAttack opponent: its move is zeros, not called per step
         self.attack_sign = np.full(b, 1.0 if p.attack.sign == "random" else float(p.attack.sign))
         self.views = [PairView(self, i) for i in range(b)]
         self._allocate()
@@ -105,6 +106,7 @@ class BatchedPairs:
         self.leader_position = zeros()  # [m] along the road, from the leader's start
         self.filtered_error, self.paper_deviation = zeros(), zeros()
         self.crashed = np.zeros(b, dtype=bool)
+        self.retired = np.zeros(b, dtype=bool)  # pairs out of play until their next reset (retire)
         self._no_filter = np.zeros(b, dtype=bool)
         self._residual_cache = None
         self.costs: dict[str, np.ndarray] = {"regret": zeros(), "collision": zeros()}
@@ -172,6 +174,7 @@ class BatchedPairs:
         self.filtered_error[idx] = self.paper_deviation[idx] = 0.0
         self.residual_average[idx] = self.residual_average_slow[idx] = self.residual_average_gated[idx] = 0.0
         self.crashed[idx] = False
+        self.retired[idx] = False
         for cost in self.costs.values():
             cost[idx] = 0.0
         for h in self.history.values():
@@ -182,6 +185,7 @@ class BatchedPairs:
             factory = pool[0] if len(pool) == 1 else pool[int(rng.choice(len(pool), p=self.pool_probs[i]))]
             self.opponents[i] = factory()
             self._learned_opponent[i] = isinstance(self.opponents[i], ModelPlayer)
+            self._idle_opponent[i] = isinstance(self.opponents[i], NoAttack)
             if p.attack.sign == "random":  # before the opponent's reset, which reads it
                 self.attack_sign[i] = float(rng.choice([-1.0, 1.0]))
             self.opponents[i].reset(self.views[i])
@@ -189,6 +193,13 @@ class BatchedPairs:
         if self.role == "defender":
             self._apply_attack(idx, self._opponent_moves(idx))
         self.played_readings[idx], self.played_injection[idx] = self.readings[idx], self.injection[idx]
+
+    def retire(self, idx) -> None:
+        """Take the pairs ``idx`` out of play until their next reset: they draw no noise and their
+        opponents make no move (an evaluation episode that has ended while its batch plays on).
+        The batch still steps their state with the learner's moves; nothing of it is meant to count.
+        From the next step on: this step's draws are made already."""
+        self.retired[idx] = True
 
     # ------------------------------------------------------------------ the step
 
@@ -214,17 +225,20 @@ class BatchedPairs:
     def _opponent_moves(self, idx: np.ndarray) -> np.ndarray | list | Defence:
         """The embedded opponents' moves for the pairs ``idx``: the attacker's injections, one row
         per pair, or the defender's Defences (a list, or one Defence of every pair's weights when one
-        learned model plays them all). Learned ones of one model move in one batched forward."""
-        moves: list = [None] * len(idx)
+        learned model plays them all). Learned ones of one model move in one batched forward; a
+        NoAttack's move is zeros (NoAttack.act's), without a call."""
+        busy = ~self._idle_opponent[idx] if self.opponent_role == "attacker" else None
+        acting = idx if busy is None or busy.all() else idx[busy]
+        moves: list = [None] * len(acting)
         groups: dict[tuple, list[int]] = {}
         learned, opponents, views = self._learned_opponent, self.opponents, self.views
-        for j, i in enumerate(idx.tolist()):
+        for j, i in enumerate(acting.tolist()):
             if learned[i]:
                 groups.setdefault(opponents[i].batch_key, []).append(j)
             else:
                 moves[j] = opponents[i].act(views[i])
         for js in groups.values():
-            rows = idx[js]
+            rows = acting[js]
             learned = self._learned_moves([self.opponents[i] for i in rows], rows)
             if len(js) == len(idx) and isinstance(learned, np.ndarray):  # one model at every pair: its moves as they come
                 return learned if self.opponent_role == "attacker" else Defence(learned)
@@ -232,9 +246,14 @@ class BatchedPairs:
                 learned = [Defence(w) for w in learned]
             for j, move in zip(js, learned):
                 moves[j] = move
-        if self.opponent_role == "attacker":
+        if self.opponent_role == "defender":
+            return moves
+        if len(acting) == len(idx):
             return _finite_rows(np.array(moves, dtype=float), len(idx), "attacker injection")
-        return moves
+        injection = np.zeros((len(idx), game.N_SENSORS))
+        if len(acting):
+            injection[busy] = _finite_rows(np.array(moves, dtype=float), len(acting), "attacker injection")
+        return injection
 
     def _learned_moves(self, players: list[ModelPlayer], rows: np.ndarray) -> np.ndarray | list:
         """The moves of learned players of one model (equal batch_key) at the pairs ``rows``, from one
@@ -317,7 +336,7 @@ class BatchedPairs:
         self._expected_costs(error, filtered)
         self._push_history(slice(None))
         # the pairs still playing: this step's noise, and (step) the opponents' moves
-        self._live = live = (~(self.crashed | (self.step_count >= self.max_steps))).nonzero()[0]
+        self._live = live = (~(self.crashed | self.retired | (self.step_count >= self.max_steps))).nonzero()[0]
         if len(live):
             self._draw_noise(live)
 

@@ -70,11 +70,12 @@ class Platoon:
     def slots(self, j: int = 0) -> range:
         return range(j * self.followers, (j + 1) * self.followers)
 
-    def set_attackers(self, pool: list[Callable[[], Player]], probabilities=None) -> None:
+    def set_attackers(self, pool: list[Callable[[], Player]], probabilities=None, j: int | None = None) -> None:
+        """The attacker pool of the attacked followers of platoon ``j`` (None: of every platoon)."""
         if self.role != "defender":
             raise ValueError("set_attackers: the attacker is this platoon's learner (role 'attacker')")
         none = [spec_factory("none", "attacker")]
-        for i in range(self.batch.size):
+        for i in range(self.batch.size) if j is None else self.slots(j):
             attacked = i % self.followers in self.attacked
             self.batch.set_opponents(i, pool if attacked else none, probabilities if attacked else None)
 
@@ -94,6 +95,13 @@ class Platoon:
         slots = self.slots(j)
         self.batch.reset(slots, seeds)
         return self.batch.observe(self.role, idx=np.asarray(slots))
+
+    def reset_strings(self, seeds: list[int]) -> None:
+        """Reset every platoon, platoon j with ``seeds[j]`` (:func:`pair_seeds`), in one batch reset:
+        each pair as :meth:`reset` of its platoon alone leaves it (a pair's draws are its own)."""
+        if len(seeds) != self.count:
+            raise ValueError(f"reset_strings: {len(seeds)} seeds for {self.count} platoons")
+        self.batch.reset(range(self.batch.size), [s for seed in seeds for s in pair_seeds(int(seed), self.followers)])
 
     def step(self, moves):
         """Every pair's learner move (all platoons): (observations, rewards, terminated, truncated, infos)."""
