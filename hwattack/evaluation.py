@@ -15,12 +15,12 @@ import torch
 
 from hwattack import theory
 from hwattack.config import ScenarioConfig
-from hwattack.envs.batched import INFO_KEYS, batchable, check_batchable
+from hwattack.envs.batched import INFO_KEYS, RowsView, batchable, check_batchable
 from hwattack.envs.follow import FollowEnv
 from hwattack.envs.platoon import Platoon
 from hwattack.game import N_SENSORS, Defence
 from hwattack.interrupt import StopFlag
-from hwattack.players import ModelPlayer, Player
+from hwattack.players import EqualWeights, InverseVariance, ModelPlayer, Oracle, Player, StaticSensor
 from hwattack.tables import Column, Table, number, text
 
 
@@ -148,6 +148,26 @@ def play_batch(
         batch.step_info_keys = keys
 
 
+#: Scripted defenders whose act maps the arrays of a view row by row and keeps no state but fixed
+#: weights: one act on a RowsView of every pair they drive (one class and weights) gives each pair
+#: the move of one act per pair, to the last digit (tests/test_platoon.py checks each of them).
+ROW_WISE = (EqualWeights, InverseVariance, StaticSensor, Oracle)
+
+
+def _row_groups(players: list[Player]) -> tuple[list[tuple[Player, np.ndarray]], np.ndarray]:
+    """The pairs of ROW_WISE players by class and weights, each group with the player that moves
+    it, and the pairs of every other player (one act each)."""
+    groups: dict[tuple, list[int]] = {}
+    rest = []
+    for i, player in enumerate(players):
+        if type(player) in ROW_WISE:
+            weights = getattr(player, "weights", None)
+            groups.setdefault((type(player), None if weights is None else np.asarray(weights).tobytes()), []).append(i)
+        else:
+            rest.append(i)
+    return [(players[rows[0]], np.array(rows)) for rows in groups.values()], np.array(rest, dtype=int)
+
+
 def _play_batch(platoon: Platoon, jobs: list[BatchJob], players, learned, observer, progress) -> list[EpisodeResult]:
     n, count, batch = platoon.followers, platoon.count, platoon.batch
     views, size = batch.views, batch.size
@@ -160,12 +180,14 @@ def _play_batch(platoon: Platoon, jobs: list[BatchJob], players, learned, observ
         for player, view in zip(players, views):
             player.reset(view)
         shared = all(isinstance(p, ModelPlayer) and p.batch_key == players[0].batch_key for p in players)
+        groups, rest = _row_groups(players)
     stop = stop_in_force()
     dt = batch.params.dt
     abs_sum, square_sum, peak, regret = np.zeros(size), np.zeros(size), np.zeros(size), np.zeros(size)
     results: list[EpisodeResult | None] = [None] * count
     alive = np.ones(count, dtype=bool)  # the strings still playing
     playing, everyone = np.arange(size), True  # their pairs; everyone: all pairs (then basic indexing)
+    on = np.ones(size, dtype=bool)  # the pairs of the strings still playing
     idle = Defence(np.full(N_SENSORS, 1.0 / N_SENSORS))  # the move of an ended string's pairs
     while alive.any():
         if stop is not None:
@@ -189,12 +211,19 @@ def _play_batch(platoon: Platoon, jobs: list[BatchJob], players, learned, observ
             for i, move in zip(playing.tolist(), ModelPlayer.act_batched(acting, [views[i] for i in playing.tolist()],
                                                                          batch.observe("defender", acting[0].steps, observed))):
                 moves[i] = move
-        elif everyone:
-            moves = [p.act(v) for p, v in zip(players, views)]
         else:
-            moves = [idle] * size
-            for i in playing.tolist():
-                moves[i] = players[i].act(views[i])
+            weights = np.empty((size, N_SENSORS))  # a fresh array: the batch keeps it as this step's weights
+            if not everyone:
+                weights[~on] = idle.weights
+            for player, group in groups:
+                group = group if everyone else group[on[group]]
+                if len(group):
+                    weights[group] = player.act(RowsView(batch, group)).weights
+            moves = Defence(weights)
+            if len(rest):
+                moves = [Defence(w) for w in weights]
+                for i in (rest if everyone else rest[on[rest]]).tolist():
+                    moves[i] = players[i].act(views[i])
         _, _, _, _, infos = platoon.step(moves)
         deviation = batch.deviation
         played = deviation[rows]
@@ -212,8 +241,9 @@ def _play_batch(platoon: Platoon, jobs: list[BatchJob], players, learned, observ
         if not ended.any():
             continue
         alive &= ~ended
+        on = np.repeat(alive, n)
         batch.retire(np.flatnonzero(np.repeat(ended, n)))
-        still = np.repeat(alive, n)[playing]  # which of the pairs played on play on
+        still = on[playing]  # which of the pairs played on play on
         playing, everyone = playing[still], False
         if learned is not None and state is not None:  # the LSTM state of the pairs that play on
             keep = torch.as_tensor(still)

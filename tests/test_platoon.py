@@ -343,18 +343,21 @@ def test_a_training_batch_gives_what_training_reads_of_the_full_infos(role):
 def test_a_batch_of_strings_plays_each_platoon_episode_as_the_string_alone_does():
     """evaluate plays every (defender, attacker, seed) string of a platoon in one batch
     (evaluation.play_batch); each is the episode run_platoon_episode plays with that string alone,
-    to the last digit for scripted defenders, strings that end early on a collision included."""
+    to the last digit for scripted defenders (row-wise ones moved by one act for all their pairs),
+    strings that end early on a collision included; a learned defender up to float rounding."""
     from hwattack.evaluation import evaluate
     from hwattack.players import model_factory, spec_factories
 
     sc = ScenarioConfig(duration=30.0, platoon={"followers": 3, "attacked": [1, 2]}, leader={"braking_rate": 0.2, "braking_decel": 6.0})
-    defenders = spec_factories(["static:beacon", "oracle", "kalman_gated"], "defender")
+    defenders = spec_factories(["static:beacon", "oracle", "inverse_variance", "equal", "kalman_gated"], "defender")
     attackers = spec_factories(["constant:beacon", "switching", "none"], "attacker")
     batched = evaluate(sc, defenders, attackers, 2, 40)
     alone = [run_platoon_episode(Platoon(sc), [defenders[d]() for _ in range(3)], attackers[a], 40 + i, d, a)
              for a in attackers for d in defenders for i in range(2)]
-    assert batched == alone
+    assert batched == alone  # the row-wise defenders (evaluation.ROW_WISE) move in one act per group, kalman_gated per pair
     assert 0 < sum(r.collided for r in batched) < len(batched)
+    row_wise = [d for d in defenders if d != "kalman_gated"]  # a batch of row-wise defenders alone: one Defence of all pairs
+    assert evaluate(sc, {d: defenders[d] for d in row_wise}, attackers, 2, 40) == [r for r in alone if r.defender in row_wise]
 
     cfg = TrainConfig(scenario=sc, recording={"enabled": False})
     model = build_model("recurrent_ppo", {"policy": "MlpLstmPolicy", "n_steps": 8, "batch_size": 24,

@@ -503,6 +503,21 @@ class PairView:
         return Defence(weights)  # off: the batch refuses the opt-in feedback
 
 
+class RowsView(PairView):
+    """The pairs ``rows`` (an index array) of a batch as one view: what a :class:`PairView` shows of
+    one pair, an array over the rows (readings (k, 4), step_count (k,), ...). For players whose act
+    maps those arrays row by row (evaluation.ROW_WISE): one call moves every pair of the view."""
+
+    step_count = property(lambda self: self.batch.step_count[self.index])
+    deviation = property(lambda self: self.batch.deviation[self.index])
+    spacing_rate_speed = property(lambda self: self.batch.spacing_rate_speed[self.index])
+    attack_sign = property(lambda self: self.batch.attack_sign[self.index])
+    np_random = property(lambda self: None)  # a row-wise player draws nothing
+
+    def observe(self, role: str, steps: int | None = None) -> np.ndarray:
+        return self.batch.observe(role, steps, self.index)
+
+
 def _finite_rows(arr: np.ndarray, rows: int, what: str) -> np.ndarray:
     """``arr`` as (rows, 4) floats, all finite, or one line saying what is wrong."""
     arr = np.asarray(arr, dtype=float)
