@@ -61,10 +61,10 @@ def quality(run: Path, episodes: int, baseline_cache: dict) -> None:
     from hwattack.evaluation import evaluate, summarize
     from hwattack.players import model_factory, spec_factories
     from hwattack.runs import RunFolder, atomic_write_json
-    from hwattack.training import load_model
+    from hwattack.training import load_run_model
 
     cfg = RunFolder.open(run).config()
-    model = load_model(cfg.defender.algo, run / "defender.zip")
+    model = load_run_model(run, cfg, "defender")
     start = time.perf_counter()
     rows = []
     for sign in (1, -1):
@@ -112,10 +112,10 @@ def beyond(run: Path, episodes: int, baseline_cache: dict) -> None:
     from hwattack.evaluation import evaluate, summarize
     from hwattack.players import model_factory, spec_factories
     from hwattack.runs import RunFolder, atomic_write_json
-    from hwattack.training import load_model
+    from hwattack.training import load_run_model
 
     cfg = RunFolder.open(run).config()
-    model = load_model(cfg.defender.algo, run / "defender.zip")
+    model = load_run_model(run, cfg, "defender")
     start = time.perf_counter()
     rows = []
     n = cfg.scenario.platoon.followers

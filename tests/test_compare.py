@@ -178,7 +178,7 @@ def test_bad_input_is_one_line_naming_the_choices(tmp_path, args, message):
 
 
 def test_paper_dqn_and_algorithm_aliases_resolve():
-    jobs = compare.plan(["paper-dqn", "recurrent-ppo"], ["all"], [0], 1000, 100, 1, 0, baselines=[], check=False)
+    jobs = compare.plan(["paper-dqn", "recurrent-ppo"], ["all"], [0], 20000, 100, 1, 0, baselines=[], check=False)
     cfg = compare.job_config(jobs[0])
     assert cfg.defender.algo == "paper_dqn" and cfg.defender.history == 66
     assert cfg.scenario.attack.surface == ["camera", "radar", "beacon", "roadside"]

@@ -30,7 +30,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
 
 
 def test_a_study_continues_from_its_journal(tmp_path):
-    args = ["tune", "--algo", "ppo", "--trials", "1", "--timesteps", "512", "--out", str(tmp_path), *SMALL]
+    args = ["tune", "--algo", "ppo", "--trials", "1", "--timesteps", "1024", "--out", str(tmp_path), *SMALL]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     (folder,) = tmp_path.iterdir()
@@ -108,7 +108,7 @@ def test_every_algorithms_current_hyperparameters_are_a_point_of_its_search_spac
 
 
 def test_study_starts_from_the_current_values(tmp_path):
-    result = runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "1", "--timesteps", "512", "--out", str(tmp_path), *SMALL,
+    result = runner.invoke(app, ["tune", "--algo", "ppo", "--trials", "1", "--timesteps", "1024", "--out", str(tmp_path), *SMALL,
                                  "--set", "defender.hyperparams.learning_rate=0.00042"])
     assert result.exit_code == 0, result.output
     from hwattack.tuning import open_study

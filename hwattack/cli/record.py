@@ -59,8 +59,8 @@ def record(
             cli.fail(str(e))
     if png and cfg.scenario.platoon.followers > 1:  # refused before anything is loaded or played
         cli.fail("--png draws one pair's episode; a platoon's recording has no such summary (open the .rrd)")
-    defender = defender or LEARNED
-    attacker = attacker or LEARNED
+    defender = LEARNED if defender is None else defender  # an empty spec is refused below, not read as learned
+    attacker = LEARNED if attacker is None else attacker
 
     factories = {}
     for role, spec in (("defender", defender), ("attacker", attacker)):
