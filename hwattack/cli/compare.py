@@ -90,8 +90,9 @@ def compare(
         from rich.table import Table
 
         t = Table(title=f"{len(jobs)} runs ({len(finished)} finished already) into {out_path}")
-        for column in ("run", "trains", "train steps", "best-response scan", "episodes per attack", "status"):
-            t.add_column(column, overflow="fold", no_wrap=False)  # a run's name whole: its seed tells runs apart
+        t.add_column("run", no_wrap=True, overflow="fold")  # whole: its seed tells runs apart; the others wrap first
+        for column in ("trains", "train steps", "best-response scan", "episodes", "status"):
+            t.add_column(column)
         for i, job in enumerate(jobs):
             members = f"{len(job.scan)} x {job.br_timesteps} steps" + (f" + search {job.search_trials}" if job.search_trials else "")
             t.add_row(job.name, "yes" if job.trained else "baseline", str(job.timesteps), members,
