@@ -38,7 +38,8 @@ REPLAY_SUFFIX = ".npz"
 FORMAT = "hwattack-model-1"
 PLAIN = (bool, int, float, str, type(None))
 #: Attributes of an SB3 model never restored from a file: set from the config and the env at build.
-_BUILT = frozenset({"n_envs", "seed", "device", "verbose", "tensorboard_log", "policy_kwargs", "_last_obs",
+#: (``seed`` is saved: the rebuild seeds with it, as SB3's own load does.)
+_BUILT = frozenset({"n_envs", "device", "verbose", "tensorboard_log", "policy_kwargs", "_last_obs",
                     "_last_episode_starts", "_last_original_obs", "start_time", "_stats_window_size"})
 
 
